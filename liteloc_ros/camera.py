@@ -1,0 +1,125 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Pinhole camera with OpenCV distortion: projection, unprojection, scaling, undistortion.
+
+Pixel centres are at integer + 0.5 (``docs/conventions.md``).
+"""
+
+from dataclasses import dataclass, field
+from typing import Optional, Tuple
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Camera:
+    """
+    Intrinsics of one image.
+
+    :param width: image width in pixels.
+    :param height: image height in pixels.
+    :param K: 3x3 intrinsic matrix (pixel centres at +0.5).
+    :param dist: OpenCV distortion coefficients ``(k1, k2, p1, p2[, k3, ...])``; empty if none.
+    """
+
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self):
+        K = np.asarray(self.K, dtype=np.float64)
+        dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f'invalid intrinsic matrix {K.tolist()}')
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise ValueError(f'invalid image size {self.width}x{self.height}')
+        if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
+            raise ValueError(f'invalid distortion coefficients {dist.tolist()}')
+        object.__setattr__(self, 'K', K)
+        object.__setattr__(self, 'dist', dist)
+        object.__setattr__(self, 'width', int(self.width))
+        object.__setattr__(self, 'height', int(self.height))
+
+    @classmethod
+    def pinhole(cls, width: int, height: int, fx: float, fy: float, cx: float,
+                cy: float) -> 'Camera':
+        """Undistorted camera from focal lengths and principal point."""
+        return cls(width, height, np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]))
+
+    @property
+    def size(self) -> Tuple[int, int]:
+        """``(width, height)``."""
+        return self.width, self.height
+
+    @property
+    def has_distortion(self) -> bool:
+        """Whether any distortion coefficient is non-zero."""
+        return bool(self.dist.size and np.any(self.dist != 0))
+
+    def scaled(self, width: int, height: int) -> 'Camera':
+        """The same camera for an image resized to ``width`` x ``height``."""
+        sx, sy = width / self.width, height / self.height
+        K = self.K.copy()
+        K[0] *= sx
+        K[1] *= sy
+        return Camera(width, height, K, self.dist)
+
+    def project(self, X_cam: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Project camera-frame points ``[N, 3]`` to pixels ``[N, 2]`` (with distortion).
+
+        :return: ``(uv, valid)`` where ``valid`` marks points in front of the camera.
+        """
+        X = np.asarray(X_cam, dtype=np.float64).reshape(-1, 3)
+        valid = X[:, 2] > 1e-9
+        z = np.where(valid, X[:, 2], 1.0)
+        xn = X[:, :2] / z[:, None]
+        if self.has_distortion:
+            pts = np.concatenate([xn, np.ones((len(xn), 1))], 1)
+            uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.K, self.dist)
+            return uv.reshape(-1, 2), valid
+        uv = xn * np.array([self.K[0, 0], self.K[1, 1]]) + self.K[:2, 2]
+        return uv, valid
+
+    def unproject(self, uv: np.ndarray, depth: Optional[np.ndarray] = None) -> np.ndarray:
+        """
+        Back-project pixels ``[N, 2]`` to camera-frame points (depth = camera z).
+
+        Without ``depth`` the rays are returned with ``z = 1``.
+        """
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if self.has_distortion:
+            xn = cv2.undistortPoints(uv[:, None], self.K, self.dist).reshape(-1, 2)
+        else:
+            xn = (uv - self.K[:2, 2]) / np.array([self.K[0, 0], self.K[1, 1]])
+        rays = np.concatenate([xn, np.ones((len(xn), 1))], 1)
+        if depth is None:
+            return rays
+        return rays * np.asarray(depth, dtype=np.float64).reshape(-1, 1)
+
+    def undistorted(self) -> 'Camera':
+        """The pinhole camera that :meth:`undistort_image` produces (same ``K``)."""
+        return Camera(self.width, self.height, self.K)
+
+    def undistort_image(self, image: np.ndarray) -> np.ndarray:
+        """Remove lens distortion, keeping ``K`` (returns the input if there is none)."""
+        if not self.has_distortion:
+            return image
+        # OpenCV's remap puts pixel centres at integers: shift the principal point by -0.5.
+        K_cv = self.K.copy()
+        K_cv[:2, 2] -= 0.5
+        return cv2.undistort(image, K_cv, self.dist)

@@ -1,0 +1,163 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""SE(3) poses, quaternions, ROS pose conversions and pose-error metrics.
+
+Conventions are in ``docs/conventions.md``: poses are world-to-camera ``T_cw`` 4x4 float64
+matrices with OpenCV camera axes; quaternions are ``(w, x, y, z)`` in the core and
+``(x, y, z, w)`` only at the ROS boundary.
+"""
+
+from typing import Dict, Iterable, Sequence, Tuple
+
+import numpy as np
+
+
+def quat_to_rotmat(q_wxyz: Sequence[float]) -> np.ndarray:
+    """Rotation matrix of a ``(w, x, y, z)`` quaternion (normalised here)."""
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f'quaternion {q.tolist()} is not finite or has zero norm')
+    w, x, y, z = q / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit ``(w, x, y, z)`` quaternion with ``w >= 0`` of a rotation matrix (Shepperd's method)."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def project_to_so3(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (Frobenius norm) via an SVD; fixes slightly scaled dataset poses."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def make_pose(R: np.ndarray, t: Sequence[float]) -> np.ndarray:
+    """4x4 pose from a 3x3 rotation and a translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform."""
+    R, t = T[:3, :3], T[:3, 3]
+    return make_pose(R.T, -R.T @ t)
+
+
+def camera_center(T_cw: np.ndarray) -> np.ndarray:
+    """Camera centre in world coordinates, ``-R^T t``."""
+    return -T_cw[:3, :3].T @ T_cw[:3, 3]
+
+
+def skew(v: Sequence[float]) -> np.ndarray:
+    """Cross-product matrix ``[v]_x``."""
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def so3_exp(w: Sequence[float]) -> np.ndarray:
+    """Rodrigues' formula: rotation matrix of an axis-angle vector (radians)."""
+    w = np.asarray(w, dtype=np.float64)
+    theta = np.linalg.norm(w)
+    if theta < 1e-12:
+        return np.eye(3) + skew(w)
+    k = skew(w / theta)
+    return np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * (k @ k)
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Rotation angle of ``R`` in degrees, robust near 0 and 180 degrees."""
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    s = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    return float(np.degrees(np.arctan2(s, c)))
+
+
+def pose_error(T_cw_est: np.ndarray, T_cw_gt: np.ndarray) -> Tuple[float, float]:
+    """Camera-centre distance in cm and rotation angle error in degrees."""
+    dt = np.linalg.norm(camera_center(T_cw_est) - camera_center(T_cw_gt)) * 100.0
+    dr = rotation_angle_deg(T_cw_est[:3, :3] @ T_cw_gt[:3, :3].T)
+    return float(dt), dr
+
+
+DEFAULT_THRESHOLDS = ((5.0, 5.0), (2.0, 2.0), (10.0, 10.0))
+
+
+def recall(t_err_cm: Iterable[float], r_err_deg: Iterable[float],
+           thresholds: Sequence[Tuple[float, float]] = DEFAULT_THRESHOLDS) -> Dict[str, float]:
+    """
+    Fraction of queries within each ``(cm, deg)`` threshold.
+
+    A failed query is passed as ``inf`` errors, so it counts as a failure, never as missing.
+    Keys read ``'5cm5deg'``.
+    """
+    t = np.asarray(list(t_err_cm), dtype=np.float64)
+    r = np.asarray(list(r_err_deg), dtype=np.float64)
+    out = {}
+    for tc, rd in thresholds:
+        key = f'{tc:g}cm{rd:g}deg'
+        out[key] = float(np.mean((t <= tc) & (r <= rd))) if t.size else 0.0
+    return out
+
+
+def pose_to_ros(T_cw: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """ROS ``(position, quaternion_xyzw)`` of the camera in the map frame, from ``T_cw``."""
+    T_wc = invert_pose(T_cw)
+    w, x, y, z = rotmat_to_quat(T_wc[:3, :3])
+    return T_wc[:3, 3].copy(), np.array([x, y, z, w])
+
+
+def pose_from_ros(position: Sequence[float], quat_xyzw: Sequence[float],
+                  unit_tol: float = 1e-3) -> np.ndarray:
+    """
+    ``T_cw`` from a ROS camera pose in the map frame.
+
+    :raises ValueError: when a value is not finite or the quaternion is not unit within
+        ``unit_tol`` (a sign of a corrupted or mis-ordered message).
+    """
+    p = np.asarray(position, dtype=np.float64)
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    if p.shape != (3,) or q.shape != (4,):
+        raise ValueError('a pose needs a 3-vector position and a 4-vector quaternion')
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+        raise ValueError('pose contains NaN or infinite values')
+    n = np.linalg.norm(q)
+    if abs(n - 1.0) > unit_tol:
+        raise ValueError(f'quaternion norm is {n:.6f}, expected 1')
+    R_wc = quat_to_rotmat([q[3], q[0], q[1], q[2]])
+    return invert_pose(make_pose(R_wc, p))

@@ -1,0 +1,40 @@
+# Outcome of localizing one camera frame; published for every frame, failures included.
+
+# status values
+uint8 OK = 0
+uint8 LOST = 1            # the localizer ran but found no trustworthy pose
+uint8 NO_CAMERA_INFO = 2  # no CameraInfo received yet for this image
+uint8 BAD_INPUT = 3       # malformed image, wrong encoding, size mismatch, bad prior, ...
+uint8 NO_MAP = 4          # no valid map loaded
+
+# pose_source values
+uint8 SOURCE_NONE = 0
+uint8 SOURCE_SPARSE = 1   # sparse stage only (dense refinement disabled or failed)
+uint8 SOURCE_DENSE = 2    # dense refinement
+uint8 SOURCE_PRIOR = 3    # dense refinement started from the prior pose (sparse stage skipped)
+
+std_msgs/Header header    # stamp and frame of the image this status is about
+uint8 status
+uint8 pose_source
+string reason             # human-readable; empty when status is OK
+
+# inliers and matches
+uint32 sparse_inliers
+uint32 dense_inliers
+uint32 dense_matches      # dense matches before condensing (last iteration)
+uint32 condensed_matches  # matches kept by K-means condensing (last iteration)
+
+# per-stage wall-clock times, seconds
+float32 time_descriptors
+float32 time_detection
+float32 time_sparse_matching
+float32 time_sparse_pnp
+float32 time_render
+float32 time_coarse_match
+float32 time_fine_match
+float32 time_clustering
+float32 time_dense_pnp
+float32 time_total
+float32 latency           # image stamp to publication, seconds
+
+uint32 frames_dropped     # frames replaced by a newer one before processing, since start

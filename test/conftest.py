@@ -1,0 +1,37 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Shared pytest fixtures: where the shared research data lives, and tiny generated scenes."""
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get('LITELOC_SHARED_DATA', REPO.parent / 'shared' / 'data'))
+
+
+def shared_path(*parts: str) -> Path:
+    """Path under ``../shared/data``; skips the calling test when it is absent."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f'shared data not found: {p}')
+    return p
+
+
+@pytest.fixture
+def shared_data():
+    """Return :func:`shared_path` so tests can ask for ``shared_data('7scenes', 'redkitchen')``."""
+    return shared_path
