@@ -12,7 +12,8 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""LiteLoc visual localization on a compact colour-free Gaussian feature map.
+"""
+LiteLoc visual localization on a compact colour-free Gaussian feature map.
 
 The modules of this package form a ROS-free core; only ``node`` and ``tools`` import rclpy.
 """

@@ -12,7 +12,8 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""SE(3) poses, quaternions, ROS pose conversions and pose-error metrics.
+"""
+SE(3) poses, quaternions, ROS pose conversions and pose-error metrics.
 
 Conventions are in ``docs/conventions.md``: poses are world-to-camera ``T_cw`` 4x4 float64
 matrices with OpenCV camera axes; quaternions are ``(w, x, y, z)`` in the core and
@@ -39,7 +40,7 @@ def quat_to_rotmat(q_wxyz: Sequence[float]) -> np.ndarray:
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
-    """Unit ``(w, x, y, z)`` quaternion with ``w >= 0`` of a rotation matrix (Shepperd's method)."""
+    """Return the unit ``(w, x, y, z)`` quaternion (``w >= 0``) of a rotation (Shepperd)."""
     R = np.asarray(R, dtype=np.float64)
     tr = np.trace(R)
     if tr > 0:

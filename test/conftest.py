@@ -33,5 +33,5 @@ def shared_path(*parts: str) -> Path:
 
 @pytest.fixture
 def shared_data():
-    """Return :func:`shared_path` so tests can ask for ``shared_data('7scenes', 'redkitchen')``."""
+    """Give tests the shared-data lookup (skips when the data is absent)."""
     return shared_path

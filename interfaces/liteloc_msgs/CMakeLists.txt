@@ -1,0 +1,43 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+# Interface package of liteloc_ros. The .msg files live in the repository's top-level msg/
+# folder (two levels up); rosidl_generate_interfaces takes them as "<absolute base>:<relative>"
+# tuples, so the generated types are named liteloc_msgs/msg/<Name>.
+cmake_minimum_required(VERSION 3.16)
+project(liteloc_msgs C CXX)
+
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(std_msgs REQUIRED)
+
+get_filename_component(LITELOC_REPO_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/../.." ABSOLUTE)
+file(GLOB _msg_files RELATIVE "${LITELOC_REPO_ROOT}" CONFIGURE_DEPENDS
+  "${LITELOC_REPO_ROOT}/msg/*.msg")
+list(SORT _msg_files)
+if(NOT _msg_files)
+  message(FATAL_ERROR "no .msg files found in ${LITELOC_REPO_ROOT}/msg")
+endif()
+set(_interfaces "")
+foreach(_msg ${_msg_files})
+  list(APPEND _interfaces "${LITELOC_REPO_ROOT}:${_msg}")
+endforeach()
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  ${_interfaces}
+  DEPENDENCIES std_msgs
+)
+
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()
