@@ -1,0 +1,132 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Tests of the Gauss-Newton pose covariance, against finite differences and Monte Carlo."""
+
+from liteloc_ros.camera import Camera
+from liteloc_ros.covariance import pose_covariance, pose_jacobian
+from liteloc_ros.geometry import camera_center, invert_pose, make_pose, so3_exp
+from liteloc_ros.pnp import estimate_pose
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+CAMERA = Camera.pinhole(640, 480, 500.0, 500.0, 320.0, 240.0)
+
+
+def _scene(seed: int, n: int, noise_px: float = 1.0, region: float = 1.0):
+    """Points seen at pixels inside the central ``region`` fraction of the image."""
+    rng = np.random.default_rng(seed)
+    T_cw = make_pose(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    half = 0.5 * region * np.array([640.0, 480.0])
+    uv = rng.uniform(np.array([320.0, 240.0]) - half, np.array([320.0, 240.0]) + half, (n, 2))
+    X_w = (CAMERA.unproject(uv, rng.uniform(2.0, 4.0, n)) - T_cw[:3, 3]) @ T_cw[:3, :3]
+    obs = uv + rng.normal(scale=noise_px, size=uv.shape)
+    return T_cw, obs, X_w, uv
+
+
+def _perturb(T_cw: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Apply ``(dc, dtheta)`` to the camera pose in the world frame; returns ``T_cw``."""
+    T_wc = invert_pose(T_cw)
+    R_wc = so3_exp(delta[3:]) @ T_wc[:3, :3]
+    return invert_pose(make_pose(R_wc, T_wc[:3, 3] + delta[:3]))
+
+
+def _delta(T_est: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
+    """The ``(dc, dtheta)`` that moves ``T_ref`` to ``T_est``."""
+    R = invert_pose(T_est)[:3, :3] @ invert_pose(T_ref)[:3, :3].T
+    return np.concatenate([camera_center(T_est) - camera_center(T_ref),
+                           Rotation.from_matrix(R).as_rotvec()])
+
+
+def test_jacobian_matches_finite_differences():
+    T_cw, _, X_w, uv = _scene(0, 20)
+    J = pose_jacobian(T_cw, X_w, CAMERA.K)
+    eps = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        up, _ = CAMERA.project(X_w @ _perturb(T_cw, d)[:3, :3].T + _perturb(T_cw, d)[:3, 3])
+        dn, _ = CAMERA.project(X_w @ _perturb(T_cw, -d)[:3, :3].T + _perturb(T_cw, -d)[:3, 3])
+        np.testing.assert_allclose(J[:, :, k], (up - dn) / (2 * eps), rtol=1e-4, atol=1e-3)
+
+
+def test_symmetric_psd_and_order():
+    T_cw, obs, X_w, _ = _scene(1, 100)
+    cov = pose_covariance(T_cw, obs, X_w, CAMERA)
+    assert cov.shape == (6, 6)
+    np.testing.assert_array_equal(cov, cov.T)
+    assert np.linalg.eigvalsh(cov).min() > 0
+    # depth 2-4 m, 1 px noise, f = 500: position sigmas of millimetres to centimetres
+    assert 1e-4 < np.sqrt(np.diag(cov)[:3]).max() < 0.05
+
+
+def _trace_pos(cov: np.ndarray) -> float:
+    return float(np.trace(cov[:3, :3]))
+
+
+def test_shrinks_with_more_points_and_grows_with_noise():
+    T_cw, obs, X_w, _ = _scene(2, 400)
+    few = pose_covariance(T_cw, obs[:25], X_w[:25], CAMERA)
+    many = pose_covariance(T_cw, obs, X_w, CAMERA)
+    assert _trace_pos(many) < 0.2 * _trace_pos(few)      # ~1/16 expected
+    _, noisy, _, _ = _scene(2, 400, noise_px=4.0)
+    assert _trace_pos(pose_covariance(T_cw, noisy, X_w, CAMERA)) > 8 * _trace_pos(many)
+
+
+def test_grows_when_points_are_clustered():
+    T_cw, obs, X_w, _ = _scene(3, 200)
+    wide = pose_covariance(T_cw, obs, X_w, CAMERA)
+    Tn, obs_n, X_n, _ = _scene(3, 200, region=0.2)
+    narrow = pose_covariance(Tn, obs_n, X_n, CAMERA)
+    assert _trace_pos(narrow) > 3 * _trace_pos(wide)
+    assert np.trace(narrow[3:, 3:]) > 3 * np.trace(wide[3:, 3:])
+
+
+def test_degenerate_inputs():
+    T_cw, obs, X_w, uv = _scene(4, 10)
+    np.testing.assert_array_equal(pose_covariance(T_cw, obs[:3], X_w[:3], CAMERA),
+                                  np.eye(6) * 1e4)
+    # noise-free points: the residual floor keeps the covariance away from zero
+    exact = pose_covariance(T_cw, uv, X_w, CAMERA)
+    assert np.linalg.eigvalsh(exact).min() > 0
+    # collinear points leave directions unconstrained, capped at max_variance
+    line = np.outer(np.linspace(-1, 1, 30), [1.0, 0.2, 0.1]) + camera_center(T_cw) + \
+        3 * T_cw[2, :3]
+    uv_line, _ = CAMERA.project(line @ T_cw[:3, :3].T + T_cw[:3, 3])
+    cov = pose_covariance(T_cw, uv_line, line, CAMERA, max_variance=100.0)
+    assert np.linalg.eigvalsh(cov).max() == pytest.approx(100.0, rel=1e-6)
+    with pytest.raises(ValueError):
+        pose_covariance(T_cw, obs, X_w[:-1], CAMERA)
+
+
+def test_matches_monte_carlo_pnp():
+    T_gt, _, X_w, uv = _scene(5, 60)
+    rng = np.random.default_rng(6)
+    deltas, predicted = [], []
+    for _ in range(300):
+        obs = uv + rng.normal(size=uv.shape)
+        res = estimate_pose(obs, X_w, CAMERA, threshold_px=6.0, min_inliers=4)
+        assert res.success
+        deltas.append(_delta(res.T_cw, T_gt))
+        predicted.append(pose_covariance(res.T_cw, obs[res.inliers], X_w[res.inliers], CAMERA))
+    emp = np.cov(np.array(deltas).T)
+    pred = np.mean(predicted, axis=0)
+    ratio = np.diag(emp) / np.diag(pred)
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    # the whole matrix, not only its diagonal: whitened empirical covariance ~ identity
+    L = np.linalg.cholesky(pred)
+    whitened = np.linalg.solve(L, np.linalg.solve(L, emp).T)
+    eig = np.linalg.eigvalsh(whitened)
+    assert eig.min() > 0.5 and eig.max() < 2.0, eig
