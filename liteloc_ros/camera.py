@@ -12,7 +12,8 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""Pinhole camera with OpenCV distortion: projection, unprojection, scaling, undistortion.
+"""
+Pinhole camera with OpenCV distortion: projection, unprojection, scaling, undistortion.
 
 Pixel centres are at integer + 0.5 (``docs/conventions.md``).
 """
@@ -22,6 +23,8 @@ from typing import Optional, Tuple
 
 import cv2
 import numpy as np
+
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,16 @@ class Camera:
         object.__setattr__(self, 'width', int(self.width))
         object.__setattr__(self, 'height', int(self.height))
 
+    def __eq__(self, other: object) -> bool:
+        # The generated field-wise __eq__ would compare arrays element-wise and fail.
+        if not isinstance(other, Camera):
+            return NotImplemented
+        return (self.size == other.size and np.array_equal(self.K, other.K)
+                and np.array_equal(self.dist, other.dist))
+
+    def __hash__(self) -> int:
+        return hash((self.width, self.height, self.K.tobytes(), self.dist.tobytes()))
+
     @classmethod
     def pinhole(cls, width: int, height: int, fx: float, fy: float, cx: float,
                 cy: float) -> 'Camera':
@@ -71,7 +84,7 @@ class Camera:
         return bool(self.dist.size and np.any(self.dist != 0))
 
     def scaled(self, width: int, height: int) -> 'Camera':
-        """The same camera for an image resized to ``width`` x ``height``."""
+        """Return the same camera for an image resized to ``width`` x ``height``."""
         sx, sy = width / self.width, height / self.height
         K = self.K.copy()
         K[0] *= sx
@@ -103,7 +116,10 @@ class Camera:
         """
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if self.has_distortion:
-            xn = cv2.undistortPoints(uv[:, None], self.K, self.dist).reshape(-1, 2)
+            # OpenCV's default 5 iterations leave errors of ~0.1 px at strongly distorted
+            # image corners; iterate to convergence instead.
+            xn = cv2.undistortPoints(uv[:, None], self.K, self.dist,
+                                     criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
         else:
             xn = (uv - self.K[:2, 2]) / np.array([self.K[0, 0], self.K[1, 1]])
         rays = np.concatenate([xn, np.ones((len(xn), 1))], 1)
@@ -112,7 +128,7 @@ class Camera:
         return rays * np.asarray(depth, dtype=np.float64).reshape(-1, 1)
 
     def undistorted(self) -> 'Camera':
-        """The pinhole camera that :meth:`undistort_image` produces (same ``K``)."""
+        """Return the pinhole camera that :meth:`undistort_image` produces (same ``K``)."""
         return Camera(self.width, self.height, self.K)
 
     def undistort_image(self, image: np.ndarray) -> np.ndarray:
