@@ -1,0 +1,61 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+gsplat adapter: the same :func:`liteloc_ros.render.render` contract on CUDA via gsplat.
+
+Imported lazily by :mod:`liteloc_ros.render` only when ``backend='gsplat'`` (or ``'auto'`` on a
+CUDA device with gsplat installed). gsplat bounds Gaussians by 3 sigma instead of the exact
+alpha >= 1/255 box of the CPU backends, and its ``RenderInfo`` arrays are in gsplat's packed
+order rather than depth order. Not exercised by the CPU test suite (gsplat needs CUDA).
+"""
+
+from torch import Tensor
+import torch.nn.functional as F
+
+
+def render(field, K: Tensor, T_cw: Tensor, width: int, height: int, near: float, far: float):
+    """
+    Render with ``gsplat.rasterization`` (packed mode, expected depth).
+
+    :param field: the Gaussians, CUDA tensors
+    :param K: intrinsics [3, 3]
+    :param T_cw: world-to-camera transform [4, 4]
+    :param width: image width W
+    :param height: image height H
+    :param near: near plane
+    :param far: far plane
+    :return: :class:`liteloc_ros.render.RenderOutput`
+    """
+    from gsplat import rasterization
+
+    from liteloc_ros.render import ALPHA_MIN, EPS2D, RenderInfo, RenderOutput
+    d = field.dim
+    colors, alphas, meta = rasterization(
+        field.means, field.quats, field.log_scales.exp(), field.opacity_logits.sigmoid(),
+        F.normalize(field.features, dim=-1), T_cw[None], K[None], width, height,
+        near_plane=near, far_plane=far, eps2d=EPS2D, packed=True, render_mode='RGB+ED')
+    out, alpha = colors[0], alphas[0, ..., 0]
+    means2d = meta['means2d']
+    if means2d.requires_grad:
+        means2d.retain_grad()
+    radii = meta['radii']
+    if radii.dim() == 1:
+        radii = radii[:, None].expand(-1, 2)
+    depth = out[..., d].where(alpha >= ALPHA_MIN, out.new_zeros(()))
+    info = RenderInfo(width, height, 'gsplat', field.num, meta['gaussian_ids'].long(),
+                      means2d, radii.int(), meta['depths'].detach(), meta['conics'].detach(),
+                      meta['opacities'].detach(), int(meta['isect_ids'].numel()),
+                      int(meta['tile_size']))
+    return RenderOutput(F.normalize(out[..., :d], dim=-1), depth, alpha, info)

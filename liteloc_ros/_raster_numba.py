@@ -1,0 +1,434 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+CPU tile rasterizer compiled with numba: forward and backward kernels, parallel over tiles.
+
+Private backend of :mod:`liteloc_ros.render`, the default on CPU. The forward composites each
+pixel of a tile front to back and remembers its final transmittance and the end of its
+contributing run; the backward walks the run back to front (3DGS), recovering transmittances by
+division, and writes one gradient row per (tile, Gaussian) intersection, so threads never write
+the same memory; the rows are then summed per Gaussian with ``index_add_``. Kernels are cached
+on disk (``cache=True``), so numba compiles them once per machine (per float type).
+"""
+
+from liteloc_ros._raster_torch import ALPHA_MAX, ALPHA_MIN, T_MIN
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+# Rows of [intersections, channels] gradient buffers processed per backward chunk (memory cap).
+_BWD_CHUNK_ELEMS = 1 << 24
+
+
+@numba.njit(parallel=True, cache=True)
+def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
+                    out, t_final, last):  # pragma: no cover - compiled
+    tiles_x = (width + ts - 1) // ts
+    n_ch = colors.shape[1]
+    for t in numba.prange(offsets.shape[0] - 1):
+        s, e = offsets[t], offsets[t + 1]
+        if s == e:
+            continue
+        # the tile's Gaussians, gathered once: centre, conic, and the power beyond which
+        # alpha < 1/255 (a cheap reject before the exact test; slack for round-off)
+        n = e - s
+        loc = np.empty((n, 6))
+        for k in range(n):
+            g = isect_ids[s + k]
+            loc[k, 0] = means2d[g, 0]
+            loc[k, 1] = means2d[g, 1]
+            loc[k, 2] = conics[g, 0]
+            loc[k, 3] = conics[g, 1]
+            loc[k, 4] = conics[g, 2]
+            loc[k, 5] = np.log(max(opac[g] / ALPHA_MIN, 1e-30)) + 1e-6
+        acc = np.empty(n_ch)
+        i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
+        for i in range(i0, min(i0 + ts, height)):
+            py = i + 0.5
+            for j in range(j0, min(j0 + ts, width)):
+                px = j + 0.5
+                acc[:] = 0.0
+                T = 1.0
+                end = s
+                for k in range(n):
+                    dx = px - loc[k, 0]
+                    dy = py - loc[k, 1]
+                    power = 0.5 * (loc[k, 2] * dx * dx + loc[k, 4] * dy * dy) \
+                        + loc[k, 3] * dx * dy
+                    if power < 0.0 or power > loc[k, 5]:
+                        continue
+                    g = isect_ids[s + k]
+                    a = opac[g] * np.exp(-power)
+                    if a < ALPHA_MIN:
+                        continue
+                    a = min(a, ALPHA_MAX)
+                    test_t = T * (1.0 - a)
+                    if test_t < T_MIN:
+                        break
+                    w = a * T
+                    for c in range(n_ch):
+                        acc[c] += w * colors[g, c]
+                    T = test_t
+                    end = s + k + 1
+                for c in range(n_ch):
+                    out[i, j, c] = acc[c]
+                t_final[i, j] = T
+                last[i, j] = end
+
+
+@numba.njit(parallel=True, cache=True)
+def _backward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
+                     t_final, last, grad_out, tile0, tile1, base,
+                     d_means, d_conics, d_opac, d_colors):  # pragma: no cover - compiled
+    tiles_x = (width + ts - 1) // ts
+    n_ch = colors.shape[1]
+    for t in numba.prange(tile0, tile1):
+        s = offsets[t]
+        n = offsets[t + 1] - s
+        if n == 0:
+            continue
+        loc = np.empty((n, 6))
+        for k in range(n):
+            g = isect_ids[s + k]
+            loc[k, 0] = means2d[g, 0]
+            loc[k, 1] = means2d[g, 1]
+            loc[k, 2] = conics[g, 0]
+            loc[k, 3] = conics[g, 1]
+            loc[k, 4] = conics[g, 2]
+            loc[k, 5] = np.log(max(opac[g] / ALPHA_MIN, 1e-30)) + 1e-6
+        gpix = np.empty(n_ch)
+        i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
+        for i in range(i0, min(i0 + ts, height)):
+            py = i + 0.5
+            for j in range(j0, min(j0 + ts, width)):
+                px = j + 0.5
+                T = t_final[i, j]
+                acc = 0.0
+                for c in range(n_ch):
+                    gpix[c] = grad_out[i, j, c]
+                for k in range(last[i, j] - 1 - s, -1, -1):
+                    dx = px - loc[k, 0]
+                    dy = py - loc[k, 1]
+                    ca, cb, cc = loc[k, 2], loc[k, 3], loc[k, 4]
+                    power = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if power < 0.0 or power > loc[k, 5]:
+                        continue
+                    g = isect_ids[s + k]
+                    gauss = np.exp(-power)
+                    raw = opac[g] * gauss
+                    if raw < ALPHA_MIN:
+                        continue
+                    a = min(raw, ALPHA_MAX)
+                    T = T / (1.0 - a)
+                    w = a * T
+                    r = s + k - base
+                    gc = 0.0
+                    for c in range(n_ch):
+                        gc += gpix[c] * colors[g, c]
+                        d_colors[r, c] += w * gpix[c]
+                    if raw <= ALPHA_MAX:
+                        d_a = gc * T - acc / (1.0 - a)
+                        d_opac[r] += d_a * gauss
+                        d_pow = -d_a * a
+                        d_conics[r, 0] += 0.5 * d_pow * dx * dx
+                        d_conics[r, 1] += d_pow * dx * dy
+                        d_conics[r, 2] += 0.5 * d_pow * dy * dy
+                        d_means[r, 0] -= d_pow * (ca * dx + cb * dy)
+                        d_means[r, 1] -= d_pow * (cb * dx + cc * dy)
+                    acc += gc * w
+
+
+_SUPPORT = 2.0 * np.sqrt(2.0 * np.log(255.0))
+
+
+@numba.njit(parallel=True, cache=True)
+def _project_kernel(means, quats, log_scales, logits, R, t, intr, width, height, near, far,
+                    eps2d, m2d, con, op, depth, ext, keep):  # pragma: no cover - compiled
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    lxn, lxp = cx / fx + 0.3 * tan_x, (width - cx) / fx + 0.3 * tan_x
+    lyn, lyp = cy / fy + 0.3 * tan_y, (height - cy) / fy + 0.3 * tan_y
+    nl, nt = np.sqrt(fx * fx + cx * cx), np.sqrt(fy * fy + cy * cy)
+    nr = np.sqrt(fx * fx + (width - cx) ** 2)
+    nb = np.sqrt(fy * fy + (height - cy) ** 2)
+    for n in numba.prange(means.shape[0]):
+        keep[n] = False
+        p = np.empty(3)
+        for r in range(3):
+            p[r] = R[r, 0] * means[n, 0] + R[r, 1] * means[n, 1] + R[r, 2] * means[n, 2] + t[r]
+        x, y, z = p[0], p[1], p[2]
+        if not (z > near and z < far):
+            continue
+        smax = max(log_scales[n, 0], max(log_scales[n, 1], log_scales[n, 2]))
+        rad = _SUPPORT * np.exp(smax)
+        if (fx * x + cx * z < -rad * nl or -fx * x + (width - cx) * z < -rad * nr
+                or fy * y + cy * z < -rad * nt or -fy * y + (height - cy) * z < -rad * nb):
+            continue
+        qn = np.sqrt(quats[n, 0] ** 2 + quats[n, 1] ** 2 + quats[n, 2] ** 2 + quats[n, 3] ** 2)
+        qn = max(qn, 1e-12)
+        qw, qx, qy, qz = quats[n, 0] / qn, quats[n, 1] / qn, quats[n, 2] / qn, quats[n, 3] / qn
+        rq = np.empty((3, 3))
+        rq[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+        rq[0, 1] = 2 * (qx * qy - qw * qz)
+        rq[0, 2] = 2 * (qx * qz + qw * qy)
+        rq[1, 0] = 2 * (qx * qy + qw * qz)
+        rq[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+        rq[1, 2] = 2 * (qy * qz - qw * qx)
+        rq[2, 0] = 2 * (qx * qz - qw * qy)
+        rq[2, 1] = 2 * (qy * qz + qw * qx)
+        rq[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+        tx = z * min(max(x / z, -lxn), lxp)
+        ty = z * min(max(y / z, -lyn), lyp)
+        j00, j02 = fx / z, -fx * tx / (z * z)
+        j11, j12 = fy / z, -fy * ty / (z * z)
+        b0 = np.empty(3)
+        b1 = np.empty(3)
+        for c in range(3):
+            sc = np.exp(log_scales[n, c])
+            # column c of R @ Rq @ diag(s), then the two rows of J times it
+            w0 = (R[0, 0] * rq[0, c] + R[0, 1] * rq[1, c] + R[0, 2] * rq[2, c]) * sc
+            w1 = (R[1, 0] * rq[0, c] + R[1, 1] * rq[1, c] + R[1, 2] * rq[2, c]) * sc
+            w2 = (R[2, 0] * rq[0, c] + R[2, 1] * rq[1, c] + R[2, 2] * rq[2, c]) * sc
+            b0[c] = j00 * w0 + j02 * w2
+            b1[c] = j11 * w1 + j12 * w2
+        cxx = b0[0] * b0[0] + b0[1] * b0[1] + b0[2] * b0[2] + eps2d
+        cxy = b0[0] * b1[0] + b0[1] * b1[1] + b0[2] * b1[2]
+        cyy = b1[0] * b1[0] + b1[1] * b1[1] + b1[2] * b1[2] + eps2d
+        det = cxx * cyy - cxy * cxy
+        o = 1.0 / (1.0 + np.exp(-logits[n]))
+        thr = 2.0 * np.log(max(255.0 * o, 1e-30))
+        if not (det > 0 and thr > 0):
+            continue
+        u, v = fx * x / z + cx, fy * y / z + cy
+        ex = np.sqrt(thr * cxx) * (1 + 1e-5) + 1e-5
+        ey = np.sqrt(thr * cyy) * (1 + 1e-5) + 1e-5
+        if not (u + ex >= 0.5 and u - ex <= width - 0.5
+                and v + ey >= 0.5 and v - ey <= height - 0.5):
+            continue
+        keep[n] = True
+        m2d[n, 0], m2d[n, 1] = u, v
+        con[n, 0], con[n, 1], con[n, 2] = cyy / det, -cxy / det, cxx / det
+        op[n], depth[n] = o, z
+        ext[n, 0], ext[n, 1] = ex, ey
+
+
+def project(means: Tensor, quats: Tensor, log_scales: Tensor, logits: Tensor, R: Tensor,
+            t: Tensor, intr, width: int, height: int, near: float, far: float,
+            eps2d: float):
+    """
+    Cull and EWA-project Gaussians without autograd (the inference path).
+
+    Same computation as :func:`liteloc_ros.render.project`, fused into one pass over the
+    Gaussians (float64 inside).
+
+    :return: dict like :func:`liteloc_ros.render.project` (ids, means2d, conics, opac,
+        depths, ext), in depth order, in the dtype of ``means``
+    """
+    n = means.shape[0]
+    dt = _np(means).dtype
+    m2d, con, ext = np.zeros((n, 2), dt), np.zeros((n, 3), dt), np.zeros((n, 2))
+    op, depth, keep = np.zeros(n, dt), np.zeros(n, dt), np.zeros(n, dtype=np.bool_)
+    _project_kernel(_np(means), _np(quats), _np(log_scales), _np(logits),
+                    _np(R.double()), _np(t.double()), np.asarray(intr, dtype=np.float64),
+                    width, height, near, far, eps2d, m2d, con, op, depth, ext, keep)
+    ids = np.nonzero(keep)[0]
+    ids = ids[np.argsort(depth[ids], kind='stable')]
+    return {'ids': torch.from_numpy(ids), 'means2d': torch.from_numpy(m2d[ids]),
+            'conics': torch.from_numpy(con[ids]), 'opac': torch.from_numpy(op[ids]),
+            'depths': torch.from_numpy(depth[ids]), 'ext': torch.from_numpy(ext[ids])}
+
+
+@numba.njit(parallel=True, cache=True)
+def _colors_kernel(features, ids, depths, out):  # pragma: no cover - compiled
+    d = features.shape[1]
+    for m in numba.prange(ids.shape[0]):
+        g = ids[m]
+        sq = 0.0
+        for c in range(d):
+            sq += features[g, c] * features[g, c]
+        inv = 1.0 / max(np.sqrt(sq), 1e-12)
+        for c in range(d):
+            out[m, c] = features[g, c] * inv
+        out[m, d] = depths[m]
+        out[m, d + 1] = 1.0
+
+
+def blend_colors(features: Tensor, ids: Tensor, depths: Tensor) -> Tensor:
+    """
+    Channels to composite without autograd: normalised features, depth and one.
+
+    :param features: raw features of the whole field [N, D]
+    :param ids: visible Gaussians [M]
+    :param depths: their camera z [M]
+    :return: [M, D + 2]
+    """
+    f = _np(features)
+    out = np.empty((ids.shape[0], f.shape[1] + 2), dtype=f.dtype)
+    _colors_kernel(f, _np(ids), _np(depths.to(features.dtype)), out)
+    return torch.from_numpy(out)
+
+
+@numba.njit(parallel=True, cache=True)
+def _finish_kernel(out, feats, depth, alpha):  # pragma: no cover - compiled
+    d = feats.shape[2]
+    for i in numba.prange(out.shape[0]):
+        for j in range(out.shape[1]):
+            a = out[i, j, d + 1]
+            alpha[i, j] = a
+            depth[i, j] = out[i, j, d] / a if a > 0 else 0.0
+            sq = 0.0
+            for c in range(d):
+                sq += out[i, j, c] * out[i, j, c]
+            inv = 1.0 / max(np.sqrt(sq), 1e-12)
+            for c in range(d):
+                feats[i, j, c] = out[i, j, c] * inv
+
+
+def finish(out: Tensor, d: int):
+    """
+    Split a composite into normalised features, expected depth and alpha (no autograd).
+
+    :param out: composited channels [H, W, D + 2]
+    :param d: feature dimension D
+    :return: (features [H, W, D], depth [H, W], alpha [H, W])
+    """
+    o = _np(out)
+    h, w = o.shape[:2]
+    feats, depth, alpha = (np.empty((h, w, d), o.dtype), np.empty((h, w), o.dtype),
+                           np.empty((h, w), o.dtype))
+    _finish_kernel(o, feats, depth, alpha)
+    return torch.from_numpy(feats), torch.from_numpy(depth), torch.from_numpy(alpha)
+
+
+@numba.njit(cache=True)
+def _bin_kernel(m2d, ext, width, height, ts):  # pragma: no cover - compiled
+    tiles_x = (width + ts - 1) // ts
+    n_tiles = tiles_x * ((height + ts - 1) // ts)
+    m = m2d.shape[0]
+    rect = np.empty((m, 4), dtype=np.int64)
+    counts = np.zeros(n_tiles + 1, dtype=np.int64)
+    for g in range(m):
+        j0 = int(min(max(np.ceil(m2d[g, 0] - ext[g, 0] - 0.5), 0), width - 1)) // ts
+        j1 = int(min(max(np.floor(m2d[g, 0] + ext[g, 0] - 0.5), 0), width - 1)) // ts
+        i0 = int(min(max(np.ceil(m2d[g, 1] - ext[g, 1] - 0.5), 0), height - 1)) // ts
+        i1 = int(min(max(np.floor(m2d[g, 1] + ext[g, 1] - 0.5), 0), height - 1)) // ts
+        rect[g, 0], rect[g, 1], rect[g, 2], rect[g, 3] = j0, j1, i0, i1
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                counts[i * tiles_x + j + 1] += 1
+    offsets = np.cumsum(counts)
+    fill = offsets[:-1].copy()
+    ids = np.empty(offsets[-1], dtype=np.int64)
+    for g in range(m):
+        for i in range(rect[g, 2], rect[g, 3] + 1):
+            for j in range(rect[g, 0], rect[g, 1] + 1):
+                tile = i * tiles_x + j
+                ids[fill[tile]] = g
+                fill[tile] += 1
+    return ids, offsets
+
+
+def bin_tiles(means2d: Tensor, ext: Tensor, width: int, height: int, tile_size: int):
+    """
+    Counting-sort binning; same contract as :func:`liteloc_ros.render.bin_tiles`.
+
+    :return: (isect ids [I] int64, tile offsets [T + 1] int64)
+    """
+    ids, offsets = _bin_kernel(_np(means2d.double()), _np(ext.double()), width, height,
+                               tile_size)
+    return torch.from_numpy(ids), torch.from_numpy(offsets)
+
+
+def _np(t: Tensor) -> np.ndarray:
+    """Contiguous numpy view of a CPU tensor."""
+    return t.detach().contiguous().numpy()
+
+
+class RasterizeNumba(torch.autograd.Function):
+    """Front-to-back compositing of binned Gaussians; see :func:`rasterize`."""
+
+    @staticmethod
+    def forward(ctx, means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
+                isect_ids: Tensor, offsets: Tensor, width: int, height: int,
+                tile_size: int) -> Tensor:
+        dtype = colors.dtype
+        means2d, conics, opac = (x.to(dtype) for x in (means2d, conics, opac))
+        out = np.zeros((height, width, colors.shape[1]), dtype=_np(colors).dtype)
+        t_final = np.ones((height, width), dtype=out.dtype)
+        last = np.zeros((height, width), dtype=np.int64)
+        args = tuple(_np(x) for x in (means2d, conics, opac, colors, isect_ids, offsets))
+        _forward_kernel(*args, width, height, tile_size, out, t_final, last)
+        ctx.save_for_backward(means2d, conics, opac, colors, isect_ids, offsets,
+                              torch.from_numpy(t_final), torch.from_numpy(last))
+        ctx.dims = (width, height, tile_size)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        means2d, conics, opac, colors, isect_ids, offsets, t_final, last = ctx.saved_tensors
+        width, height, ts = ctx.dims
+        arrs = tuple(_np(x) for x in (means2d, conics, opac, colors, isect_ids, offsets))
+        g = _np(grad_out.to(colors.dtype))
+        tf, la = _np(t_final), _np(last)
+        n_ch = colors.shape[1]
+        d_means, d_conics = torch.zeros_like(means2d), torch.zeros_like(conics)
+        d_opac, d_colors = torch.zeros_like(opac), torch.zeros_like(colors)
+        off = offsets.tolist()
+        n_tiles = len(off) - 1
+        rows = max(1, _BWD_CHUNK_ELEMS // max(1, n_ch))
+        t0 = 0
+        while t0 < n_tiles:
+            t1 = t0 + 1
+            while t1 < n_tiles and off[t1 + 1] - off[t0] <= rows:
+                t1 += 1
+            base, n = off[t0], off[t1] - off[t0]
+            if n > 0:
+                dm = np.zeros((n, 2), dtype=arrs[0].dtype)
+                dc = np.zeros((n, 3), dtype=dm.dtype)
+                do = np.zeros(n, dtype=dm.dtype)
+                dcol = np.zeros((n, n_ch), dtype=dm.dtype)
+                _backward_kernel(*arrs, width, height, ts, tf, la, g, t0, t1, base,
+                                 dm, dc, do, dcol)
+                ids = isect_ids[base:base + n]
+                d_means.index_add_(0, ids, torch.from_numpy(dm))
+                d_conics.index_add_(0, ids, torch.from_numpy(dc))
+                d_opac.index_add_(0, ids, torch.from_numpy(do))
+                d_colors.index_add_(0, ids, torch.from_numpy(dcol))
+            t0 = t1
+        return d_means, d_conics, d_opac, d_colors, None, None, None, None, None
+
+
+def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
+              isect_ids: Tensor, offsets: Tensor, width: int, height: int,
+              tile_size: int) -> Tensor:
+    """
+    Composite binned, depth-sorted Gaussians front to back (CPU tensors).
+
+    Same contract as :func:`liteloc_ros._raster_torch.rasterize`.
+
+    :param means2d: projected centres (u, v) in pixels [M, 2]
+    :param conics: inverse 2D covariances (a, b, c) [M, 3]
+    :param opac: opacities in (0, 1) [M]
+    :param colors: channels to blend [M, C]
+    :param isect_ids: Gaussian id of every tile intersection, sorted by tile then depth [I]
+    :param offsets: start of each tile's run in ``isect_ids`` [T + 1]
+    :param width: image width W
+    :param height: image height H
+    :param tile_size: tile side in pixels
+    :return: sum_i c_i alpha_i T_i per pixel [H, W, C]
+    """
+    return RasterizeNumba.apply(means2d, conics, opac, colors, isect_ids, offsets,
+                                width, height, tile_size)

@@ -1,0 +1,260 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The LiteLoc map file: one ``.liteloc`` file per scene.
+
+The file is a `safetensors <https://github.com/huggingface/safetensors>`_ file (never a
+pickle). Tensors:
+
+- ``field.means`` [N, 3], ``field.quats`` [N, 4] (wxyz), ``field.log_scales`` [N, 3],
+  ``field.opacity_logits`` [N]: float32; ``field.features`` [N, D]: float32 or float16;
+- ``landmark_ids`` [L]: int64 indices into the field;
+- ``detector.<name>``: the state dict of the scene-specific detector.
+
+The safetensors metadata header (string to string) holds ``format`` = ``'liteloc-map'``,
+``version`` (an integer, :data:`FORMAT_VERSION`) and ``meta``, a JSON object with at least
+``backbone`` ``{name, dim, stride, long_side}``; :func:`save_map` adds ``conventions``,
+``bounds`` (``min``/``max`` of the means) and ``num_gaussians`` when absent; anything else (such
+as a ``training`` summary) is kept as given. :func:`load_map` validates all of it and raises
+:class:`MapFormatError`, naming the file and the problem, on anything unexpected.
+"""
+
+from dataclasses import dataclass, field as dc_field
+import json
+import logging
+import os
+from pathlib import Path
+import struct
+import tempfile
+from typing import Any, Dict, Union
+
+from liteloc_ros.field import GaussianField
+from safetensors import safe_open
+from safetensors.torch import save_file
+import torch
+from torch import Tensor
+
+logger = logging.getLogger(__name__)
+
+FORMAT_NAME = 'liteloc-map'
+FORMAT_VERSION = 1
+SUFFIX = '.liteloc'
+DETECTOR_PREFIX = 'detector.'
+CONVENTIONS = {'quaternion': 'wxyz', 'pose': 'cam_from_world (world-to-camera)',
+               'camera_axes': 'opencv (x right, y down, z forward)',
+               'pixel_centre': 'integer + 0.5', 'units': 'metres',
+               'features': 'raw per-Gaussian vectors, L2-normalised by the renderer'}
+_FIELD_SHAPES = {'means': 3, 'quats': 4, 'log_scales': 3, 'opacity_logits': None,
+                 'features': 'D'}
+_MAX_HEADER = 100 * 1024 * 1024
+
+
+class MapFormatError(ValueError):
+    """A map file that cannot be read: the message names the file and the problem."""
+
+
+@dataclass
+class LiteLocMap:
+    """
+    Everything the localizer needs about one scene.
+
+    :param field: the Gaussian feature field (N, D)
+    :param landmark_ids: indices of the landmark Gaussians [L] int64
+    :param detector_state: state dict of ``detector.SceneDetector``
+    :param meta: JSON-serialisable metadata; ``backbone`` ``{name, dim, stride, long_side}``
+        is required, ``bounds``, ``conventions``, ``training`` and others are optional
+    """
+
+    field: GaussianField
+    landmark_ids: Tensor
+    detector_state: Dict[str, Tensor] = dc_field(default_factory=dict)
+    meta: Dict[str, Any] = dc_field(default_factory=dict)
+
+
+def _check_backbone(meta: Dict[str, Any], dim: int, where: str) -> None:
+    """Validate ``meta['backbone']`` against the feature dimension."""
+    bb = meta.get('backbone')
+    if not isinstance(bb, dict):
+        raise MapFormatError(f'{where}: meta has no backbone {{name, dim, stride, long_side}}')
+    for key, typ in (('name', str), ('dim', int), ('stride', int), ('long_side', int)):
+        if not isinstance(bb.get(key), typ) or isinstance(bb.get(key), bool):
+            raise MapFormatError(f'{where}: backbone.{key} missing or not {typ.__name__}: '
+                                 f'{bb.get(key)!r}')
+    if bb['dim'] != dim:
+        raise MapFormatError(f'{where}: backbone.dim = {bb["dim"]} but the features have '
+                             f'D = {dim}')
+
+
+def save_map(path: Union[str, Path], m: LiteLocMap, half_features: bool = False) -> Path:
+    """
+    Write a map atomically (temporary file in the same folder, then rename).
+
+    :param path: output file, conventionally ending in ``.liteloc``
+    :param m: the map
+    :param half_features: store the features as float16 (about half the file for D = 64
+        and more for larger D; see ``docs/renderer.md`` for the effect on rendering)
+    :return: the written path
+    :raises MapFormatError: when the map itself is inconsistent
+    """
+    path = Path(path)
+    f = m.field.detach().to(device='cpu', dtype=torch.float32)
+    where = f'map to save at {path}'
+    _check_backbone(m.meta, f.dim, where)
+    ids = torch.as_tensor(m.landmark_ids).detach().cpu().long().reshape(-1)
+    if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= f.num):
+        raise MapFormatError(f'{where}: landmark ids outside [0, {f.num})')
+    meta = dict(m.meta)
+    meta.setdefault('conventions', CONVENTIONS)
+    meta.setdefault('num_gaussians', f.num)
+    if 'bounds' not in meta and f.num:
+        meta['bounds'] = {'min': f.means.min(0).values.tolist(),
+                          'max': f.means.max(0).values.tolist()}
+    try:
+        meta_json = json.dumps(meta, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise MapFormatError(f'{where}: meta is not JSON-serialisable: {e}') from e
+    tensors = {f'field.{k}': v.contiguous() for k, v in f.tensors().items()}
+    if half_features:
+        tensors['field.features'] = tensors['field.features'].half()
+    tensors['landmark_ids'] = ids.contiguous()
+    for k, v in m.detector_state.items():
+        tensors[DETECTOR_PREFIX + k] = v.detach().cpu().contiguous()
+    metadata = {'format': FORMAT_NAME, 'version': str(FORMAT_VERSION), 'meta': meta_json}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=metadata)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    logger.info('wrote map %s: %d Gaussians, D=%d, %d landmarks, %.1f MB', path, f.num, f.dim,
+                ids.numel(), path.stat().st_size / 1e6)
+    return path
+
+
+def _read_header(path: Path) -> Dict[str, Any]:
+    """Parse and sanity-check the safetensors header without trusting it."""
+    size = path.stat().st_size
+    with open(path, 'rb') as fh:
+        head = fh.read(8)
+        if len(head) < 8:
+            raise MapFormatError(f'{path}: not a liteloc map (file is {size} bytes)')
+        (n,) = struct.unpack('<Q', head)
+        if n == 0 or n > min(_MAX_HEADER, size - 8):
+            raise MapFormatError(f'{path}: not a liteloc map (no safetensors header; '
+                                 'truncated, or another kind of file)')
+        try:
+            header = json.loads(fh.read(n).decode('utf-8'))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise MapFormatError(f'{path}: not a liteloc map (unreadable header: {e})') from e
+    if not isinstance(header, dict):
+        raise MapFormatError(f'{path}: not a liteloc map (header is not an object)')
+    end = 0
+    for k, v in header.items():
+        if k == '__metadata__':
+            continue
+        try:
+            end = max(end, int(v['data_offsets'][1]))
+        except (TypeError, KeyError, IndexError, ValueError) as e:
+            raise MapFormatError(f'{path}: malformed entry for tensor {k!r}') from e
+    if 8 + n + end > size:
+        raise MapFormatError(f'{path}: truncated ({size} bytes, tensors need {8 + n + end})')
+    return header
+
+
+def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -> LiteLocMap:
+    """
+    Read and validate a map (never unpickles anything).
+
+    Checks the format name, the version (a newer one is refused with a clear message), the
+    required tensors, their shapes (a common N, D equal to ``backbone.dim``), dtypes, that all
+    floating point values are finite and that landmark ids index the field. Float16 features
+    are returned as float32.
+
+    :param path: the ``.liteloc`` file
+    :param device: device of the returned tensors
+    :return: the map
+    :raises FileNotFoundError: when the file does not exist
+    :raises MapFormatError: on any other problem, naming the file
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f'map file not found: {path}')
+    header = _read_header(path)
+    md = header.get('__metadata__') or {}
+    if md.get('format') != FORMAT_NAME:
+        raise MapFormatError(f'{path}: not a liteloc map (format {md.get("format")!r}, '
+                             f'expected {FORMAT_NAME!r})')
+    try:
+        version = int(md.get('version', ''))
+    except ValueError as e:
+        raise MapFormatError(f'{path}: invalid version {md.get("version")!r}') from e
+    if version > FORMAT_VERSION:
+        raise MapFormatError(f'{path}: map format version {version} is newer than this '
+                             f'liteloc_ros supports ({FORMAT_VERSION}); upgrade liteloc_ros')
+    if version < 1:
+        raise MapFormatError(f'{path}: invalid version {version}')
+    try:
+        meta = json.loads(md.get('meta', ''))
+    except json.JSONDecodeError as e:
+        raise MapFormatError(f'{path}: meta is not valid JSON: {e}') from e
+    if not isinstance(meta, dict):
+        raise MapFormatError(f'{path}: meta is not a JSON object')
+    try:
+        with safe_open(str(path), framework='pt', device='cpu') as fh:
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    except Exception as e:  # noqa: B902 - safetensors raises several unrelated types
+        raise MapFormatError(f'{path}: cannot read tensors: {e}') from e
+    missing = [f'field.{k}' for k in _FIELD_SHAPES if f'field.{k}' not in tensors]
+    if 'landmark_ids' not in tensors:
+        missing.append('landmark_ids')
+    if missing:
+        raise MapFormatError(f'{path}: missing tensors {missing}')
+    n = tensors['field.means'].shape[0] if tensors['field.means'].dim() else -1
+    dim = tensors['field.features'].shape[-1] if tensors['field.features'].dim() == 2 else -1
+    for k, last in _FIELD_SHAPES.items():
+        t = tensors[f'field.{k}']
+        want = (n,) if last is None else (n, dim if last == 'D' else last)
+        if tuple(t.shape) != want or n < 0 or dim < 1:
+            raise MapFormatError(f'{path}: field.{k} has shape {tuple(t.shape)}, expected '
+                                 f'{want}')
+        ok = (torch.float32, torch.float16) if k == 'features' else (torch.float32,)
+        if t.dtype not in ok:
+            raise MapFormatError(f'{path}: field.{k} has dtype {t.dtype}, expected '
+                                 f'{" or ".join(str(d) for d in ok)}')
+    _check_backbone(meta, dim, str(path))
+    for k, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise MapFormatError(f'{path}: tensor {k} contains NaN or inf')
+    ids = tensors['landmark_ids']
+    if ids.dtype != torch.int64 or ids.dim() != 1:
+        raise MapFormatError(f'{path}: landmark_ids must be int64 [L], got {ids.dtype} '
+                             f'{tuple(ids.shape)}')
+    if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= n):
+        raise MapFormatError(f'{path}: landmark ids outside [0, {n}) (min {int(ids.min())}, '
+                             f'max {int(ids.max())})')
+    unknown = [k for k in tensors if k not in {f'field.{f}' for f in _FIELD_SHAPES}
+               and k != 'landmark_ids' and not k.startswith(DETECTOR_PREFIX)]
+    if unknown:
+        logger.warning('%s: ignoring unknown tensors %s', path, unknown)
+    field = GaussianField(**{k: tensors[f'field.{k}'].float() for k in _FIELD_SHAPES})
+    det = {k[len(DETECTOR_PREFIX):]: v.to(device) for k, v in tensors.items()
+           if k.startswith(DETECTOR_PREFIX)}
+    if meta.get('num_gaussians', n) != n:
+        raise MapFormatError(f'{path}: meta says {meta["num_gaussians"]} Gaussians, the '
+                             f'tensors hold {n}')
+    return LiteLocMap(field.to(device=device), ids.to(device), det, meta)

@@ -1,0 +1,158 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Tests of the .liteloc map file: round trip, float16 features, and every kind of bad file."""
+
+import json
+import os
+import pickle
+
+from liteloc_ros.field import GaussianField
+from liteloc_ros.mapfile import (FORMAT_VERSION, LiteLocMap, load_map, MapFormatError,
+                                 save_map)
+from liteloc_ros.render import render
+import numpy as np
+import pytest
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+import torch
+
+K = np.array([[30.0, 0, 20], [0, 30.0, 15], [0, 0, 1]])
+BACKBONE = {'name': 'xfeat', 'dim': 16, 'stride': 8, 'long_side': 640}
+
+
+def make_map(n=200, dim=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.stack([torch.rand(n, generator=g) * 2 - 1, torch.rand(n, generator=g) - 0.5,
+                         2 + 2 * torch.rand(n, generator=g)], -1)
+    field = GaussianField(means, torch.randn(n, 4, generator=g),
+                          -2.5 + 0.5 * torch.rand(n, 3, generator=g),
+                          torch.randn(n, generator=g), torch.randn(n, dim, generator=g))
+    det = {'conv1.weight': torch.randn(8, dim, 3, 3, generator=g), 'conv1.bias': torch.zeros(8)}
+    meta = {'backbone': dict(BACKBONE, dim=dim), 'training': {'steps': 10, 'loss': 0.25}}
+    return LiteLocMap(field, torch.arange(0, n, 7), det, meta)
+
+
+def test_round_trip_renders_identically(tmp_path):
+    m = make_map()
+    p = save_map(tmp_path / 'scene.liteloc', m)
+    assert os.listdir(tmp_path) == ['scene.liteloc']            # no temporary file left
+    r = load_map(p)
+    for k, v in m.field.tensors().items():
+        assert torch.equal(getattr(r.field, k), v)
+    assert torch.equal(r.landmark_ids, m.landmark_ids)
+    assert r.detector_state.keys() == m.detector_state.keys()
+    assert torch.equal(r.detector_state['conv1.weight'], m.detector_state['conv1.weight'])
+    assert r.meta['backbone'] == m.meta['backbone'] and r.meta['training'] == m.meta['training']
+    assert r.meta['num_gaussians'] == 200 and 'conventions' in r.meta and 'bounds' in r.meta
+    with torch.no_grad():
+        a = render(m.field, K, np.eye(4), 40, 30)
+        b = render(r.field, K, np.eye(4), 40, 30)
+    assert float(a.alpha.max()) > 0.5
+    assert torch.equal(a.features, b.features) and torch.equal(a.depth, b.depth)
+    save_map(p, make_map(seed=1))                                # overwrite in place
+    assert not torch.equal(load_map(p).field.means, m.field.means)
+
+
+def test_half_features(tmp_path):
+    m = make_map(n=2000, dim=256)
+    full = save_map(tmp_path / 'full.liteloc', m)
+    half = save_map(tmp_path / 'half.liteloc', m, half_features=True)
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    r = load_map(half)
+    assert r.field.features.dtype == torch.float32
+    with torch.no_grad():
+        a = render(m.field, K, np.eye(4), 40, 30).features
+        b = render(r.field, K, np.eye(4), 40, 30).features
+    hit = a.norm(dim=-1) > 0
+    cos = (a[hit] * b[hit]).sum(-1)
+    assert float(cos.min()) > 0.9999 and float((a - b).abs().max()) < 2e-3
+
+
+def rewrite(src, dst, tensors=None, metadata=None):
+    """Copy a map file with some tensors or metadata replaced."""
+    with safe_open(str(src), framework='pt') as fh:
+        md = dict(fh.metadata())
+    t = load_file(str(src))
+    t.update(tensors or {})
+    md.update(metadata or {})
+    save_file({k: v for k, v in t.items() if v is not None}, str(dst), metadata=md)
+    return dst
+
+
+@pytest.fixture
+def good(tmp_path):
+    return save_map(tmp_path / 'good.liteloc', make_map())
+
+
+def _bad_files(good, d):
+    raw = good.read_bytes()
+    with safe_open(str(good), framework='pt') as fh:
+        meta = json.loads(fh.metadata()['meta'])
+    yield 'truncated', 'truncated', d.joinpath('trunc.liteloc').write_bytes(raw[:len(raw) // 2])
+    rng = np.random.default_rng(0)
+    yield 'random', 'not a liteloc map', d.joinpath('rand.liteloc').write_bytes(
+        rng.integers(0, 256, 5000, dtype=np.uint8).tobytes())
+    save_file({'weight': torch.zeros(3)}, str(d / 'foreign.liteloc'))
+    yield 'foreign', 'format None', None
+    yield 'json', 'not a liteloc map', d.joinpath('j.liteloc').write_text(json.dumps({'a': 1}))
+    yield 'pickle', 'not a liteloc map', d.joinpath('p.liteloc').write_bytes(
+        pickle.dumps({'field': [1, 2, 3]}))
+    yield 'empty', 'not a liteloc map', d.joinpath('e.liteloc').write_bytes(b'')
+    rewrite(good, d / 'future.liteloc', metadata={'version': str(FORMAT_VERSION + 1)})
+    yield 'future', 'newer', None
+    nan = torch.full((200, 3), float('nan'))
+    rewrite(good, d / 'nan.liteloc', tensors={'field.means': nan})
+    yield 'nan', 'NaN', None
+    rewrite(good, d / 'lm.liteloc', tensors={'landmark_ids': torch.tensor([0, 5, 200])})
+    yield 'lm', 'landmark ids outside', None
+    rewrite(good, d / 'shape.liteloc', tensors={'field.quats': torch.zeros(199, 4)})
+    yield 'shape', 'field.quats has shape', None
+    rewrite(good, d / 'dtype.liteloc', tensors={'field.means': torch.zeros(200, 3).double()})
+    yield 'dtype', 'dtype', None
+    meta['backbone']['dim'] = 64
+    rewrite(good, d / 'dim.liteloc', metadata={'meta': json.dumps(meta)})
+    yield 'dim', 'backbone.dim = 64', None
+    rewrite(good, d / 'miss.liteloc', tensors={'field.features': None})
+    yield 'miss', 'missing tensors', None
+
+
+def test_bad_files_raise_clear_errors(good, tmp_path):
+    names = {'truncated': 'trunc', 'random': 'rand', 'foreign': 'foreign', 'json': 'j',
+             'pickle': 'p', 'empty': 'e', 'future': 'future', 'nan': 'nan', 'lm': 'lm',
+             'shape': 'shape', 'dtype': 'dtype', 'dim': 'dim', 'miss': 'miss'}
+    seen = set()
+    for case, message, _ in _bad_files(good, tmp_path):
+        path = tmp_path / f'{names[case]}.liteloc'
+        with pytest.raises(MapFormatError) as e:
+            load_map(path)
+        assert str(path) in str(e.value), case
+        assert message in str(e.value), (case, str(e.value))
+        seen.add(case)
+    assert seen == set(names)
+    load_map(good)
+
+
+def test_missing_file_and_bad_map_on_save(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        load_map(tmp_path / 'nope.liteloc')
+    m = make_map()
+    m.meta['backbone']['dim'] = 3
+    with pytest.raises(MapFormatError, match='backbone.dim'):
+        save_map(tmp_path / 'x.liteloc', m)
+    m = make_map()
+    m.landmark_ids = torch.tensor([1000])
+    with pytest.raises(MapFormatError, match='landmark'):
+        save_map(tmp_path / 'x.liteloc', m)
+    assert not any(tmp_path.iterdir())

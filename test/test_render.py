@@ -1,0 +1,300 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Renderer tests against a brute-force reference written here.
+
+The reference composites every pixel with every Gaussian in float64 (sorted by depth, no
+tiles, no culling beyond the near/far planes) and differentiates with autograd; every backend
+must match its forward values and its gradients for all Gaussian parameters.
+"""
+
+import math
+
+from liteloc_ros.field import GaussianField
+from liteloc_ros.render import has_numba, render
+import numpy as np
+import pytest
+import torch
+
+BACKENDS = ['torch'] + (['numba'] if has_numba() else [])
+
+
+def make_camera(width, height, f_scale=1.0):
+    """Pinhole K for an image, focal ~ image width, principal point near the centre."""
+    f = width * f_scale
+    return np.array([[f, 0.0, width / 2 + 0.3], [0.0, f * 1.05, height / 2 - 0.2], [0, 0, 1]])
+
+
+def look_pose(yaw_deg=0.0, t=(0.0, 0.0, 0.0)):
+    """World-to-camera pose: rotation about the camera y axis and a translation."""
+    a = math.radians(yaw_deg)
+    T = np.eye(4)
+    T[:3, :3] = [[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]
+    T[:3, 3] = t
+    return T
+
+
+def make_field(n, dim, seed=0, dtype=torch.float64, z=(2.0, 5.0), spread=1.2,
+               log_scale=(-3.0, -1.8)):
+    """Seeded random Gaussians in front of the identity camera."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(n, 3, generator=g, dtype=torch.float64)
+    means = torch.stack([(u[:, 0] - 0.5) * 2 * spread, (u[:, 1] - 0.5) * 2 * spread * 0.75,
+                         z[0] + u[:, 2] * (z[1] - z[0])], -1)
+    lo, hi = log_scale
+    return GaussianField(
+        means=means,
+        quats=torch.randn(n, 4, generator=g, dtype=torch.float64),
+        log_scales=lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=torch.float64),
+        opacity_logits=2.0 * torch.randn(n, generator=g, dtype=torch.float64),
+        features=torch.randn(n, dim, generator=g, dtype=torch.float64)).to(dtype=dtype)
+
+
+def reference(field, K, T_cw, width, height, near=0.01, far=1000.0):
+    """Brute force: every pixel x every Gaussian, float64, autograd for the gradients."""
+    K = torch.as_tensor(K, dtype=torch.float64)
+    T = torch.as_tensor(T_cw, dtype=torch.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    p = field.means @ T[:3, :3].T + T[:3, 3]
+    keep = (p[:, 2] > near) & (p[:, 2] < far)
+    p = p[keep]
+    x, y, z = p.unbind(-1)
+    q = field.quats[keep]
+    q = q / q.norm(dim=-1, keepdim=True)
+    w_, x_, y_, z_ = q.unbind(-1)
+    Rq = torch.stack([
+        torch.stack([1 - 2 * (y_ ** 2 + z_ ** 2), 2 * (x_ * y_ - w_ * z_),
+                     2 * (x_ * z_ + w_ * y_)], -1),
+        torch.stack([2 * (x_ * y_ + w_ * z_), 1 - 2 * (x_ ** 2 + z_ ** 2),
+                     2 * (y_ * z_ - w_ * x_)], -1),
+        torch.stack([2 * (x_ * z_ - w_ * y_), 2 * (y_ * z_ + w_ * x_),
+                     1 - 2 * (x_ ** 2 + y_ ** 2)], -1)], -2)
+    S2 = torch.diag_embed(torch.exp(2 * field.log_scales[keep]))
+    cov3 = Rq @ S2 @ Rq.transpose(1, 2)
+    cov_cam = T[:3, :3] @ cov3 @ T[:3, :3].T
+    lim_x = (cx / fx + 0.3 * width / (2 * fx), (width - cx) / fx + 0.3 * width / (2 * fx))
+    lim_y = (cy / fy + 0.3 * height / (2 * fy), (height - cy) / fy + 0.3 * height / (2 * fy))
+    tx = z * torch.clamp(x / z, -lim_x[0], lim_x[1])
+    ty = z * torch.clamp(y / z, -lim_y[0], lim_y[1])
+    J = torch.zeros(p.shape[0], 2, 3, dtype=torch.float64)
+    J[:, 0, 0], J[:, 0, 2] = fx / z, -fx * tx / z ** 2
+    J[:, 1, 1], J[:, 1, 2] = fy / z, -fy * ty / z ** 2
+    cov2 = J @ cov_cam @ J.transpose(1, 2) + 0.3 * torch.eye(2, dtype=torch.float64)
+    conic = torch.linalg.inv(cov2)
+    mean2 = torch.stack([fx * x / z + cx, fy * y / z + cy], -1)
+    opac = torch.sigmoid(field.opacity_logits[keep])
+    feat = field.features[keep]
+    feat = feat / feat.norm(dim=-1, keepdim=True)
+    order = torch.argsort(z.detach())
+    mean2, conic, opac, feat, z = mean2[order], conic[order], opac[order], feat[order], z[order]
+    jj, ii = torch.meshgrid(torch.arange(width), torch.arange(height), indexing='xy')
+    pix = torch.stack([jj + 0.5, ii + 0.5], -1).reshape(-1, 2).to(torch.float64)   # [P, 2]
+    d = pix[:, None, :] - mean2[None]                                               # [P, M, 2]
+    power = 0.5 * torch.einsum('pmi,mij,pmj->pm', d, conic, d)
+    raw = opac[None] * torch.exp(-power)
+    alpha = torch.where((raw >= 1 / 255) & (power >= 0), raw.clamp(max=0.99),
+                        torch.zeros_like(raw))
+    t_incl = torch.cumprod(1 - alpha, dim=1)
+    t_excl = torch.cat([torch.ones_like(t_incl[:, :1]), t_incl[:, :-1]], 1)
+    w = alpha * t_excl * (t_incl.detach() >= 1e-4)
+    acc = w.sum(1)
+    fsum = w @ feat
+    feats = fsum / fsum.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    depth = torch.where(acc > 0, (w @ z) / torch.where(acc > 0, acc, torch.ones_like(acc)),
+                        torch.zeros_like(acc))
+    return (feats.reshape(height, width, -1), depth.reshape(height, width),
+            acc.reshape(height, width))
+
+
+def loss_of(feats, depth, alpha, seed=1):
+    """Return a random linear functional of all outputs (exercises every output gradient)."""
+    g = torch.Generator().manual_seed(seed)
+    wf = torch.randn(feats.shape, generator=g, dtype=torch.float64)
+    wd = torch.randn(depth.shape, generator=g, dtype=torch.float64)
+    wa = torch.randn(alpha.shape, generator=g, dtype=torch.float64)
+    return ((feats.double() * wf).sum() + (depth.double() * wd).sum()
+            + (alpha.double() * wa).sum())
+
+
+def grads(field, fn):
+    """Gradients of the random loss w.r.t. every field tensor for a render function."""
+    f = field.clone().requires_grad_(True)
+    outs = fn(f)
+    loss_of(*outs[:3]).backward()
+    return outs, {k: (v.grad if v.grad is not None else torch.zeros_like(v))
+                  for k, v in f.tensors().items()}
+
+
+def check_against_reference(field, K, T, width, height, backend, rtol=1e-7, atol=1e-9,
+                            tile_size=None, **kw):
+    """Compare values and gradients of one backend with the brute-force reference."""
+    (rf, rd, ra), rg = grads(field, lambda f: reference(f, K, T, width, height, **kw))
+
+    def run(f):
+        out = render(f, K, T, width, height, backend=backend, tile_size=tile_size, **kw)
+        return out.features, out.depth, out.alpha, out
+    (bf, bd, ba, out), bg = grads(field, run)
+    assert bf.shape == (height, width, field.dim)
+    torch.testing.assert_close(ba.double(), ra, rtol=rtol, atol=atol)
+    torch.testing.assert_close(bd.double(), rd, rtol=rtol, atol=atol * 10)
+    torch.testing.assert_close(bf.double(), rf, rtol=rtol, atol=atol)
+    for k in rg:
+        scale = max(1.0, float(rg[k].abs().max()))
+        torch.testing.assert_close(bg[k].double(), rg[k], rtol=rtol, atol=atol * scale,
+                                   msg=lambda m, k=k: f'gradient of {k}: {m}')
+    return out, ra
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+@pytest.mark.parametrize('tile_size', [4, 16])
+def test_matches_reference_float64(backend, tile_size):
+    field = make_field(120, 8, seed=3)
+    K = make_camera(40, 30)
+    T = look_pose(4.0, (0.05, -0.02, 0.1))
+    out, ra = check_against_reference(field, K, T, 40, 30, backend, tile_size=tile_size)
+    ra = ra.detach()
+    assert float(ra.max()) > 0.5 and float((ra > 0).float().mean()) > 0.5, 'scene too empty'
+    info = out.info
+    assert info.means2d.grad is not None and info.means2d.grad.shape == (info.means2d.shape)
+    assert torch.all(info.depths[1:] >= info.depths[:-1])
+    assert info.n_isect > 0 and info.radii.dtype == torch.int32
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_opaque_scene_clamp_and_early_termination(backend):
+    field = make_field(300, 6, seed=21, log_scale=(-2.0, -1.2))
+    field.opacity_logits[::2] = 6.0               # sigmoid(6) > 0.99: clamped alphas
+    _, ra = check_against_reference(field, make_camera(32, 24), look_pose(), 32, 24, backend)
+    assert float((ra.detach() > 0.999).float().mean()) > 0.2, 'no early termination exercised'
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_float32_close_to_reference(backend):
+    field = make_field(150, 16, seed=5)
+    K, T = make_camera(32, 24), look_pose(-3.0)
+    (rf, rd, ra), rg = grads(field, lambda f: reference(f, K, T, 32, 24))
+
+    def run(f):
+        out = render(f, K, T, 32, 24, backend=backend)
+        return out.features, out.depth, out.alpha
+    (bf, bd, ba), bg = grads(field.to(dtype=torch.float32), run)
+    assert bf.dtype == torch.float32
+    torch.testing.assert_close(ba.double(), ra, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(bf.double(), rf, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(bd.double(), rd, rtol=1e-4, atol=1e-3)
+    for k in rg:
+        scale = float(rg[k].abs().max())
+        torch.testing.assert_close(bg[k].double(), rg[k], rtol=1e-3, atol=2e-3 * scale)
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+@pytest.mark.parametrize('dim', [1, 3, 64, 256])
+def test_feature_dims(backend, dim):
+    field = make_field(40, dim, seed=dim)
+    check_against_reference(field, make_camera(20, 16), look_pose(), 20, 16, backend)
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_behind_and_straddling_camera(backend):
+    field = make_field(60, 4, seed=7, z=(-3.0, 3.0), spread=1.0, log_scale=(-2.5, -0.5))
+    z = field.means[:, 2]
+    assert bool((z < 0).any()) and bool(((z > 0) & (z < 0.3)).any())
+    out, _ = check_against_reference(field, make_camera(24, 18), look_pose(), 24, 18, backend,
+                                     near=0.2)
+    assert bool((field.means[out.info.visible_ids, 2] > 0.2).all())
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_degenerate_scales(backend):
+    field = make_field(80, 5, seed=11, log_scale=(-2.5, -1.5))
+    field.log_scales[:20] = -25.0                 # tiny: only the 0.3 px dilation remains
+    field.log_scales[20:40, 2] = -25.0            # flat discs
+    field.log_scales[40:50, :2] = -25.0           # needles
+    check_against_reference(field, make_camera(24, 18), look_pose(2.0), 24, 18, backend)
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_nothing_in_view(backend):
+    field = make_field(30, 6, seed=2)
+    f = field.clone().requires_grad_(True)
+    out = render(f, make_camera(16, 12), look_pose(180.0), 16, 12, backend=backend)
+    assert float(out.alpha.detach().abs().max()) == 0
+    assert float(out.depth.detach().abs().max()) == 0
+    assert float(out.features.detach().abs().max()) == 0 and out.info.visible_ids.numel() == 0
+    loss_of(out.features, out.depth, out.alpha).backward()
+    assert float(f.means.grad.abs().max()) == 0
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_empty_field(backend):
+    f = GaussianField.empty(7, dtype=torch.float64).requires_grad_(True)
+    out = render(f, make_camera(16, 12), look_pose(), 16, 12, backend=backend)
+    assert out.features.shape == (12, 16, 7) and out.depth.shape == (12, 16)
+    assert float(out.alpha.sum()) == 0
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_no_grad_matches_grad_path(backend):
+    field = make_field(100, 12, seed=9, dtype=torch.float32)
+    K, T = make_camera(36, 28), look_pose(1.0)
+    with torch.no_grad():
+        a = render(field, K, T, 36, 28, backend=backend)
+    b = render(field.clone().requires_grad_(True), K, T, 36, 28, backend=backend)
+    torch.testing.assert_close(a.features, b.features.detach())
+    torch.testing.assert_close(a.depth, b.depth.detach())
+
+
+def test_backends_agree_float32():
+    if len(BACKENDS) < 2:
+        pytest.skip('only one backend available')
+    field = make_field(200, 32, seed=13, dtype=torch.float32)
+    K, T = make_camera(40, 30), look_pose(-2.0)
+    outs = [render(field, K, T, 40, 30, backend=b, tile_size=8) for b in BACKENDS]
+    for o in outs[1:]:
+        torch.testing.assert_close(o.features, outs[0].features, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(o.alpha, outs[0].alpha, rtol=1e-5, atol=1e-5)
+
+
+def test_pixel_centre_convention():
+    # one small bright Gaussian on the optical axis lands on the pixel whose centre is (cx, cy)
+    f = GaussianField(torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64),
+                      torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64),
+                      torch.full((1, 3), -6.0, dtype=torch.float64),
+                      torch.tensor([5.0], dtype=torch.float64),
+                      torch.ones(1, 2, dtype=torch.float64))
+    K = np.array([[20.0, 0, 7.5], [0, 20.0, 4.5], [0, 0, 1]])
+    out = render(f, K, np.eye(4), 16, 10, backend='torch')
+    i, j = np.unravel_index(int(out.alpha.argmax()), (10, 16))
+    assert (i, j) == (4, 7)
+    assert float(out.alpha[4, 6]) == pytest.approx(float(out.alpha[4, 8]), rel=1e-9)
+    assert float(out.depth[4, 7]) == pytest.approx(2.0)
+
+
+def test_pose_gradient_flows():
+    field = make_field(60, 4, seed=4)
+    T = torch.tensor(look_pose(1.0), requires_grad=True)
+    out = render(field, make_camera(20, 16), T, 20, 16, backend='torch')
+    loss_of(out.features, out.depth, out.alpha).backward()
+    assert T.grad is not None and float(T.grad.abs().sum()) > 0
+
+
+def test_bad_inputs():
+    field = make_field(5, 2)
+    with pytest.raises(ValueError):
+        render(field, np.eye(2), np.eye(4), 8, 8)
+    with pytest.raises(ValueError):
+        render(field, make_camera(8, 8), np.eye(4), 0, 8)
+    with pytest.raises(ValueError):
+        render(field, make_camera(8, 8), np.eye(4), 8, 8, backend='opengl')
