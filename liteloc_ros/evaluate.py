@@ -1,0 +1,253 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+r"""
+``liteloc-eval``: localize a dataset split against a map and report errors and timings.
+
+Per query: camera-centre error (cm), rotation error (deg) (:func:`geometry.pose_error`), the
+localizer's counts and per-stage times. Summary: median errors and recalls at (5 cm, 5 deg),
+(2 cm, 2 deg) and (10 cm, 10 deg), where a failed query counts as a failure (infinite errors,
+never a missing row), and median per-stage times. In the JSON output infinite errors are
+written as ``null``.
+
+Example::
+
+    liteloc-eval --map maps/redkitchen.liteloc --dataset ../shared/data/7scenes/redkitchen \
+        --out results.json --plots plots/
+"""
+
+import argparse
+from dataclasses import replace
+import json
+import logging
+import math
+import os
+from pathlib import Path
+import platform
+import sys
+from typing import Any, Dict, List, Optional, Sequence, TYPE_CHECKING, Union
+
+import numpy as np
+
+from .geometry import camera_center, pose_error, recall
+
+if TYPE_CHECKING:
+    from .localizer import LocalizerConfig
+
+logger = logging.getLogger(__name__)
+
+PathLike = Union[str, Path]
+
+
+def _finite_or_none(x: float) -> Optional[float]:
+    return float(x) if math.isfinite(x) else None
+
+
+def evaluate_frames(localizer, frames: Sequence, progress: bool = True) -> List[Dict[str, Any]]:
+    """
+    Localize frames and measure their errors.
+
+    :param localizer: a :class:`liteloc_ros.localizer.Localizer`
+    :param frames: :class:`liteloc_ros.datasets.Frame` objects with ground truth
+    :param progress: show a tqdm bar
+    :return: one record per frame (errors ``inf`` for failures)
+    """
+    from tqdm import tqdm
+
+    from .datasets import read_image
+
+    records = []
+    for fr in tqdm(frames, desc='liteloc-eval', disable=not progress, unit='query'):
+        image = read_image(fr.image_path)
+        res = localizer.localize(image, fr.camera)
+        if res.success:
+            t_err, r_err = pose_error(res.T_cw, fr.T_cw)
+        else:
+            t_err, r_err = math.inf, math.inf
+        records.append({
+            'name': fr.name, 'success': bool(res.success), 'reason': res.reason,
+            'source': res.source, 't_err_cm': t_err, 'r_err_deg': r_err,
+            'sparse_inliers': res.sparse_inliers, 'dense_inliers': res.dense_inliers,
+            'dense_matches': res.dense_matches, 'condensed_matches': res.condensed_matches,
+            'times': dict(res.times),
+            'T_cw': None if res.T_cw is None else np.asarray(res.T_cw).tolist(),
+            'T_cw_gt': np.asarray(fr.T_cw).tolist(),
+        })
+        logger.debug('%s: success=%s %.2f cm %.3f deg %.2f s', fr.name, res.success, t_err,
+                     r_err, res.times['total'])
+    return records
+
+
+def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+    """
+    Summary of per-query records.
+
+    :param records: records of :func:`evaluate_frames`
+    :return: counts, median errors (None when more than half failed), recalls (fractions),
+        median and mean per-stage times (s)
+    """
+    from .localizer import TIME_KEYS
+    t = np.array([r['t_err_cm'] for r in records], dtype=np.float64)
+    rd = np.array([r['r_err_deg'] for r in records], dtype=np.float64)
+    n = len(records)
+    out: Dict[str, Any] = {
+        'queries': n,
+        'successes': int(sum(r['success'] for r in records)),
+        'median_t_cm': _finite_or_none(float(np.median(t))) if n else None,
+        'median_r_deg': _finite_or_none(float(np.median(rd))) if n else None,
+        'recall': recall(t, rd),
+    }
+    times = {k: [r['times'].get(k, 0.0) for r in records] for k in TIME_KEYS}
+    out['median_times_s'] = {k: float(np.median(v)) if v else 0.0 for k, v in times.items()}
+    out['mean_times_s'] = {k: float(np.mean(v)) if v else 0.0 for k, v in times.items()}
+    return out
+
+
+def _json_record(r: Dict[str, Any]) -> Dict[str, Any]:
+    out = dict(r)
+    out['t_err_cm'] = _finite_or_none(r['t_err_cm'])
+    out['r_err_deg'] = _finite_or_none(r['r_err_deg'])
+    return out
+
+
+def write_plots(records: Sequence[Dict[str, Any]], plot_dir: PathLike, title: str = '') -> None:
+    """
+    Error CDF and top-view trajectory PNGs of an evaluation.
+
+    :param records: records of :func:`evaluate_frames`
+    :param plot_dir: directory for ``error_cdf.png`` and ``trajectory.png``
+    :param title: figure titles
+    """
+    from . import plots
+    plot_dir = Path(plot_dir)
+    plots.error_cdf([r['t_err_cm'] for r in records], [r['r_err_deg'] for r in records],
+                    plot_dir / 'error_cdf.png', title)
+    gt = np.array([camera_center(np.asarray(r['T_cw_gt'])) for r in records]).reshape(-1, 3)
+    est = np.array([camera_center(np.asarray(r['T_cw'])) if r['T_cw'] is not None
+                    else np.full(3, np.nan) for r in records]).reshape(-1, 3)
+    plots.trajectory_top_view(gt, est, plot_dir / 'trajectory.png',
+                              [r['success'] for r in records], title)
+
+
+def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
+         dataset_format: str = 'auto', split: str = 'test', dense_iters: Optional[int] = None,
+         condense: bool = True, plots: Optional[PathLike] = None, limit: Optional[int] = None,
+         config: Optional['LocalizerConfig'] = None, progress: bool = True) -> Dict[str, Any]:
+    """
+    Evaluate a map on a dataset split.
+
+    :param map_path: LiteLoc map file
+    :param dataset: dataset directory (any format :func:`liteloc_ros.datasets.load_dataset`
+        reads)
+    :param out: JSON file for the configuration, summary and per-query records (optional)
+    :param dataset_format: dataset format or 'auto'
+    :param split: split to localize ('test' or 'train')
+    :param dense_iters: override of ``LocalizerConfig.dense_iters``
+    :param condense: dense match condensing on (False: the ablation)
+    :param plots: directory for the PNG plots (optional)
+    :param limit: localize only the first ``limit`` queries
+    :param config: base localizer configuration (defaults when None)
+    :param progress: show a progress bar
+    :return: the summary dictionary
+    """
+    from .datasets import load_dataset
+    from .localizer import Localizer, LocalizerConfig
+
+    cfg = config if config is not None else LocalizerConfig()
+    overrides: Dict[str, Any] = {'condense': bool(condense)}
+    if dense_iters is not None:
+        overrides['dense_iters'] = int(dense_iters)
+    cfg = replace(cfg, **overrides)
+    if limit is not None and limit < 1:
+        raise ValueError(f'limit must be positive, got {limit}')
+    ds = load_dataset(dataset, format=dataset_format)
+    frames = ds.split(split)
+    if not frames:
+        raise ValueError(f'dataset {dataset} has no {split!r} frames')
+    if limit is not None:
+        frames = frames[:limit]
+    logger.info('evaluating %s on %d %s frames of %s (%s)', map_path, len(frames), split,
+                dataset, cfg)
+    localizer = Localizer(map_path, cfg)
+    records = evaluate_frames(localizer, frames, progress=progress)
+    summary = summarize(records)
+    summary.update({'map': str(map_path), 'dataset': str(dataset), 'split': split,
+                    'format': ds.format})
+    logger.info('median %.2f cm / %.3f deg, recall %s', summary['median_t_cm'] or math.inf,
+                summary['median_r_deg'] or math.inf, summary['recall'])
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        import torch
+        doc = {'summary': summary, 'config': cfg.__dict__,
+               'machine': {'platform': platform.platform(), 'python': sys.version.split()[0],
+                           'torch_threads': torch.get_num_threads()},
+               'queries': [_json_record(r) for r in records]}
+        out.write_text(json.dumps(doc, indent=1))
+    if plots is not None:
+        write_plots(records, plots, title=Path(str(map_path)).stem)
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Argument parser of ``liteloc-eval``."""
+    p = argparse.ArgumentParser(prog='liteloc-eval', description=__doc__.split('\n\n')[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('--map', required=True, type=Path, help='LiteLoc map file')
+    p.add_argument('--dataset', required=True, type=Path, help='dataset directory')
+    p.add_argument('--format', default='auto',
+                   choices=['auto', '7scenes', 'colmap', 'cambridge', 'nerf'],
+                   help='dataset format')
+    p.add_argument('--split', default='test', choices=['test', 'train'], help='split to use')
+    p.add_argument('--out', type=Path, default=None, help='results JSON file')
+    p.add_argument('--dense-iters', type=int, default=None,
+                   help='dense iterations (default: the localizer default)')
+    p.add_argument('--no-condense', action='store_true', help='disable match condensing')
+    p.add_argument('--plots', type=Path, default=None, help='directory for PNG plots')
+    p.add_argument('--limit', type=int, default=None, help='localize the first N queries')
+    p.add_argument('--device', default='cpu', help="torch device ('cpu' or 'cuda')")
+    p.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    p.add_argument('--verbose', '-v', action='store_true', help='debug logging')
+    return p
+
+
+def cli(argv: Optional[Sequence[str]] = None) -> int:
+    """
+    Entry point of ``liteloc-eval``; prints the summary as JSON.
+
+    Sets ``OMP_WAIT_POLICY=PASSIVE`` (unless already set) before torch is first imported: on
+    2 cores, torch's and the numba renderer's OpenMP pools spinning against each other made
+    queries 3-4x slower (see :mod:`liteloc_ros.localizer`).
+
+    :param argv: arguments (``sys.argv[1:]`` when None)
+    :return: process exit code
+    """
+    os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
+    args = build_parser().parse_args(argv)
+    from .localizer import LocalizerConfig
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format='%(asctime)s %(levelname)s %(name)s: %(message)s')
+    if args.threads is not None:
+        import torch
+        torch.set_num_threads(args.threads)
+    summary = main(args.map, args.dataset, out=args.out, dataset_format=args.format,
+                   split=args.split, dense_iters=args.dense_iters, condense=not args.no_condense,
+                   plots=args.plots, limit=args.limit,
+                   config=LocalizerConfig(device=args.device))
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(cli())

@@ -1,0 +1,124 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+PNG plots of an evaluation: cumulative error distributions and a top view of the trajectory.
+
+Matplotlib runs with the non-interactive Agg backend (no display needed); figures are closed
+after saving.
+"""
+
+from pathlib import Path
+from typing import Optional, Sequence, Union
+
+import numpy as np
+
+PathLike = Union[str, Path]
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def error_cdf(t_err_cm: Sequence[float], r_err_deg: Sequence[float], path: PathLike,
+              title: str = '') -> Path:
+    """
+    Cumulative distribution of translation and rotation errors.
+
+    Failed queries (infinite errors) never reach the curve's top, so the plateau reads as
+    the success rate.
+
+    :param t_err_cm: translation errors (cm), ``inf`` for failures [N]
+    :param r_err_deg: rotation errors (degrees), ``inf`` for failures [N]
+    :param path: PNG file to write
+    :param title: figure title
+    :return: ``path``
+    """
+    plt = _pyplot()
+    path = Path(path)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, err, label in ((axes[0], t_err_cm, 'translation error (cm)'),
+                           (axes[1], r_err_deg, 'rotation error (deg)')):
+        e = np.asarray(err, dtype=np.float64)
+        n = max(e.size, 1)
+        fin = np.sort(e[np.isfinite(e)])
+        if fin.size:
+            ax.step(np.concatenate([[0.0], fin]),
+                    np.arange(fin.size + 1) / n * 100.0, where='post')
+            ax.set_xscale('symlog', linthresh=max(float(np.median(fin)) * 0.1, 1e-3))
+        ax.set_xlabel(label)
+        ax.set_ylabel('queries (%)')
+        ax.set_ylim(0, 100)
+        ax.grid(True, alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def trajectory_top_view(gt_centres: np.ndarray, est_centres: np.ndarray, path: PathLike,
+                        success: Optional[Sequence[bool]] = None, title: str = '') -> Path:
+    """
+    Camera centres seen from above: ground truth against estimates, joined per query.
+
+    "Above" is the plane of the two main directions of the ground-truth centres (their PCA),
+    which needs no knowledge of the dataset's up axis.
+
+    :param gt_centres: ground-truth camera centres (world frame) [N, 3]
+    :param est_centres: estimated camera centres, any value where failed [N, 3]
+    :param path: PNG file to write
+    :param success: which estimates exist [N] (all when None)
+    :param title: figure title
+    :return: ``path``
+    """
+    plt = _pyplot()
+    path = Path(path)
+    gt = np.asarray(gt_centres, dtype=np.float64).reshape(-1, 3)
+    est = np.asarray(est_centres, dtype=np.float64).reshape(-1, 3)
+    ok = np.ones(len(gt), dtype=bool) if success is None else np.asarray(success, dtype=bool)
+    ok &= np.all(np.isfinite(est), axis=1)
+    mean = gt.mean(axis=0) if len(gt) else np.zeros(3)
+    if len(gt) >= 2:
+        _, _, vt = np.linalg.svd(gt - mean, full_matrices=False)
+        axes2 = vt[:2].T if vt.shape[0] >= 2 else np.eye(3)[:, :2]
+    else:
+        axes2 = np.eye(3)[:, :2]
+    g2 = (gt - mean) @ axes2
+    e2 = (est - mean) @ axes2
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(g2[:, 0], g2[:, 1], '-o', ms=3, lw=1, color='tab:green', label='ground truth')
+    if ok.any():
+        ax.plot(e2[ok, 0], e2[ok, 1], 'x', ms=5, color='tab:red', label='estimate')
+        for a, b in zip(g2[ok], e2[ok]):
+            ax.plot([a[0], b[0]], [a[1], b[1]], '-', lw=0.5, color='tab:red')
+    if (~ok).any():
+        ax.plot(g2[~ok, 0], g2[~ok, 1], 's', ms=6, mfc='none', color='black', label='failed')
+    ax.set_aspect('equal', adjustable='datalim')
+    ax.set_xlabel('main axis 1 (m)')
+    ax.set_ylabel('main axis 2 (m)')
+    ax.legend(loc='best')
+    ax.grid(True, alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,108 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Tests of the K-means dense match condensing."""
+
+from liteloc_ros.condense import condense
+import numpy as np
+import pytest
+
+
+def _matches(n, seed=0):
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(0, [640, 480], (n, 2))
+    r = q + np.array([12.0, -5.0]) + rng.normal(0, 2, (n, 2))
+    return q, r
+
+
+def _occupancy(uv, cell=40):
+    return set(map(tuple, np.floor(uv / cell).astype(int)))
+
+
+@pytest.mark.parametrize('backend', ['kdtree', 'faiss'])
+def test_k_representatives_nearest_their_centroid(backend):
+    q, r = _matches(6000)
+    res = condense(q, r, k=256, iters=5, backend=backend)
+    assert 0.95 * 256 <= len(res) <= 256
+    assert len(np.unique(res.indices)) == len(res)
+    assert res.centroids.shape == (256, 4)
+    x = np.concatenate([q, r], 1)
+    reps = x[res.indices]
+    # Each representative is a real input match, and no other representative's centroid is
+    # nearer to it than its own: it is the nearest match of a distinct cluster.
+    d = ((reps[:, None] - res.centroids[None]) ** 2).sum(-1)
+    own = d.argmin(1)
+    assert len(np.unique(own)) == len(res)
+    assert np.all(d[np.arange(len(res)), own] <= np.median(d.min(1)) * 20 + 1.0)
+
+
+def test_backends_agree():
+    q, r = _matches(3000, seed=3)
+    a = condense(q, r, k=128, backend='kdtree')
+    b = condense(q, r, k=128, backend='faiss')
+    assert np.allclose(a.centroids, b.centroids, atol=1e-2)
+    assert len(np.intersect1d(a.indices, b.indices)) >= 0.95 * len(a)
+
+
+def test_fewer_points_than_k():
+    q, r = _matches(100)
+    res = condense(q, r, k=1024)
+    assert np.array_equal(res.indices, np.arange(100))
+    res = condense(q[:0], r[:0], k=16)
+    assert len(res) == 0
+
+
+def test_coverage_like_full_set():
+    q, r = _matches(20000, seed=1)
+    res = condense(q, r, k=1024, iters=5)
+    full = _occupancy(q)
+    reps = _occupancy(q[res.indices])
+    assert len(reps) >= 0.97 * len(full)
+    lo, hi = q[res.indices].min(0), q[res.indices].max(0)
+    assert np.all(lo < [10, 10]) and np.all(hi > [630, 470])
+
+
+def test_clustered_input_keeps_every_cluster():
+    rng = np.random.default_rng(2)
+    centres = rng.uniform(0, [640, 480], (50, 2))
+    q = np.repeat(centres, 200, 0) + rng.normal(0, 1.0, (10000, 2))
+    res = condense(q, q, k=200)
+    hit = np.unique(np.linalg.norm(q[res.indices][:, None] - centres[None], axis=2).argmin(1))
+    assert len(hit) == 50
+
+
+def test_warm_start_and_determinism():
+    q, r = _matches(8000, seed=4)
+    a = condense(q, r, k=256, seed=7)
+    b = condense(q, r, k=256, seed=7)
+    assert np.array_equal(a.indices, b.indices)
+    r2 = r + 0.5
+    x = np.concatenate([q, r2], 1)
+
+    def inertia(c):
+        return ((x[:, None] - c[None]) ** 2).sum(-1).min(1).mean()
+
+    warm = condense(q, r2, k=256, iters=1, init_centroids=a.centroids, seed=8)
+    cold = condense(q, r2, k=256, iters=1, seed=8)
+    assert inertia(warm.centroids) < 0.9 * inertia(cold.centroids)
+
+
+def test_invalid_arguments():
+    q, r = _matches(10)
+    with pytest.raises(ValueError):
+        condense(q, r[:5])
+    with pytest.raises(ValueError):
+        condense(q, r, k=0)
+    with pytest.raises(ValueError):
+        condense(q, r, backend='sklearn')

@@ -1,0 +1,103 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Tests of liteloc-eval: CLI wiring, summary statistics, JSON output and plots."""
+
+import json
+import math
+
+from liteloc_ros import evaluate
+from liteloc_ros.geometry import make_pose
+from liteloc_ros.localizer import LocalizationResult, TIME_KEYS
+from liteloc_ros.synthetic import generate_scene
+import numpy as np
+import pytest
+
+
+def _record(t, r, ok=True):
+    return {'name': 'x', 'success': ok, 'reason': '', 'source': 'dense', 't_err_cm': t,
+            'r_err_deg': r, 'sparse_inliers': 0, 'dense_inliers': 0, 'dense_matches': 0,
+            'condensed_matches': 0, 'times': {k: 0.1 for k in TIME_KEYS},
+            'T_cw': np.eye(4).tolist() if ok else None, 'T_cw_gt': np.eye(4).tolist()}
+
+
+def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
+    seen = {}
+
+    def fake_main(map_path, dataset, **kw):
+        seen.update(kw, map_path=map_path, dataset=dataset)
+        return {'ok': True}
+
+    monkeypatch.setattr(evaluate, 'main', fake_main)
+    rc = evaluate.cli(['--map', 'm.liteloc', '--dataset', 'd', '--format', 'colmap',
+                       '--split', 'train', '--out', str(tmp_path / 'r.json'),
+                       '--dense-iters', '2', '--no-condense', '--plots', str(tmp_path / 'p'),
+                       '--limit', '3', '--device', 'cpu', '--threads', '1'])
+    assert rc == 0
+    assert str(seen['map_path']) == 'm.liteloc' and str(seen['dataset']) == 'd'
+    assert seen['dataset_format'] == 'colmap' and seen['split'] == 'train'
+    assert seen['out'] == tmp_path / 'r.json' and seen['plots'] == tmp_path / 'p'
+    assert seen['dense_iters'] == 2 and seen['condense'] is False and seen['limit'] == 3
+    assert seen['config'].device == 'cpu'
+    evaluate.cli(['--map', 'm', '--dataset', 'd'])
+    assert seen['condense'] is True and seen['dense_iters'] is None and seen['limit'] is None
+    assert seen['dataset_format'] == 'auto' and seen['split'] == 'test' and seen['out'] is None
+
+
+def test_summary_counts_failures_as_failures():
+    recs = [_record(1.0, 0.5), _record(3.0, 1.0), _record(8.0, 3.0),
+            _record(math.inf, math.inf, ok=False)]
+    s = evaluate.summarize(recs)
+    assert s['queries'] == 4 and s['successes'] == 3
+    assert s['median_t_cm'] == pytest.approx(5.5)
+    assert s['recall'] == {'5cm5deg': 0.5, '2cm2deg': 0.25, '10cm10deg': 0.75}
+    assert s['median_times_s']['total'] == pytest.approx(0.1)
+    bad = evaluate.summarize([_record(math.inf, math.inf, False)] * 3 + [_record(1, 1)])
+    assert bad['median_t_cm'] is None and bad['recall']['10cm10deg'] == 0.25
+
+
+class _FakeLocalizer:
+    """Stands in for the Localizer: ground truth nudged by 1 cm, every third query fails."""
+
+    def __init__(self, map_path, config):
+        self.config, self.frames, self.calls = config, {}, 0
+
+    def localize(self, image, camera, prior_T_cw=None):
+        self.calls += 1
+        gt = _FakeLocalizer.gt.pop(0)
+        if self.calls % 3 == 0:
+            return LocalizationResult(False, 'fake failure', None, None, 'none')
+        T = make_pose(gt[:3, :3], gt[:3, 3] + [0.01, 0, 0])
+        return LocalizationResult(True, '', T, np.eye(6), 'dense',
+                                  times={k: 0.01 for k in TIME_KEYS})
+
+
+def test_main_writes_json_and_plots(monkeypatch, tmp_path):
+    from liteloc_ros import localizer
+    from liteloc_ros.datasets import load_dataset
+    root = generate_scene(tmp_path / 'scene', n_train=2, n_test=4, width=64, height=48)
+    _FakeLocalizer.gt = [f.T_cw for f in load_dataset(root).split('test')]
+    monkeypatch.setattr(localizer, 'Localizer', _FakeLocalizer)
+    out = tmp_path / 'res.json'
+    s = evaluate.main('fake.liteloc', root, out=out, plots=tmp_path / 'plots', limit=3,
+                      dense_iters=1, condense=False, progress=False)
+    assert s['queries'] == 3 and s['successes'] == 2
+    assert s['recall']['2cm2deg'] == pytest.approx(2 / 3)
+    doc = json.loads(out.read_text())
+    assert doc['config']['dense_iters'] == 1 and doc['config']['condense'] is False
+    q = doc['queries']
+    assert len(q) == 3 and q[2]['t_err_cm'] is None and q[2]['reason'] == 'fake failure'
+    assert q[0]['t_err_cm'] == pytest.approx(1.0, abs=1e-6)
+    for name in ('error_cdf.png', 'trajectory.png'):
+        assert (tmp_path / 'plots' / name).read_bytes()[:4] == b'\x89PNG'

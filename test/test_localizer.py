@@ -1,0 +1,159 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Tests of the Localizer: input validation, clean failures, and end to end on a synthetic map."""
+
+from types import SimpleNamespace
+
+from liteloc_ros.camera import Camera
+from liteloc_ros.detector import SceneDetector
+from liteloc_ros.features import DescriptorExtractor
+from liteloc_ros.field import GaussianField
+from liteloc_ros.geometry import make_pose, so3_exp
+from liteloc_ros.localizer import (LocalizationResult, Localizer, LocalizerConfig, TIME_KEYS,
+                                   validate_pose)
+import numpy as np
+import pytest
+import torch
+
+CAM = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
+#: Accuracy bound of the end-to-end test with the mapping pipeline's 'fast' preset.
+MAX_T_CM, MAX_R_DEG = 5.0, 1.0
+
+
+@pytest.fixture(scope='module')
+def random_map():
+    """Build a map of random Gaussians in front of the origin: it matches nothing real."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-2, -2, 2], [2, 2, 5], (3000, 3))
+    dim = DescriptorExtractor('xfeat').dim
+    field = GaussianField.from_points(pts, dim, init_opacity=0.5)
+    return SimpleNamespace(field=field, landmark_ids=torch.arange(0, 3000, 3),
+                           detector_state=SceneDetector(dim).state_dict(),
+                           meta={'backbone': DescriptorExtractor('xfeat').info})
+
+
+@pytest.fixture(scope='module')
+def random_localizer(random_map):
+    return Localizer(random_map, LocalizerConfig(dense_iters=1))
+
+
+def test_config_validation():
+    LocalizerConfig()
+    for bad in ({'prior_mode': 'sometimes'}, {'dense_iters': -1}, {'condense_k': 0},
+                {'render_downsample': 3}, {'sparse_threshold_px': 0.0},
+                {'min_alpha': 1.5}, {'condense_backend': 'sklearn'}, {'top_k': 2.5},
+                {'sparse_ratio': 0.0}, {'coarse_temperature': -0.1}):
+        with pytest.raises(ValueError):
+            LocalizerConfig(**bad)
+
+
+def test_invalid_inputs_raise_clear_errors(random_localizer):
+    img = np.zeros((480, 640, 3), np.uint8)
+    with pytest.raises(ValueError, match='uint8'):
+        random_localizer.localize(img.astype(np.float32), CAM)
+    with pytest.raises(ValueError, match='RGB'):
+        random_localizer.localize(img[:, :, 0], CAM)
+    with pytest.raises(ValueError, match='camera is'):
+        random_localizer.localize(img[:240], CAM)
+    with pytest.raises(ValueError, match='Camera'):
+        random_localizer.localize(img, CAM.K)
+    with pytest.raises(ValueError, match='NaN'):
+        random_localizer.localize(img, CAM, prior_T_cw=np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match='rigid'):
+        random_localizer.localize(img, CAM, prior_T_cw=np.diag([2.0, 1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match='4x4'):
+        random_localizer.localize(img, CAM, prior_T_cw=np.eye(3))
+
+
+def test_validate_pose():
+    T = make_pose(so3_exp([0.1, 0.2, 0.3]), [1, 2, 3])
+    assert np.array_equal(validate_pose(T), T)
+    T[3, 0] = 1.0
+    with pytest.raises(ValueError):
+        validate_pose(T)
+
+
+def test_noise_image_fails_cleanly(random_localizer):
+    rng = np.random.default_rng(1)
+    noise = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    res = random_localizer.localize(noise, CAM)
+    assert isinstance(res, LocalizationResult)
+    assert not res.success and res.T_cw is None and res.covariance is None
+    assert res.source == 'none' and res.reason
+    assert set(res.times) == set(TIME_KEYS) and res.times['total'] > 0
+
+
+def test_prior_always_without_agreement_fails(random_map):
+    loc = Localizer(random_map, LocalizerConfig(prior_mode='always', dense_iters=1))
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    res = loc.localize(img, CAM, prior_T_cw=np.eye(4))
+    assert not res.success and res.T_cw is None
+    assert res.times['sparse_matching'] == 0.0 and res.times['render'] > 0
+
+
+@pytest.fixture(scope='module')
+def synthetic_map(tmp_path_factory):
+    """Build a synthetic scene and its map with the mapping pipeline's fast preset, once."""
+    from liteloc_ros.mapping import pipeline
+    from liteloc_ros.synthetic import generate_scene
+    root = tmp_path_factory.mktemp('liteloc_scene')
+    scene = generate_scene(root / 'scene', seed=0, n_train=30, n_test=3)
+    path = pipeline.main(pipeline.get_conf('fast'), scene, root / 'scene.liteloc')
+    return path, scene
+
+
+@pytest.mark.slow
+def test_end_to_end_synthetic(synthetic_map):
+    from liteloc_ros.datasets import load_dataset, read_image
+    from liteloc_ros.geometry import pose_error
+    path, scene = synthetic_map
+    loc = Localizer(path, LocalizerConfig())
+    frames = load_dataset(scene).split('test')
+    for fr in frames:
+        res = loc.localize(read_image(fr.image_path), fr.camera)
+        assert res.success, res.reason
+        t_cm, r_deg = pose_error(res.T_cw, fr.T_cw)
+        # the fast mapping preset (300 steps, ~6k Gaussians) gives 1-4 cm here; the 1 cm
+        # target needs a fully trained map
+        assert t_cm < MAX_T_CM and r_deg < MAX_R_DEG, (fr.name, t_cm, r_deg)
+        assert res.source == 'dense' and res.dense_inliers >= 50
+        assert 0 < res.condensed_matches <= min(1024, res.dense_matches)
+        assert res.covariance.shape == (6, 6)
+        assert np.all(np.linalg.eigvalsh(res.covariance) >= 0)
+        assert all(res.times[k] > 0 for k in ('descriptors', 'render', 'dense_pnp', 'total'))
+    # a prior close to the truth (dense stage only) gives the same accuracy
+    fr = frames[0]
+    prior = make_pose(so3_exp([0.02, -0.01, 0.0]) @ fr.T_cw[:3, :3], fr.T_cw[:3, 3] + 0.05)
+    res = Localizer(path, LocalizerConfig(prior_mode='always')).localize(
+        read_image(fr.image_path), fr.camera, prior_T_cw=prior)
+    assert res.success and res.source == 'prior' and res.times['sparse_matching'] == 0.0
+    assert pose_error(res.T_cw, fr.T_cw)[0] < MAX_T_CM
+
+
+@pytest.mark.slow
+def test_other_scene_fails_on_synthetic_map(synthetic_map):
+    import cv2
+    from skimage import data
+    path, _ = synthetic_map
+    loc = Localizer(path, LocalizerConfig())
+    # photographs that are not among the synthetic scene's textures, and noise
+    photos = [cv2.resize(np.repeat(p[..., None], 3, axis=2), (640, 480))
+              for p in (data.moon(), data.clock())]
+    noise = np.random.default_rng(3).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    for img in photos + [noise]:
+        res = loc.localize(img, CAM)
+        assert not res.success and res.T_cw is None and res.reason
