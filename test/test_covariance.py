@@ -44,7 +44,7 @@ def _perturb(T_cw: np.ndarray, delta: np.ndarray) -> np.ndarray:
 
 
 def _delta(T_est: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
-    """The ``(dc, dtheta)`` that moves ``T_ref`` to ``T_est``."""
+    """Return the ``(dc, dtheta)`` that moves ``T_ref`` to ``T_est``."""
     R = invert_pose(T_est)[:3, :3] @ invert_pose(T_ref)[:3, :3].T
     return np.concatenate([camera_center(T_est) - camera_center(T_ref),
                            Rotation.from_matrix(R).as_rotvec()])
