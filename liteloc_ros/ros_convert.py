@@ -1,0 +1,325 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Pure conversions between ROS messages and the core's numpy / :class:`Camera` types.
+
+Message types are imported, rclpy never is, so this module is usable (and tested) without a
+ROS context. Every ``*_from_*`` function that reads a message validates it and raises
+:class:`ValueError` with a human-readable reason; the node turns that reason into a
+``LocalizationStatus`` of status ``BAD_INPUT``.
+
+Pixel convention: ROS ``CameraInfo`` intrinsics follow OpenCV (pixel centres at integers), the
+core follows COLMAP (pixel centres at integer + 0.5, ``docs/conventions.md``), so the principal
+point moves by half a pixel across this boundary: ``cx_core = cx_ros + 0.5``.
+"""
+
+from typing import Optional, TYPE_CHECKING
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from liteloc_msgs.msg import LocalizationStatus
+import numpy as np
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Header
+
+from .camera import Camera
+from .geometry import pose_from_ros, pose_to_ros
+
+if TYPE_CHECKING:  # pragma: no cover - typing only, avoids importing torch here
+    from .localizer import LocalizationResult
+
+#: Supported 8-bit image encodings: channel count and the channel order's name.
+ENCODINGS = {
+    'rgb8': 3,
+    'bgr8': 3,
+    'mono8': 1,
+    'rgba8': 4,
+    'bgra8': 4,
+}
+
+#: ``CameraInfo.distortion_model`` names and the OpenCV coefficient counts they may carry
+#: (``plumb_bob`` is ``k1, k2, p1, p2, k3``; ``rational_polynomial`` adds ``k4, k5, k6``).
+DISTORTION_MODELS = {
+    'plumb_bob': (0, 4, 5),
+    'rational_polynomial': (0, 8),
+}
+
+#: ``LocalizationResult.source`` -> ``LocalizationStatus.pose_source``.
+SOURCES = {
+    'none': LocalizationStatus.SOURCE_NONE,
+    'sparse': LocalizationStatus.SOURCE_SPARSE,
+    'dense': LocalizationStatus.SOURCE_DENSE,
+    'prior': LocalizationStatus.SOURCE_PRIOR,
+}
+
+#: ``LocalizationResult.times`` key -> ``LocalizationStatus`` field.
+TIME_FIELDS = {
+    'descriptors': 'time_descriptors',
+    'detection': 'time_detection',
+    'sparse_matching': 'time_sparse_matching',
+    'sparse_pnp': 'time_sparse_pnp',
+    'render': 'time_render',
+    'coarse_match': 'time_coarse_match',
+    'fine_match': 'time_fine_match',
+    'clustering': 'time_clustering',
+    'dense_pnp': 'time_dense_pnp',
+    'total': 'time_total',
+}
+
+_UINT32_MAX = 2 ** 32 - 1
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    """Nanoseconds since the epoch of a ``builtin_interfaces/Time``."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    """``builtin_interfaces/Time`` of a non-negative nanosecond count."""
+    if ns < 0:
+        raise ValueError(f'negative time stamp {ns} ns')
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def image_to_rgb(msg: Image) -> np.ndarray:
+    """
+    RGB ``uint8 [H, W, 3]`` array of an 8-bit image message (a fresh, contiguous copy).
+
+    Row padding (``step`` larger than ``width * channels``) is skipped; ``is_bigendian`` does
+    not matter for 8-bit data.
+
+    :param msg: ``sensor_msgs/Image`` in one of :data:`ENCODINGS`.
+    :return: the image as RGB; ``mono8`` is replicated into three channels.
+    :raises ValueError: unsupported encoding, zero size, a ``step`` shorter than a row, or
+        data whose length is not ``step * height``.
+    """
+    encoding = msg.encoding.strip().lower()
+    if encoding not in ENCODINGS:
+        raise ValueError(f"unsupported image encoding '{msg.encoding}' "
+                         f"(supported: {', '.join(ENCODINGS)})")
+    channels = ENCODINGS[encoding]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    if height <= 0 or width <= 0:
+        raise ValueError(f'empty image ({width}x{height})')
+    row = width * channels
+    if step < row:
+        raise ValueError(f'image step {step} is shorter than a row of {row} bytes '
+                         f'({width} px x {channels} channels)')
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    if data.size != step * height:
+        raise ValueError(f'image data has {data.size} bytes, expected step * height = '
+                         f'{step} * {height} = {step * height}')
+    pixels = data.reshape(height, step)[:, :row].reshape(height, width, channels)
+    if encoding == 'mono8':
+        return np.repeat(pixels, 3, axis=2)
+    if encoding.startswith('bgr'):
+        return np.ascontiguousarray(pixels[:, :, 2::-1])
+    return np.ascontiguousarray(pixels[:, :, :3])
+
+
+def rgb_to_image(rgb: np.ndarray, header: Header) -> Image:
+    """
+    ``rgb8`` image message of an RGB ``uint8 [H, W, 3]`` array.
+
+    The data is assigned as ``bytes`` (``ndarray.tobytes()``): assigning an ndarray to a
+    message field is ~1000x slower in rclpy (``shared/docs/environment.md``).
+
+    :param rgb: the image, RGB order.
+    :param header: stamp and frame of the message.
+    :return: the ``sensor_msgs/Image``.
+    """
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f'expected an RGB uint8 [H, W, 3] array, got {rgb.dtype} {rgb.shape}')
+    h, w = rgb.shape[:2]
+    return Image(header=header, height=h, width=w, encoding='rgb8', is_bigendian=0,
+                 step=w * 3, data=np.ascontiguousarray(rgb).tobytes())
+
+
+def camera_from_info(msg: CameraInfo) -> Camera:
+    """
+    :class:`Camera` (core pixel convention) of the images described by a ``CameraInfo``.
+
+    Binning and region of interest are applied as ``image_geometry`` does: the ROI offset is
+    subtracted from the principal point, then the intrinsics are divided by the binning.
+
+    :param msg: ``sensor_msgs/CameraInfo`` with model ``plumb_bob`` or ``rational_polynomial``
+        (or an empty model with no or all-zero coefficients).
+    :return: the camera, with OpenCV distortion coefficients in ``dist``.
+    :raises ValueError: uncalibrated (zero) ``K``, an unsupported distortion model, or a
+        coefficient count that does not fit the model.
+    """
+    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.all(np.isfinite(K)):
+        raise ValueError('CameraInfo is uncalibrated or invalid (K has no positive focal '
+                         'lengths)')
+    d = np.asarray(msg.d, dtype=np.float64)
+    model = msg.distortion_model.strip()
+    if model in DISTORTION_MODELS:
+        sizes = DISTORTION_MODELS[model]
+        if d.size not in sizes:
+            raise ValueError(f"distortion model '{model}' with {d.size} coefficients "
+                             f'(expected {sizes[-1]})')
+    elif model in ('', 'none'):
+        if np.any(d != 0):
+            raise ValueError('distortion coefficients given without a distortion model')
+        d = np.zeros(0)
+    else:
+        raise ValueError(f"unsupported distortion model '{model}' "
+                         f"(supported: {', '.join(DISTORTION_MODELS)})")
+    K_core = K.copy()
+    K_core[:2, 2] += 0.5    # OpenCV/ROS pixel centres -> core (+0.5) convention
+    width, height = int(msg.width), int(msg.height)
+    roi = msg.roi
+    if roi.width > 0 and roi.height > 0 and (roi.width, roi.height) != (width, height):
+        K_core[0, 2] -= roi.x_offset
+        K_core[1, 2] -= roi.y_offset
+        width, height = int(roi.width), int(roi.height)
+    bx, by = max(int(msg.binning_x), 1), max(int(msg.binning_y), 1)
+    K_core[0] /= bx
+    K_core[1] /= by
+    K_core[2] = (0.0, 0.0, 1.0)
+    return Camera(width // bx, height // by, K_core, d)
+
+
+def camera_to_info(camera: Camera, header: Header) -> CameraInfo:
+    """
+    ``CameraInfo`` of a :class:`Camera` (inverse of :func:`camera_from_info`).
+
+    :param camera: intrinsics in the core convention; up to 5 coefficients become
+        ``plumb_bob``, 8 ``rational_polynomial``.
+    :param header: stamp and optical frame of the images.
+    :return: the message, with ``R`` identity and ``P = [K | 0]``.
+    :raises ValueError: distortion with 12 or 14 coefficients (no ROS model carries them).
+    """
+    d = camera.dist
+    if d.size <= 5:
+        model, coeffs = 'plumb_bob', np.concatenate([d, np.zeros(5 - d.size)])
+    elif d.size == 8:
+        model, coeffs = 'rational_polynomial', d
+    else:
+        raise ValueError(f'{d.size} distortion coefficients have no CameraInfo model')
+    K = camera.K.copy()
+    K[:2, 2] -= 0.5         # core (+0.5) pixel centres -> OpenCV/ROS convention
+    P = np.concatenate([K, np.zeros((3, 1))], axis=1)
+    return CameraInfo(header=header, width=camera.width, height=camera.height,
+                      distortion_model=model, d=[float(c) for c in coeffs],
+                      k=[float(v) for v in K.reshape(-1)],
+                      r=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                      p=[float(v) for v in P.reshape(-1)])
+
+
+def pose_from_msg(msg: PoseWithCovarianceStamped) -> np.ndarray:
+    """
+    ``T_cw`` of a camera pose in the map frame.
+
+    :param msg: ``PoseWithCovarianceStamped`` (or ``PoseStamped``), camera in map.
+    :return: 4x4 world-to-camera pose.
+    :raises ValueError: NaN / infinite values or a non-unit quaternion.
+    """
+    pose = msg.pose.pose if isinstance(msg, PoseWithCovarianceStamped) else msg.pose
+    p, q = pose.position, pose.orientation
+    return pose_from_ros([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+
+
+def _fill_pose(pose, T_cw: np.ndarray) -> None:
+    position, q = pose_to_ros(T_cw)
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
+    o = pose.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in q)
+
+
+def pose_to_msg(T_cw: np.ndarray, covariance: Optional[np.ndarray],
+                header: Header) -> PoseWithCovarianceStamped:
+    """
+    ``PoseWithCovarianceStamped`` of the camera in the map frame.
+
+    :param T_cw: 4x4 world-to-camera pose.
+    :param covariance: 6x6 ``(x, y, z, rot_x, rot_y, rot_z)`` covariance as the localizer
+        reports it (the ROS layout), or ``None``: then the diagonal is set to ``-1`` to mark
+        the covariance as unknown.
+    :param header: image stamp and map frame.
+    :return: the message.
+    """
+    msg = PoseWithCovarianceStamped(header=header)
+    _fill_pose(msg.pose.pose, T_cw)
+    if covariance is None:
+        cov = -np.eye(6)
+    else:
+        cov = np.asarray(covariance, dtype=np.float64)
+        if cov.shape != (6, 6):
+            raise ValueError(f'covariance must be 6x6, got {cov.shape}')
+    msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
+    return msg
+
+
+def pose_stamped(T_cw: np.ndarray, header: Header) -> PoseStamped:
+    """``PoseStamped`` of the camera in the map frame (used for ground truth in bags)."""
+    msg = PoseStamped(header=header)
+    _fill_pose(msg.pose, T_cw)
+    return msg
+
+
+def _clamp_count(n: int) -> int:
+    return int(min(max(int(n), 0), _UINT32_MAX))
+
+
+def result_to_status(result: 'LocalizationResult', header: Header, latency: float,
+                     frames_dropped: int) -> LocalizationStatus:
+    """
+    ``LocalizationStatus`` of one localizer result.
+
+    :param result: what ``Localizer.localize`` returned.
+    :param header: the image's header.
+    :param latency: image stamp to publication, seconds.
+    :param frames_dropped: frames dropped since the node started.
+    :return: status ``OK`` on success, else ``LOST`` with the localizer's reason.
+    """
+    msg = LocalizationStatus(
+        header=header,
+        status=LocalizationStatus.OK if result.success else LocalizationStatus.LOST,
+        pose_source=SOURCES.get(result.source, LocalizationStatus.SOURCE_NONE),
+        reason='' if result.success else (result.reason or 'localization failed'),
+        sparse_inliers=_clamp_count(result.sparse_inliers),
+        dense_inliers=_clamp_count(result.dense_inliers),
+        dense_matches=_clamp_count(result.dense_matches),
+        condensed_matches=_clamp_count(result.condensed_matches),
+        latency=float(latency),
+        frames_dropped=_clamp_count(frames_dropped))
+    for key, field in TIME_FIELDS.items():
+        setattr(msg, field, float(result.times.get(key, 0.0)))
+    return msg
+
+
+def error_status(header: Header, status: int, reason: str, latency: float,
+                 frames_dropped: int) -> LocalizationStatus:
+    """
+    ``LocalizationStatus`` of a frame that never reached the localizer.
+
+    :param header: the input's header.
+    :param status: one of the message's constants (``BAD_INPUT``, ``NO_CAMERA_INFO``, ...).
+    :param reason: why, human readable.
+    :param latency: input stamp to publication, seconds.
+    :param frames_dropped: frames dropped since the node started.
+    :return: the status message.
+    """
+    return LocalizationStatus(header=header, status=status,
+                              pose_source=LocalizationStatus.SOURCE_NONE, reason=reason,
+                              latency=float(latency), frames_dropped=_clamp_count(frames_dropped))
+
+
+def make_header(stamp_ns: int, frame_id: str) -> Header:
+    """``std_msgs/Header`` of a nanosecond stamp and a frame."""
+    return Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)

@@ -1,0 +1,190 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+``liteloc-demo``: the whole system end to end, on a synthetic scene, in a few minutes.
+
+1. generate a synthetic 7-Scenes-layout scene with exact ground truth
+   (:func:`liteloc_ros.synthetic.generate_scene`);
+2. build a map of its training views (``liteloc-map``'s pipeline, a fast preset);
+3. write its test views as a rosbag2 bag (``liteloc-bag from-dataset``);
+4. replay the bag through the ``localizer`` node, started as its own process
+   (``liteloc-bag replay-eval``), and print accuracy and latency.
+
+Every step is skipped when its output exists in the work directory (``--force`` redoes all).
+"""
+
+import argparse
+from dataclasses import asdict, dataclass, replace
+import json
+import logging
+from pathlib import Path
+import shutil
+import time
+from typing import Any, Dict, Optional, Sequence
+
+from .bag import format_summary, from_dataset, replay_eval
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DemoConf:
+    """
+    Size of the demo.
+
+    :param n_train: synthetic training views (mapped).
+    :param n_test: synthetic test views (replayed).
+    :param width: image width.
+    :param height: image height.
+    :param seed: scene seed.
+    :param map_preset: preset of the mapping pipeline.
+    :param rate: frame rate of the bag, Hz.
+    :param map_steps: field training steps (``None``: the preset's).
+    :param long_side: descriptor input long side (``None``: the preset's).
+    """
+
+    n_train: int = 48
+    n_test: int = 12
+    width: int = 640
+    height: int = 480
+    seed: int = 0
+    map_preset: str = 'fast'
+    rate: float = 1.0
+    map_steps: Optional[int] = None
+    long_side: Optional[int] = None
+
+
+#: Named demo sizes: ``demo`` is the README's, ``tiny`` is for tests.
+CONFS = {
+    'demo': DemoConf(n_train=24, n_test=8, map_steps=150, rate=0.5),
+    'tiny': DemoConf(n_train=24, n_test=6, width=320, height=240, map_preset='fast',
+                     rate=0.5, map_steps=120),
+}
+
+
+def map_conf(conf: DemoConf):
+    """
+    Build the mapping settings of a demo size: its preset with the demo's overrides.
+
+    :param conf: demo size.
+    :return: a :class:`liteloc_ros.mapping.pipeline.MapConf`.
+    """
+    from ..mapping import pipeline
+    mc = pipeline.with_overrides(pipeline.get_conf(conf.map_preset), steps=conf.map_steps)
+    if conf.long_side is not None:
+        mc = replace(mc, descriptors=replace(mc.descriptors, long_side=conf.long_side))
+    return mc
+
+
+@dataclass
+class DemoPaths:
+    """Where the demo's artefacts live inside its work directory."""
+
+    scene: Path
+    map_file: Path
+    bag: Path
+    results: Path
+    plots: Path
+
+    @classmethod
+    def of(cls, work_dir: Path) -> 'DemoPaths':
+        """Paths of the artefacts under ``work_dir``."""
+        w = Path(work_dir)
+        return cls(w / 'scene', w / 'map.liteloc', w / 'bag', w / 'results.json', w / 'plots')
+
+
+def prepare_map(work_dir: Path, conf: DemoConf = CONFS['demo'], force: bool = False) -> DemoPaths:
+    """
+    Generate the synthetic scene and build its map (steps 1 and 2), unless they exist.
+
+    :param work_dir: work directory (created).
+    :param conf: demo size.
+    :param force: redo both steps.
+    :return: the demo's paths.
+    """
+    from ..mapping import pipeline
+    from ..synthetic import generate_scene
+
+    paths = DemoPaths.of(work_dir)
+    Path(work_dir).mkdir(parents=True, exist_ok=True)
+    if force or not (paths.scene / 'TestSplit.txt').is_file():
+        t0 = time.monotonic()
+        generate_scene(paths.scene, seed=conf.seed, n_train=conf.n_train, n_test=conf.n_test,
+                       width=conf.width, height=conf.height)
+        logger.info('scene: %d train / %d test views of %dx%d in %.1f s', conf.n_train,
+                    conf.n_test, conf.width, conf.height, time.monotonic() - t0)
+    if force or not paths.map_file.is_file():
+        t0 = time.monotonic()
+        pipeline.main(map_conf(conf), paths.scene, paths.map_file, overwrite=force)
+        logger.info("map: preset '%s' in %.1f s -> %s", conf.map_preset,
+                    time.monotonic() - t0, paths.map_file)
+    return paths
+
+
+def run(work_dir: Path, conf: DemoConf = CONFS['demo'], force: bool = False,
+        node_params: Sequence[str] = (), storage: str = 'mcap') -> Dict[str, Any]:
+    """
+    Run the four demo steps.
+
+    :param work_dir: work directory; outputs that exist are reused unless ``force``.
+    :param conf: demo size.
+    :param force: redo every step.
+    :param node_params: extra ``name:=value`` parameters for the node.
+    :param storage: bag storage.
+    :return: the replay-eval summary.
+    """
+    paths = prepare_map(work_dir, conf, force)
+    if force and paths.bag.exists():
+        shutil.rmtree(paths.bag)
+    if not paths.bag.exists():
+        from_dataset(paths.scene, paths.bag, storage=storage, split='test', rate=conf.rate)
+    summary = replay_eval(paths.bag, paths.map_file, out=paths.results, plots=paths.plots,
+                          node_params=node_params)
+    summary['demo'] = asdict(conf)
+    paths.results.write_text(json.dumps(summary, indent=2, default=float))
+    return summary
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """
+    Run ``liteloc-demo``.
+
+    :param argv: arguments after the program name (default ``sys.argv[1:]``).
+    :return: exit status (0 when every frame was replayed and the node stopped cleanly).
+    """
+    parser = argparse.ArgumentParser(prog='liteloc-demo', description=__doc__.split('\n\n')[0])
+    parser.add_argument('--work-dir', type=Path, default=Path('liteloc_demo'),
+                        help='where the scene, map, bag and results go (default ./liteloc_demo)')
+    parser.add_argument('--size', choices=sorted(CONFS), default='demo', help='demo size')
+    parser.add_argument('--force', action='store_true', help='redo every step')
+    parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                        help='extra node parameter (repeatable)')
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format='[%(levelname)s] %(name)s: %(message)s')
+    t0 = time.monotonic()
+    try:
+        summary = run(args.work_dir, CONFS[args.size], args.force, args.param)
+    except (OSError, ValueError, RuntimeError) as e:
+        logger.error('%s', e)
+        return 1
+    paths = DemoPaths.of(args.work_dir)
+    print(format_summary(summary))
+    print(f'results: {paths.results}; plots: {paths.plots}; '
+          f'total {time.monotonic() - t0:.0f} s')
+    return 0 if summary['node_exit_status'] == 0 and summary['frames_sent'] else 1
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
