@@ -1,0 +1,267 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+``liteloc-map``: build a LiteLoc map file from a posed image dataset.
+
+Chains the stages of :mod:`liteloc_ros.mapping` (descriptors -> initial points -> field
+training -> landmarks -> detector) in a work directory (default ``<out>.work/``; every stage
+reuses its output there unless ``overwrite``) and writes the map with
+:func:`liteloc_ros.mapfile.save_map`. Presets (:data:`confs`):
+
+- ``'indoor'``: 7-Scenes-like RGB-D scenes (depth initialisation, 4,000 steps).
+- ``'outdoor'``: Strecha / Cambridge (triangulated or SfM initialisation, gradient threshold
+  4e-4 as STDLoc outdoors, 3,000 steps).
+- ``'fast'``: a few hundred steps and small caps, for tests and smoke runs.
+
+Without ``--conf`` the preset follows the dataset format (``7scenes`` -> indoor, else outdoor).
+
+Example::
+
+    liteloc-map --dataset /data/7scenes/redkitchen --out /maps/redkitchen.liteloc
+"""
+
+import argparse
+from dataclasses import asdict, dataclass, field, replace
+import logging
+from pathlib import Path
+import resource
+import shutil
+import time
+from typing import Dict, List, Optional, Union
+
+import numpy as np
+import torch
+
+from . import descriptors, init_points, landmarks, train, train_detector
+from .descriptors import DescriptorConf
+from .init_points import InitConf
+from .landmarks import LandmarkConf
+from .train import TrainConf
+from .train_detector import DetectorConf
+from .. import mapfile
+from ..datasets import load_dataset
+
+logger = logging.getLogger(__name__)
+
+PathLike = Union[str, Path]
+MAP_CONVENTIONS = {
+    'pose': 'T_cw world-to-camera 4x4 (docs/conventions.md)',
+    'camera_axes': 'opencv (x right, y down, z forward)',
+    'quaternion': 'wxyz',
+    'pixel_centre': '+0.5',
+    'units': 'metres',
+}
+
+
+@dataclass
+class MapConf:
+    """
+    All settings of one mapping run.
+
+    :param name: preset name (recorded in the map).
+    :param descriptors: stage 1.
+    :param init: stage 2.
+    :param train: stage 3.
+    :param landmarks: stage 4.
+    :param detector: stage 5.
+    :param half_features: store the features as float16 in the map file.
+    """
+
+    name: str = 'indoor'
+    descriptors: DescriptorConf = field(default_factory=DescriptorConf)
+    init: InitConf = field(default_factory=InitConf)
+    train: TrainConf = field(default_factory=TrainConf)
+    landmarks: LandmarkConf = field(default_factory=LandmarkConf)
+    detector: DetectorConf = field(default_factory=DetectorConf)
+    half_features: bool = True
+
+
+def _indoor() -> MapConf:
+    return MapConf(name='indoor',
+                   init=InitConf(source='auto', max_points=40000),
+                   train=TrainConf(steps=4000, grad_threshold=6e-5, max_gaussians=70000))
+
+
+def _outdoor() -> MapConf:
+    return MapConf(name='outdoor',
+                   init=InitConf(source='auto', max_points=40000),
+                   train=TrainConf(steps=3000, grad_threshold=1.2e-4, max_gaussians=70000))
+
+
+def _fast() -> MapConf:
+    return MapConf(name='fast',
+                   init=InitConf(max_points=8000, depth_frame_step=2),
+                   train=TrainConf(steps=300, densify_start=100, densify_every=50,
+                                   max_gaussians=15000, checkpoint_every=100),
+                   landmarks=LandmarkConf(num_anchors=2048, max_views=40),
+                   detector=DetectorConf(steps=150, max_views=40))
+
+
+#: Named presets (hloc style): name -> factory of a fresh :class:`MapConf`.
+confs = {'indoor': _indoor, 'outdoor': _outdoor, 'fast': _fast}
+
+
+def get_conf(name: str) -> MapConf:
+    """Return a fresh copy of a named preset."""
+    if name not in confs:
+        raise ValueError(f'unknown mapping preset {name!r}; choose from {sorted(confs)}')
+    return confs[name]()
+
+
+def with_overrides(conf: MapConf, backbone: Optional[str] = None,
+                   weights: Optional[str] = None, steps: Optional[int] = None,
+                   device: Optional[str] = None) -> MapConf:
+    """
+    Apply command-line overrides to a copy of ``conf`` (None keeps a value).
+
+    :param conf: base settings.
+    :param backbone: descriptor backbone.
+    :param weights: descriptor weights file.
+    :param steps: field training steps.
+    :param device: torch device of every stage.
+    :return: the new settings.
+    """
+    d = conf.descriptors
+    d = replace(d, backbone=backbone or d.backbone,
+                weights=str(weights) if weights is not None else d.weights)
+    t = conf.train if steps is None else replace(conf.train, steps=int(steps))
+    lm, det = conf.landmarks, conf.detector
+    if device is not None:
+        d, t = replace(d, device=device), replace(t, device=device)
+        lm, det = replace(lm, device=device), replace(det, device=device)
+    return replace(conf, descriptors=d, train=t, landmarks=lm, detector=det)
+
+
+def _bounds(means: np.ndarray) -> Dict[str, List[float]]:
+    return {'min': means.min(0).tolist(), 'max': means.max(0).tolist(),
+            'p01': np.percentile(means, 1, axis=0).tolist(),
+            'p99': np.percentile(means, 99, axis=0).tolist()}
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process (MiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
+         dataset_format: str = 'auto', work_dir: Optional[PathLike] = None,
+         overwrite: bool = False) -> Path:
+    """
+    Build a map file.
+
+    :param conf: settings (e.g. ``get_conf('indoor')``).
+    :param dataset_path: dataset root.
+    :param out_path: map file to write.
+    :param dataset_format: dataset format or ``'auto'``.
+    :param work_dir: intermediate results (default ``<out_path>.work``).
+    :param overwrite: recompute every stage and replace an existing map file.
+    :return: ``out_path``.
+    """
+    out_path = Path(out_path)
+    if out_path.exists() and not overwrite:
+        logger.info('map %s exists; pass overwrite to rebuild it', out_path)
+        return out_path
+    work = Path(work_dir) if work_dir is not None else out_path.with_name(out_path.name + '.work')
+    work.mkdir(parents=True, exist_ok=True)
+    logger.info('mapping %s -> %s (preset %s, work dir %s)', dataset_path, out_path, conf.name,
+                work)
+    ds = load_dataset(dataset_path, dataset_format)
+    times = {}
+    t = time.perf_counter()
+    desc_dir = descriptors.main(conf.descriptors, ds, work / 'descriptors', overwrite)
+    times['descriptors'] = time.perf_counter() - t
+    t = time.perf_counter()
+    init_path = init_points.main(conf.init, ds, desc_dir, work, overwrite)
+    times['init'] = time.perf_counter() - t
+    t = time.perf_counter()
+    field_path = train.main(conf.train, ds, desc_dir, init_path, work / 'train', overwrite)
+    times['train'] = time.perf_counter() - t
+    t = time.perf_counter()
+    lm_path = landmarks.main(conf.landmarks, ds, desc_dir, field_path, work, overwrite)
+    times['landmarks'] = time.perf_counter() - t
+    t = time.perf_counter()
+    det_path = train_detector.main(conf.detector, ds, desc_dir, field_path, lm_path, work,
+                                   overwrite)
+    times['detector'] = time.perf_counter() - t
+
+    gfield = train.load_field(field_path)
+    cache = descriptors.DescriptorCache(desc_dir)
+    summary = train.summary(work / 'train')
+    summary.pop('losses', None)
+    meta = {
+        'backbone': cache.backbone,
+        'conventions': MAP_CONVENTIONS,
+        'bounds': _bounds(gfield.means.numpy()),
+        'preset': conf.name,
+        'conf': asdict(conf),
+        'dataset': {'path': str(Path(dataset_path).resolve()), 'format': ds.format,
+                    'train_frames': len(ds.split('train'))},
+        'detector': {'upsample': conf.detector.upsample,
+                     'stride': cache.backbone['stride'] / conf.detector.upsample},
+        'training': dict(summary, num_gaussians=gfield.num,
+                         num_landmarks=int(landmarks.load(lm_path).numel()),
+                         phase_s=times),
+    }
+    m = mapfile.LiteLocMap(field=gfield, landmark_ids=landmarks.load(lm_path).long(),
+                           detector_state=train_detector.load(det_path), meta=meta)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(out_path.name + '.tmp')
+    mapfile.save_map(tmp, m, half_features=conf.half_features)
+    shutil.move(str(tmp), str(out_path))
+    logger.info('map %s: %d Gaussians, %d landmarks, %.1f MB, phases %s, peak RSS %.0f MiB',
+                out_path, gfield.num, m.landmark_ids.numel(), out_path.stat().st_size / 1e6,
+                {k: round(v, 1) for k, v in times.items()}, peak_rss_mb())
+    return out_path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Argument parser of ``liteloc-map``."""
+    p = argparse.ArgumentParser(prog='liteloc-map', description='Build a LiteLoc map file.')
+    p.add_argument('--dataset', type=Path, required=True, help='dataset root directory')
+    p.add_argument('--format', default='auto',
+                   choices=['auto', '7scenes', 'colmap', 'cambridge', 'nerf'])
+    p.add_argument('--out', type=Path, required=True, help='map file to write')
+    p.add_argument('--conf', default=None, choices=sorted(confs),
+                   help='preset (default: indoor for 7scenes, outdoor otherwise)')
+    p.add_argument('--backbone', default=None, choices=['xfeat', 'superpoint'])
+    p.add_argument('--weights', default=None, help='descriptor weights file')
+    p.add_argument('--steps', type=int, default=None, help='field training steps')
+    p.add_argument('--device', default=None, choices=['cpu', 'cuda'])
+    p.add_argument('--work-dir', type=Path, default=None, help='intermediate results')
+    p.add_argument('--overwrite', action='store_true', help='recompute every stage')
+    p.add_argument('--log-level', default='INFO')
+    return p
+
+
+def cli(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``liteloc-map``."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format='%(asctime)s %(levelname)s %(name)s: %(message)s')
+    name = args.conf
+    if name is None:
+        from ..datasets.base import detect_format
+        fmt = args.format if args.format != 'auto' else detect_format(args.dataset)
+        name = 'indoor' if fmt == '7scenes' else 'outdoor'
+    conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps, args.device)
+    if conf.train.device == 'cuda' and not torch.cuda.is_available():
+        raise SystemExit('liteloc-map: --device cuda but CUDA is not available')
+    main(conf, args.dataset, args.out, dataset_format=args.format, work_dir=args.work_dir,
+         overwrite=args.overwrite)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(cli())

@@ -1,0 +1,395 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Mapping stage 3: optimise the colour-free feature field against the descriptor maps.
+
+Each step renders one training view (seeded order, a new permutation every epoch) at the
+descriptor resolution (1/8 of the network input, e.g. 80x60 for 640x480: this is what makes
+2-core CPU training feasible) and minimises ``L1(F_gt - F)`` between the descriptor map and the
+rendered L2-normalised feature map, plus optionally ``depth_weight * L1`` between rendered and
+measured depth where the dataset has depth. Adam with one optimizer per parameter group
+(features ``lr_features = 1e-3`` as in LiteLoc; positions ``lr_means`` times the scene extent,
+decayed exponentially to 1 % as 3DGS). Adaptive density control comes from
+:mod:`liteloc_ros.strategy`, driven by the feature loss, capped at ``max_gaussians``.
+
+Resumable: every ``checkpoint_every`` steps the parameters, the Adam moments and the strategy
+state are written to ``checkpoint.safetensors`` and the step, losses and timings to
+``checkpoint.json``; a rerun continues from there. Each step seeds torch with
+``(seed, step)``, so a resumed run takes the same random decisions. Output:
+``field.safetensors`` (the :class:`~liteloc_ros.field.GaussianField` tensors) and
+``train.json`` (summary).
+"""
+
+import argparse
+from dataclasses import asdict, dataclass
+import json
+import logging
+import math
+from pathlib import Path
+import time
+from typing import Dict, List, Optional, Union
+
+import numpy as np
+from safetensors.torch import load_file, save_file
+import torch
+from tqdm import tqdm
+
+from . import init_points
+from .descriptors import DescriptorCache
+from ..camera import Camera
+from ..datasets import Dataset, Frame, load_dataset, read_depth
+from ..field import GaussianField, PARAM_NAMES
+from ..geometry import camera_center
+from ..render import render
+
+logger = logging.getLogger(__name__)
+
+PathLike = Union[str, Path]
+
+
+@dataclass
+class TrainConf:
+    """
+    Field optimisation.
+
+    :param steps: optimisation steps (one view each).
+    :param lr_means: position learning rate, times the scene extent (decays to 1 %).
+    :param lr_quats: rotation learning rate.
+    :param lr_scales: log-scale learning rate.
+    :param lr_opacity: opacity-logit learning rate.
+    :param lr_features: feature learning rate (LiteLoc: 1e-3).
+    :param init_opacity: initial opacity of every Gaussian.
+    :param depth_weight: weight of the depth L1 term (0 disables; needs dataset depth).
+    :param densify: run adaptive density control.
+    :param densify_start: first step of densification.
+    :param densify_stop: last step of densification (fraction of ``steps`` when <= 1).
+    :param densify_every: densification period in steps.
+    :param grad_threshold: image-plane gradient threshold for densification.
+    :param reset_every: opacity reset period in steps (0 disables).
+    :param prune_opacity: prune Gaussians below this opacity.
+    :param max_gaussians: cap on the number of Gaussians.
+    :param checkpoint_every: checkpoint period in steps (0 disables).
+    :param seed: random seed.
+    :param device: torch device.
+    :param backend: renderer backend (``'auto'``, ``'torch'``, ``'numba'``, ``'gsplat'``).
+    """
+
+    steps: int = 4000
+    lr_means: float = 1.6e-4
+    lr_quats: float = 1e-3
+    lr_scales: float = 5e-3
+    lr_opacity: float = 5e-2
+    lr_features: float = 1e-3
+    init_opacity: float = 0.1
+    depth_weight: float = 0.0
+    densify: bool = True
+    densify_start: int = 300
+    densify_stop: float = 0.6
+    densify_every: int = 100
+    grad_threshold: float = 2e-4
+    reset_every: int = 0
+    prune_opacity: float = 0.005
+    max_gaussians: int = 70000
+    checkpoint_every: int = 500
+    seed: int = 0
+    device: str = 'cpu'
+    backend: str = 'auto'
+
+
+@dataclass
+class View:
+    """One training view at the descriptor resolution."""
+
+    name: str
+    camera: Camera
+    T_cw: np.ndarray
+    desc: torch.Tensor                    # [h, w, D] float16
+    depth: Optional[torch.Tensor] = None  # [h, w] metres, 0 = invalid
+
+
+def grid_depth(frame: Frame, cam: Camera) -> Optional[np.ndarray]:
+    """
+    Measured depth of a frame resampled onto the grid camera ``cam`` (nearest surface wins).
+
+    Depth that is not registered to colour is lifted with the depth camera's intrinsics and
+    reprojected (same pose) into ``cam``.
+
+    :return: ``[h, w]`` float32 metres, 0 where no measurement falls, or None without depth.
+    """
+    depth = read_depth(frame)
+    if depth is None:
+        return None
+    dcam = frame.depth_camera or frame.camera
+    if (depth.shape[1], depth.shape[0]) != dcam.size:
+        dcam = dcam.scaled(depth.shape[1], depth.shape[0])
+    ii, jj = np.nonzero(depth > 0)
+    X = dcam.unproject(np.stack([jj + 0.5, ii + 0.5], 1), depth[ii, jj])
+    uv, valid = cam.project(X)
+    u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+    valid &= (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    out = np.full(cam.height * cam.width, np.inf, dtype=np.float32)
+    np.minimum.at(out, v[valid] * cam.width + u[valid], X[valid, 2].astype(np.float32))
+    out[~np.isfinite(out)] = 0.0
+    return out.reshape(cam.height, cam.width)
+
+
+def load_views(frames: List[Frame], cache: DescriptorCache, with_depth: bool) -> List[View]:
+    """Training views with their descriptor maps (and depth when asked and present)."""
+    views = []
+    for f in tqdm(frames, desc='load views', unit='view', disable=len(frames) < 50):
+        cam = cache.grid_camera(f)
+        desc = cache.load(f.name, torch.float16).permute(1, 2, 0).contiguous()
+        depth = grid_depth(f, cam) if with_depth else None
+        views.append(View(f.name, cam, f.T_cw, desc,
+                          None if depth is None else torch.from_numpy(depth)))
+    return views
+
+
+def scene_extent(frames: List[Frame]) -> float:
+    """3DGS scene scale: 1.1 x the largest camera-centre distance from their mean."""
+    c = np.stack([camera_center(f.T_cw) for f in frames])
+    return float(max(1.1 * np.max(np.linalg.norm(c - c.mean(0), axis=1)), 1e-2))
+
+
+class Trainer:
+    """
+    State of one optimisation run (parameters, optimizers, strategy).
+
+    :param conf: settings.
+    :param field: initial field.
+    :param extent: scene extent (metres) for the position learning rate.
+    """
+
+    def __init__(self, conf: TrainConf, field: GaussianField, extent: float):
+        self.conf = conf
+        self.extent = extent
+        self.device = torch.device(conf.device)
+        self.gfield = GaussianField(**{
+            k: torch.nn.Parameter(v.detach().to(self.device, torch.float32).contiguous())
+            for k, v in field.tensors().items()})
+        lrs = self.base_lrs()
+        self.optimizers = {k: torch.optim.Adam([{'params': [p], 'lr': lrs[k], 'name': k}],
+                                               eps=1e-15)
+                           for k, p in self.gfield.tensors().items()}
+        self.strategy, self.strategy_state = self._make_strategy()
+        self.step = 0
+
+    def base_lrs(self) -> Dict[str, float]:
+        """Return the initial learning rate per parameter name."""
+        c = self.conf
+        return {'means': c.lr_means * self.extent, 'quats': c.lr_quats,
+                'log_scales': c.lr_scales, 'opacity_logits': c.lr_opacity,
+                'features': c.lr_features}
+
+    def _make_strategy(self):
+        c = self.conf
+        if not c.densify:
+            return None, None
+        from .. import strategy as strategy_mod
+        stop = int(c.densify_stop * c.steps) if c.densify_stop <= 1 else int(c.densify_stop)
+        strat = strategy_mod.DefaultStrategy(
+            grow_grad2d=c.grad_threshold, prune_opa=c.prune_opacity,
+            refine_start_iter=c.densify_start, refine_stop_iter=stop,
+            refine_every=c.densify_every,
+            reset_every=max(c.reset_every, 0), max_gaussians=c.max_gaussians, seed=c.seed)
+        return strat, strat.initialize_state(scene_scale=self.extent)
+
+    def set_lr(self) -> None:
+        """Exponential decay of the position learning rate to 1 % at the last step."""
+        frac = min(self.step / max(self.conf.steps, 1), 1.0)
+        lr = self.base_lrs()['means'] * math.exp(frac * math.log(0.01))
+        for g in self.optimizers['means'].param_groups:
+            g['lr'] = lr
+
+    def train_step(self, view: View) -> Dict[str, float]:
+        """One render, loss, backward, optimizer and density-control step."""
+        torch.manual_seed(self.conf.seed * 1_000_003 + self.step)
+        self.set_lr()
+        f = self.gfield
+        cam = view.camera
+        out = render(f, cam.K, view.T_cw, cam.width, cam.height, backend=self.conf.backend)
+        gt = view.desc.to(self.device, torch.float32)
+        loss_f = (out.features - gt).abs().mean()
+        loss = loss_f
+        loss_d = torch.zeros(())
+        if self.conf.depth_weight > 0 and view.depth is not None:
+            d = view.depth.to(self.device)
+            m = (d > 0) & (out.alpha > 0.5)
+            if bool(m.any()):
+                loss_d = ((out.depth - d).abs() / d.clamp_min(0.1))[m].mean()
+                loss = loss + self.conf.depth_weight * loss_d
+        loss.backward()
+        if self.strategy is not None:
+            # reads the image-plane gradients before the optimizer step (strategy.py)
+            self.strategy.step_post_backward(f, self.optimizers, self.strategy_state,
+                                             self.step, out.info)
+        for opt in self.optimizers.values():
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+        self.step += 1
+        return {'loss': float(loss_f.detach()), 'depth_loss': float(loss_d.detach())}
+
+    def state_tensors(self) -> Dict[str, torch.Tensor]:
+        """Parameters, Adam moments and strategy state for a checkpoint."""
+        out = {}
+        for k, p in self.gfield.tensors().items():
+            out[f'param.{k}'] = p.detach().cpu().contiguous()
+            st = self.optimizers[k].state.get(p, {})
+            for s in ('exp_avg', 'exp_avg_sq', 'step'):
+                if s in st:
+                    out[f'adam.{k}.{s}'] = torch.as_tensor(st[s]).detach().cpu().contiguous()
+        for k, v in (self.strategy_state or {}).items():
+            if isinstance(v, torch.Tensor):
+                out[f'strategy.{k}'] = v.detach().cpu().contiguous()
+            elif isinstance(v, torch.Generator):
+                out[f'strategy_rng.{k}'] = v.get_state()
+        return out
+
+    def load_state_tensors(self, t: Dict[str, torch.Tensor], step: int) -> None:
+        """Restore :meth:`state_tensors` (shapes may differ from the initial field)."""
+        for k in PARAM_NAMES:
+            p = torch.nn.Parameter(t[f'param.{k}'].to(self.device))
+            setattr(self.gfield, k, p)
+            opt = self.optimizers[k]
+            opt.param_groups[0]['params'] = [p]
+            opt.state.clear()
+            if f'adam.{k}.exp_avg' in t:
+                opt.state[p] = {s: t[f'adam.{k}.{s}'].to(self.device)
+                                for s in ('exp_avg', 'exp_avg_sq') if f'adam.{k}.{s}' in t}
+                opt.state[p]['step'] = t[f'adam.{k}.step'].float().cpu()
+        if self.strategy_state is not None:
+            for k, v in list(self.strategy_state.items()):
+                if f'strategy.{k}' in t:
+                    self.strategy_state[k] = t[f'strategy.{k}'].to(self.device)
+                elif isinstance(v, torch.Generator) and f'strategy_rng.{k}' in t:
+                    v.set_state(t[f'strategy_rng.{k}'])
+        self.step = step
+
+
+def _save_checkpoint(trainer: Trainer, out_dir: Path, record: Dict) -> None:
+    tmp = out_dir / 'checkpoint.tmp'
+    save_file(trainer.state_tensors(), str(tmp))
+    tmp.replace(out_dir / 'checkpoint.safetensors')
+    (out_dir / 'checkpoint.json').write_text(json.dumps(dict(record, step=trainer.step)))
+
+
+def save_field(field: GaussianField, path: PathLike, meta: Optional[Dict[str, str]] = None):
+    """Write the tensors of a field to a safetensors file."""
+    save_file({k: v.detach().cpu().float().contiguous() for k, v in field.tensors().items()},
+              str(path), metadata=meta)
+
+
+def load_field(path: PathLike, device: str = 'cpu') -> GaussianField:
+    """Read a field written by :func:`save_field`."""
+    t = load_file(str(path), device=device)
+    return GaussianField(**{k: t[k] for k in PARAM_NAMES})
+
+
+def view_order(n: int, seed: int, step: int) -> int:
+    """Index of the view used at ``step``: a fresh seeded permutation every epoch."""
+    epoch, i = divmod(step, n)
+    return int(np.random.default_rng([seed, epoch]).permutation(n)[i])
+
+
+def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLike,
+         init_path: PathLike, export_dir: PathLike, overwrite: bool = False) -> Path:
+    """
+    Optimise the field.
+
+    :param conf: settings.
+    :param dataset: a dataset or its path.
+    :param descriptors: descriptor cache directory (stage 1).
+    :param init_path: ``init_points.safetensors`` (stage 2).
+    :param export_dir: output directory (checkpoints, field, summary).
+    :param overwrite: start again even if a result or a checkpoint exists.
+    :return: path of ``field.safetensors``.
+    """
+    logger.info('train conf: %s', asdict(conf))
+    out_dir = Path(export_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out = out_dir / 'field.safetensors'
+    if out.is_file() and not overwrite:
+        logger.info('train: reusing %s', out)
+        return out
+    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    cache = DescriptorCache(descriptors)
+    frames = ds.split('train')
+    t0 = time.perf_counter()
+    views = load_views(frames, cache, conf.depth_weight > 0)
+    t_load = time.perf_counter() - t0
+    means, feats = init_points.load(init_path)
+    field = GaussianField.from_points(means, feats.shape[1], init_opacity=conf.init_opacity,
+                                      features=feats, seed=conf.seed)
+    extent = scene_extent(frames)
+    trainer = Trainer(conf, field, extent)
+    record = {'losses': [], 'train_s': 0.0}
+    ckpt = out_dir / 'checkpoint.safetensors'
+    if ckpt.is_file() and not overwrite:
+        record = json.loads((out_dir / 'checkpoint.json').read_text())
+        trainer.load_state_tensors(load_file(str(ckpt)), int(record['step']))
+        logger.info('train: resuming from step %d (%s)', trainer.step, ckpt)
+    t1 = time.perf_counter()
+    ema = None
+    bar = tqdm(total=conf.steps, initial=trainer.step, desc='train', unit='step')
+    while trainer.step < conf.steps:
+        r = trainer.train_step(views[view_order(len(views), conf.seed, trainer.step)])
+        ema = r['loss'] if ema is None else 0.95 * ema + 0.05 * r['loss']
+        if trainer.step % 50 == 0:
+            record['losses'].append([trainer.step, ema, r['depth_loss']])
+            bar.set_postfix(loss=f'{ema:.4f}', n=trainer.gfield.num)
+        bar.update(1)
+        if conf.checkpoint_every > 0 and trainer.step % conf.checkpoint_every == 0 \
+                and trainer.step < conf.steps:
+            record['train_s'] += time.perf_counter() - t1
+            t1 = time.perf_counter()
+            _save_checkpoint(trainer, out_dir, record)
+    bar.close()
+    record['train_s'] += time.perf_counter() - t1
+    final = trainer.gfield.detach()
+    summary = {'steps': conf.steps, 'final_loss': ema if ema is not None else float('nan'),
+               'num_gaussians': final.num, 'num_init': int(means.shape[0]),
+               'scene_extent': extent, 'load_s': t_load, 'train_s': record['train_s'],
+               'losses': record['losses'], 'conf': asdict(conf)}
+    save_field(final, out, meta={'num': str(final.num)})
+    (out_dir / 'train.json').write_text(json.dumps(summary, indent=1))
+    for p in (ckpt, out_dir / 'checkpoint.json'):
+        p.unlink(missing_ok=True)
+    logger.info('train: %d steps, loss %.4f, %d Gaussians (from %d), %.1f s -> %s', conf.steps,
+                summary['final_loss'], final.num, means.shape[0], record['train_s'], out)
+    return out
+
+
+def summary(export_dir: PathLike) -> Dict:
+    """Read the ``train.json`` summary of a finished run."""
+    return json.loads((Path(export_dir) / 'train.json').read_text())
+
+
+def _parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description='Optimise a LiteLoc feature field.')
+    p.add_argument('--dataset', type=Path, required=True)
+    p.add_argument('--descriptors', type=Path, required=True)
+    p.add_argument('--init', type=Path, required=True)
+    p.add_argument('--export_dir', type=Path, required=True)
+    p.add_argument('--steps', type=int, default=TrainConf.steps)
+    p.add_argument('--device', default='cpu')
+    p.add_argument('--overwrite', action='store_true')
+    return p.parse_args(argv)
+
+
+if __name__ == '__main__':
+    logging.basicConfig(level=logging.INFO)
+    a = _parse_args()
+    main(TrainConf(steps=a.steps, device=a.device), a.dataset, a.descriptors, a.init,
+         a.export_dir, overwrite=a.overwrite)

@@ -1,0 +1,219 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Tests of the mapping stages and of ``liteloc-map`` end to end on a tiny synthetic scene."""
+
+from dataclasses import replace
+from pathlib import Path
+
+from liteloc_ros.datasets import load_dataset
+from liteloc_ros.detector import SceneDetector
+from liteloc_ros.field import GaussianField
+from liteloc_ros.mapfile import load_map
+from liteloc_ros.mapping import descriptors, init_points, pipeline, train
+from liteloc_ros.mapping.landmarks import visible_projections
+from liteloc_ros.render import render
+from liteloc_ros.synthetic import generate_scene
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+
+def _tiny_conf() -> pipeline.MapConf:
+    c = pipeline.get_conf('fast')
+    return replace(c, descriptors=replace(c.descriptors, long_side=160),
+                   train=replace(c.train, steps=150, densify_start=40, densify_every=40,
+                                 checkpoint_every=50, grad_threshold=2e-5),
+                   landmarks=replace(c.landmarks, num_anchors=1024, max_views=16),
+                   detector=replace(c.detector, steps=80, max_views=16))
+
+
+@pytest.fixture(scope='module')
+def mapped(tmp_path_factory):
+    root = tmp_path_factory.mktemp('scene')
+    generate_scene(root, seed=0, n_train=16, n_test=4, width=160, height=120)
+    out = tmp_path_factory.mktemp('map') / 'scene.liteloc'
+    conf = _tiny_conf()
+    pipeline.main(conf, root, out)
+    return root, out, conf
+
+
+def test_map_file_loads_with_meta(mapped):
+    _, out, conf = mapped
+    m = load_map(out)
+    assert m.meta['preset'] == 'fast'
+    assert m.meta['backbone'] == {'name': 'xfeat', 'dim': 64, 'stride': 8, 'long_side': 160}
+    tr = m.meta['training']
+    assert tr['steps'] == conf.train.steps and tr['num_gaussians'] == m.field.num
+    assert set(tr['phase_s']) == {'descriptors', 'init', 'train', 'landmarks', 'detector'}
+    assert np.isfinite(tr['final_loss'])
+    assert m.meta['detector']['stride'] == 4.0
+
+
+def test_rendered_features_match_training_descriptors(mapped):
+    root, out, _ = mapped
+    m = load_map(out)
+    field = m.field.to(dtype=torch.float32)
+    ds = load_dataset(root)
+    cache = descriptors.DescriptorCache(Path(str(out) + '.work') / 'descriptors' /
+                                        'xfeat-64d-160')
+    sims, cover = [], []
+    for frame in ds.split('train')[::3]:
+        cam = cache.grid_camera(frame)
+        with torch.no_grad():
+            r = render(field, cam.K, frame.T_cw, cam.width, cam.height)
+        gt = cache.load(frame.name).permute(1, 2, 0)
+        hit = r.alpha > 0.5
+        cover.append(float(hit.float().mean()))
+        sims.append(float((r.features * gt).sum(-1)[hit].mean()))
+    # measured here: 0.89 after 150 steps, 0.86 for the initial field (descriptor-initialised
+    # features), held-out views 0.87
+    assert np.mean(sims) > 0.8, sims
+    assert np.mean(cover) > 0.8, cover
+
+
+def test_landmarks_valid_and_detector_fires_near_them(mapped):
+    root, out, _ = mapped
+    m = load_map(out)
+    ids = m.landmark_ids
+    assert ids.dtype == torch.int64 and ids.numel() > 100
+    assert len(torch.unique(ids)) == ids.numel()
+    assert int(ids.min()) >= 0 and int(ids.max()) < m.field.num
+    det = SceneDetector.from_state_dict(m.detector_state)
+    ds = load_dataset(root)
+    cache = descriptors.DescriptorCache(Path(str(out) + '.work') / 'descriptors' /
+                                        'xfeat-64d-160')
+    field = m.field.to(dtype=torch.float32)
+    near, chance = [], []
+    for frame in ds.split('train')[::4]:
+        cam = cache.grid_camera(frame)
+        _, uv = visible_projections(field, cam, frame.T_cw, ids=ids)
+        uv_det, _, _ = det.detect(cache.load(frame.name), nms_radius=1, top_k=64)
+        uv_in = uv * 8.0                                   # grid pixels -> input pixels
+        d = torch.cdist(uv_det, uv_in).min(dim=1).values
+        rand = torch.rand(len(uv_det), 2) * torch.tensor([cam.width * 8.0, cam.height * 8.0])
+        near.append(float((d < 8).float().mean()))
+        chance.append(float((torch.cdist(rand, uv_in).min(dim=1).values < 8).float().mean()))
+    assert np.mean(near) > np.mean(chance) + 0.05, (near, chance)
+
+
+def test_stages_resume_from_their_outputs(mapped, caplog):
+    root, out, conf = mapped
+    caplog.set_level('INFO')
+    work = Path(str(out) + '.work')
+    desc_dir = descriptors.main(conf.descriptors, root, work / 'descriptors')
+    assert '0 computed, 16 cached' in caplog.text
+    assert init_points.main(conf.init, root, desc_dir, work) == work / 'init_points.safetensors'
+    assert 'init_points: reusing' in caplog.text
+    assert pipeline.main(conf, root, out) == out
+    assert 'exists' in caplog.text
+
+
+def test_training_resume_is_deterministic(mapped):
+    root, out, conf = mapped
+    work = Path(str(out) + '.work')
+    ds = load_dataset(root)
+    cache = descriptors.DescriptorCache(work / 'descriptors' / 'xfeat-64d-160')
+    frames = ds.split('train')
+    views = train.load_views(frames, cache, False)
+    means, feats = init_points.load(work / 'init_points.safetensors')
+    keep = torch.arange(0, len(means), 4)
+    c = replace(conf.train, steps=12, densify_start=3, densify_every=4, grad_threshold=1e-6,
+                max_gaussians=len(keep) + 200)
+
+    def fresh():
+        f = GaussianField.from_points(means[keep], 64, features=feats[keep])
+        return train.Trainer(c, f, train.scene_extent(frames))
+
+    def run(t, n):
+        for _ in range(n):
+            t.train_step(views[train.view_order(len(views), c.seed, t.step)])
+
+    a = fresh()
+    run(a, 12)
+    b = fresh()
+    run(b, 6)
+    state = b.state_tensors()
+    b2 = fresh()
+    b2.load_state_tensors(state, 6)
+    run(b2, 6)
+    assert a.gfield.num == b2.gfield.num > len(keep)
+    for k, v in a.gfield.tensors().items():
+        torch.testing.assert_close(v, b2.gfield.tensors()[k], msg=k)
+
+
+def test_voxel_downsample_caps_points_and_averages_features():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 1, size=(20000, 3))
+    feats = rng.normal(size=(20000, 8))
+    p, f, voxel = init_points.voxel_downsample(pts, feats, 1000)
+    assert len(p) <= 1000 and voxel > 0 and p.shape[1] == 3
+    np.testing.assert_allclose(np.linalg.norm(f, axis=1), 1.0, rtol=1e-5)
+    same, fs, v0 = init_points.voxel_downsample(pts[:10], feats[:10], 1000)
+    assert v0 == 0.0 and len(same) == 10
+
+
+def test_grid_camera_and_descriptor_sampling():
+    from liteloc_ros.camera import Camera
+    cam = descriptors.grid_camera(Camera.pinhole(640, 480, 525, 525, 320, 240), (640, 480))
+    assert cam.size == (80, 60)
+    np.testing.assert_allclose(cam.K[:2, 2], [40.0, 30.0])
+    desc = F.normalize(torch.randn(16, 6, 8), dim=0)
+    s = descriptors.sample_descriptors(desc, torch.tensor([[2.5, 3.5]]))   # centre of (3, 2)
+    torch.testing.assert_close(s[0], desc[:, 3, 2])
+
+
+def test_presets_and_overrides():
+    assert {'indoor', 'outdoor', 'fast'} <= set(pipeline.confs)
+    assert pipeline.get_conf('outdoor').train.grad_threshold == \
+        2 * pipeline.get_conf('indoor').train.grad_threshold
+    c = pipeline.with_overrides(pipeline.get_conf('indoor'), 'superpoint', '/w.pth', 7, 'cuda')
+    assert c.descriptors.backbone == 'superpoint' and c.descriptors.weights == '/w.pth'
+    assert c.train.steps == 7
+    assert {c.descriptors.device, c.train.device, c.landmarks.device, c.detector.device} == \
+        {'cuda'}
+    with pytest.raises(ValueError):
+        pipeline.get_conf('nope')
+
+
+def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
+    calls = {}
+
+    def fake_main(conf, dataset_path, out_path, dataset_format='auto', work_dir=None,
+                  overwrite=False):
+        calls.update(conf=conf, dataset=dataset_path, out=out_path, format=dataset_format,
+                     work_dir=work_dir, overwrite=overwrite)
+        return out_path
+
+    monkeypatch.setattr(pipeline, 'main', fake_main)
+    monkeypatch.setattr(torch.cuda, 'is_available', lambda: True)
+    w = tmp_path / 'sp.pth'
+    rc = pipeline.cli(['--dataset', str(tmp_path), '--format', 'colmap', '--out',
+                       str(tmp_path / 'x.liteloc'), '--conf', 'fast', '--backbone', 'superpoint',
+                       '--weights', str(w), '--steps', '123', '--device', 'cuda',
+                       '--work-dir', str(tmp_path / 'wd'), '--overwrite'])
+    assert rc == 0
+    c = calls['conf']
+    assert c.name == 'fast' and c.descriptors.backbone == 'superpoint'
+    assert c.descriptors.weights == str(w) and c.train.steps == 123
+    assert c.train.device == 'cuda' and c.detector.device == 'cuda'
+    assert calls['dataset'] == tmp_path and calls['out'] == tmp_path / 'x.liteloc'
+    assert calls['format'] == 'colmap' and calls['work_dir'] == tmp_path / 'wd'
+    assert calls['overwrite'] is True
+    # without --conf the preset follows the format
+    pipeline.cli(['--dataset', str(tmp_path), '--format', '7scenes', '--out', 'y.liteloc'])
+    assert calls['conf'].name == 'indoor' and calls['overwrite'] is False
+    pipeline.cli(['--dataset', str(tmp_path), '--format', 'cambridge', '--out', 'y.liteloc'])
+    assert calls['conf'].name == 'outdoor'
