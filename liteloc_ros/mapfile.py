@@ -137,6 +137,11 @@ def save_map(path: Union[str, Path], m: LiteLocMap, half_features: bool = False)
     os.close(fd)
     try:
         save_file(tensors, tmp, metadata=metadata)
+        # mkstemp creates the file private (0600); give it the permissions a plain open()
+        # would, so a map built by one user can be served by another (e.g. the ROS node).
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -65,6 +65,15 @@ def test_round_trip_renders_identically(tmp_path):
     assert not torch.equal(load_map(p).field.means, m.field.means)
 
 
+def test_saved_map_gets_umask_permissions(tmp_path):
+    umask = os.umask(0o022)
+    try:
+        p = save_map(tmp_path / 'scene.liteloc', make_map())
+    finally:
+        os.umask(umask)
+    assert os.stat(p).st_mode & 0o777 == 0o644      # readable by others, as open() would make
+
+
 def test_half_features(tmp_path):
     m = make_map(n=2000, dim=256)
     full = save_map(tmp_path / 'full.liteloc', m)
