@@ -27,22 +27,18 @@ Run: ``python bench/localize.py --map maps/redkitchen.liteloc
 
 import argparse
 import json
-import os
 from pathlib import Path
 import platform
 import sys
 import time
 
-# Before torch is imported (see liteloc_ros.localizer): no OpenMP spin-waiting.
-os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
-
-from liteloc_ros.datasets import load_dataset, read_image  # noqa: E402
-from liteloc_ros.evaluate import evaluate_frames, summarize  # noqa: E402
-from liteloc_ros.geometry import pose_error, recall  # noqa: E402
-from liteloc_ros.localizer import Localizer, LocalizerConfig  # noqa: E402
-from liteloc_ros.mapfile import load_map  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from liteloc_ros.datasets import load_dataset, read_image
+from liteloc_ros.evaluate import evaluate_frames, summarize
+from liteloc_ros.geometry import pose_error, recall
+from liteloc_ros.localizer import Localizer, LocalizerConfig
+from liteloc_ros.mapfile import load_map
+import numpy as np
+import torch
 
 VARIANTS = {
     'condensed_4': {'condense': True, 'dense_iters': 4},

@@ -32,7 +32,6 @@ from dataclasses import replace
 import json
 import logging
 import math
-import os
 from pathlib import Path
 import platform
 import sys
@@ -226,14 +225,9 @@ def cli(argv: Optional[Sequence[str]] = None) -> int:
     """
     Entry point of ``liteloc-eval``; prints the summary as JSON.
 
-    Sets ``OMP_WAIT_POLICY=PASSIVE`` (unless already set) before torch is first imported: on
-    2 cores, torch's and the numba renderer's OpenMP pools spinning against each other made
-    queries 3-4x slower (see :mod:`liteloc_ros.localizer`).
-
     :param argv: arguments (``sys.argv[1:]`` when None)
     :return: process exit code
     """
-    os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
     args = build_parser().parse_args(argv)
     from .localizer import LocalizerConfig
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,

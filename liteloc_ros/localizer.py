@@ -34,10 +34,10 @@ Pixel thresholds are given for a 640-pixel long side and scale with the working 
 
 Threads: the localizer never changes torch's thread count; set ``torch.set_num_threads`` in the
 caller (the ROS node, the evaluation CLI). Condensing with ``condense_backend='faiss'`` uses
-faiss' OpenMP threads, also left to the caller (``faiss.omp_set_num_threads``). Set
-``OMP_WAIT_POLICY=PASSIVE`` in the environment before torch is imported: measured here (2 cores,
-numba renderer), torch's and numba's OpenMP thread pools spin-waiting against each other made a
-query take 3-4x more CPU time (6.6 s against 1.8 s on a synthetic map); ``liteloc-eval`` sets it.
+faiss' OpenMP threads, also left to the caller (``faiss.omp_set_num_threads``). Importing
+``liteloc_ros`` sets ``OMP_WAIT_POLICY=PASSIVE`` unless it is already set (see its ``__init__``):
+torch's and numba's OpenMP pools spin-waiting against each other made a query take 3-4x more CPU
+time here.
 """
 
 from dataclasses import dataclass, field
