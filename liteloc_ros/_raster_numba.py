@@ -33,6 +33,26 @@ from torch import Tensor
 _BWD_CHUNK_ELEMS = 1 << 24
 
 
+@numba.njit(cache=True)
+def _gather_tile(means2d, conics, opac, isect_ids, s, n):  # pragma: no cover - compiled
+    """
+    Gather the ``n`` Gaussians of a tile's run starting at ``s`` into one local array.
+
+    Columns: centre (u, v), conic (a, b, c), and the power beyond which alpha < 1/255 (a cheap
+    reject before the exact test, with slack for round-off).
+    """
+    loc = np.empty((n, 6))
+    for k in range(n):
+        g = isect_ids[s + k]
+        loc[k, 0] = means2d[g, 0]
+        loc[k, 1] = means2d[g, 1]
+        loc[k, 2] = conics[g, 0]
+        loc[k, 3] = conics[g, 1]
+        loc[k, 4] = conics[g, 2]
+        loc[k, 5] = np.log(max(opac[g] / ALPHA_MIN, 1e-30)) + 1e-6
+    return loc
+
+
 @numba.njit(parallel=True, cache=True)
 def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
                     out, t_final, last):  # pragma: no cover - compiled
@@ -42,18 +62,8 @@ def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, he
         s, e = offsets[t], offsets[t + 1]
         if s == e:
             continue
-        # the tile's Gaussians, gathered once: centre, conic, and the power beyond which
-        # alpha < 1/255 (a cheap reject before the exact test; slack for round-off)
         n = e - s
-        loc = np.empty((n, 6))
-        for k in range(n):
-            g = isect_ids[s + k]
-            loc[k, 0] = means2d[g, 0]
-            loc[k, 1] = means2d[g, 1]
-            loc[k, 2] = conics[g, 0]
-            loc[k, 3] = conics[g, 1]
-            loc[k, 4] = conics[g, 2]
-            loc[k, 5] = np.log(max(opac[g] / ALPHA_MIN, 1e-30)) + 1e-6
+        loc = _gather_tile(means2d, conics, opac, isect_ids, s, n)
         acc = np.empty(n_ch)
         i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
         for i in range(i0, min(i0 + ts, height)):
@@ -100,15 +110,7 @@ def _backward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, h
         n = offsets[t + 1] - s
         if n == 0:
             continue
-        loc = np.empty((n, 6))
-        for k in range(n):
-            g = isect_ids[s + k]
-            loc[k, 0] = means2d[g, 0]
-            loc[k, 1] = means2d[g, 1]
-            loc[k, 2] = conics[g, 0]
-            loc[k, 3] = conics[g, 1]
-            loc[k, 4] = conics[g, 2]
-            loc[k, 5] = np.log(max(opac[g] / ALPHA_MIN, 1e-30)) + 1e-6
+        loc = _gather_tile(means2d, conics, opac, isect_ids, s, n)
         gpix = np.empty(n_ch)
         i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
         for i in range(i0, min(i0 + ts, height)):
