@@ -34,6 +34,15 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: Path) -> Path:
+    """Lay out, write ``fig`` as PNG at ``path`` (creating its folder) and close it."""
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    _pyplot().close(fig)
+    return path
+
+
 def error_cdf(t_err_cm: Sequence[float], r_err_deg: Sequence[float], path: PathLike,
               title: str = '') -> Path:
     """
@@ -66,11 +75,7 @@ def error_cdf(t_err_cm: Sequence[float], r_err_deg: Sequence[float], path: PathL
         ax.grid(True, alpha=0.3)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def trajectory_top_view(gt_centres: np.ndarray, est_centres: np.ndarray, path: PathLike,
@@ -117,8 +122,4 @@ def trajectory_top_view(gt_centres: np.ndarray, est_centres: np.ndarray, path: P
     ax.grid(True, alpha=0.3)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
