@@ -37,8 +37,9 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from ._stage import as_dataset
 from ..camera import Camera
-from ..datasets import Dataset, Frame, load_dataset, read_image
+from ..datasets import Dataset, Frame, read_image
 from ..features import DescriptorExtractor
 
 logger = logging.getLogger(__name__)
@@ -186,7 +187,7 @@ def main(conf: DescriptorConf, dataset: Union[Dataset, PathLike], export_dir: Pa
     :return: the cache directory (see :class:`DescriptorCache`).
     """
     logger.info('descriptors conf: %s', asdict(conf))
-    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    ds = as_dataset(dataset)
     ext = extractor or DescriptorExtractor(conf.backbone, conf.weights, conf.long_side,
                                            conf.device)
     out = cache_dir(conf, export_dir, ext.dim)

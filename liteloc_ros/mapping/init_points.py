@@ -34,7 +34,7 @@ smallest voxel that leaves at most ``max_points``. Output: ``init_points.safeten
 """
 
 import argparse
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 import logging
 from pathlib import Path
 import time
@@ -46,9 +46,10 @@ from safetensors.torch import load_file, save_file
 import torch
 from tqdm import tqdm
 
+from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache, sample_descriptors
 from ..camera import Camera
-from ..datasets import Dataset, Frame, load_dataset, read_depth, read_image
+from ..datasets import Dataset, Frame, read_depth, read_image
 from ..geometry import camera_center, invert_pose
 
 logger = logging.getLogger(__name__)
@@ -306,12 +307,10 @@ def main(conf: InitConf, dataset: Union[Dataset, PathLike], descriptors: PathLik
     :param overwrite: recompute an existing output.
     :return: path of ``init_points.safetensors``.
     """
-    logger.info('init_points conf: %s', asdict(conf))
     out = Path(export_dir) / 'init_points.safetensors'
-    if out.is_file() and not overwrite:
-        logger.info('init_points: reusing %s', out)
+    if reuse_output(logger, 'init_points', conf, out, overwrite):
         return out
-    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    ds = as_dataset(dataset)
     cache = DescriptorCache(descriptors)
     frames = ds.split('train')
     if not frames:

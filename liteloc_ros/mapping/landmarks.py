@@ -31,7 +31,7 @@ O(N + anchors x k), never an anchors x N matrix). Output: ``landmarks.safetensor
 """
 
 import argparse
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 import logging
 from pathlib import Path
 import time
@@ -43,9 +43,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache, sample_descriptors
 from .train import load_field
-from ..datasets import Dataset, Frame, load_dataset
+from ..datasets import Dataset, Frame
 from ..field import GaussianField
 from ..render import render
 
@@ -203,13 +204,11 @@ def main(conf: LandmarkConf, dataset: Union[Dataset, PathLike], descriptors: Pat
     :param overwrite: recompute an existing output.
     :return: path of ``landmarks.safetensors``.
     """
-    logger.info('landmarks conf: %s', asdict(conf))
     out = Path(export_dir) / 'landmarks.safetensors'
-    if out.is_file() and not overwrite:
-        logger.info('landmarks: reusing %s', out)
+    if reuse_output(logger, 'landmarks', conf, out, overwrite):
         return out
     t0 = time.perf_counter()
-    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    ds = as_dataset(dataset)
     cache = DescriptorCache(descriptors)
     field = load_field(field_path, conf.device)
     scores, counts = score_gaussians(field, ds.split('train'), cache, conf)

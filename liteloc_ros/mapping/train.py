@@ -47,9 +47,10 @@ import torch
 from tqdm import tqdm
 
 from . import init_points
+from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache
 from ..camera import Camera
-from ..datasets import Dataset, Frame, load_dataset, read_depth
+from ..datasets import Dataset, Frame, read_depth
 from ..field import GaussianField, PARAM_NAMES
 from ..geometry import camera_center
 from ..render import render
@@ -316,14 +317,12 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
     :param overwrite: start again even if a result or a checkpoint exists.
     :return: path of ``field.safetensors``.
     """
-    logger.info('train conf: %s', asdict(conf))
     out_dir = Path(export_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     out = out_dir / 'field.safetensors'
-    if out.is_file() and not overwrite:
-        logger.info('train: reusing %s', out)
+    if reuse_output(logger, 'train', conf, out, overwrite):
         return out
-    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    ds = as_dataset(dataset)
     cache = DescriptorCache(descriptors)
     frames = ds.split('train')
     t0 = time.perf_counter()

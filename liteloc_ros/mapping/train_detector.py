@@ -26,7 +26,7 @@ size. Output: ``detector.safetensors`` (state dict) with metadata, plus ``detect
 """
 
 import argparse
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 import json
 import logging
 from pathlib import Path
@@ -40,9 +40,10 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from . import landmarks as landmarks_mod
+from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache
 from .train import load_field
-from ..datasets import Dataset, load_dataset
+from ..datasets import Dataset
 from ..detector import detect, SceneDetector
 
 logger = logging.getLogger(__name__)
@@ -175,13 +176,11 @@ def main(conf: DetectorConf, dataset: Union[Dataset, PathLike], descriptors: Pat
     :param overwrite: retrain even if a result exists.
     :return: path of ``detector.safetensors``.
     """
-    logger.info('train_detector conf: %s', asdict(conf))
     out = Path(export_dir) / 'detector.safetensors'
-    if out.is_file() and not overwrite:
-        logger.info('train_detector: reusing %s', out)
+    if reuse_output(logger, 'train_detector', conf, out, overwrite):
         return out
     t0 = time.perf_counter()
-    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    ds = as_dataset(dataset)
     cache = DescriptorCache(descriptors)
     field = load_field(field_path, conf.device)
     ids = landmarks_mod.load(landmarks_path)
