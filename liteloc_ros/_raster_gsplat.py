@@ -25,7 +25,8 @@ from torch import Tensor
 import torch.nn.functional as F
 
 
-def render(field, K: Tensor, T_cw: Tensor, width: int, height: int, near: float, far: float):
+def render(field, K: Tensor, T_cw: Tensor, width: int, height: int, near: float, far: float,
+           eps2d: float):
     """
     Render with ``gsplat.rasterization`` (packed mode, expected depth).
 
@@ -36,16 +37,17 @@ def render(field, K: Tensor, T_cw: Tensor, width: int, height: int, near: float,
     :param height: image height H
     :param near: near plane
     :param far: far plane
+    :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
     :return: :class:`liteloc_ros.render.RenderOutput`
     """
     from gsplat import rasterization
 
-    from liteloc_ros.render import ALPHA_MIN, EPS2D, RenderInfo, RenderOutput
+    from liteloc_ros.render import ALPHA_MIN, RenderInfo, RenderOutput
     d = field.dim
     colors, alphas, meta = rasterization(
         field.means, field.quats, field.log_scales.exp(), field.opacity_logits.sigmoid(),
         F.normalize(field.features, dim=-1), T_cw[None], K[None], width, height,
-        near_plane=near, far_plane=far, eps2d=EPS2D, packed=True, render_mode='RGB+ED')
+        near_plane=near, far_plane=far, eps2d=eps2d, packed=True, render_mode='RGB+ED')
     out, alpha = colors[0], alphas[0, ..., 0]
     means2d = meta['means2d']
     if means2d.requires_grad:

@@ -460,10 +460,14 @@ class Localizer:
             return None, f'sparse PnP: {res.reason}', int(res.num_inliers)
         return (res.T_cw, p2d[res.inliers], p3d[res.inliers]), '', int(res.num_inliers)
 
-    def _render(self, T_cw, cam_render):
-        from .render import render
+    def _render(self, T_cw, cam_render, grid_width):
+        from .render import EPS2D, render
+        # The field was fitted to renders on the descriptor grid (1 / stride of the working
+        # image), dilation included: rendering k times finer needs a k^2 larger dilation to
+        # reproduce those renders rather than sharper, untrained ones.
+        k = cam_render.width / grid_width
         return render(self.field, cam_render.K, T_cw, cam_render.width, cam_render.height,
-                      backend=self.config.render_backend)
+                      backend=self.config.render_backend, eps2d=EPS2D * k * k)
 
     def _dense(self, desc, cam_w, T_start, px, times):
         """
@@ -493,7 +497,7 @@ class Localizer:
         centroids = None
         for it in range(cfg.dense_iters):
             with _Timer(times, 'render'):
-                out = self._render(T, cam_render)
+                out = self._render(T, cam_render, w)
             with _Timer(times, 'coarse_match'):
                 feats = out.features.float()
                 alpha = out.alpha.float()

@@ -40,7 +40,9 @@ logger = logging.getLogger(__name__)
 Backend = Literal['auto', 'torch', 'numba', 'gsplat']
 ArrayLike = Union[np.ndarray, Tensor]
 
-#: Low-pass dilation added to every 2D covariance (pixels^2), as in 3DGS.
+#: Low-pass dilation added to every 2D covariance (pixels^2), as in 3DGS. A field trained at
+#: one resolution and rendered at k times it must be rendered with ``eps2d = EPS2D * k^2`` to
+#: give the same (smoother) image: the dilation is part of what training fitted.
 EPS2D = 0.3
 #: Contributions with alpha below this are skipped (3DGS).
 ALPHA_MIN = _raster_torch.ALPHA_MIN
@@ -197,7 +199,7 @@ def _precull(p_cam: Tensor, log_scales: Tensor, intr: Tuple[float, float, float,
 
 
 def project(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
-            near: float, far: float):
+            near: float, far: float, eps2d: float = EPS2D):
     """
     Cull and EWA-project a field into one view (autograd for all Gaussian parameters).
 
@@ -208,6 +210,7 @@ def project(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: i
     :param height: image height H
     :param near: near plane (camera z, metres)
     :param far: far plane (camera z, metres)
+    :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
     :return: dict of the M visible Gaussians in depth order: ids, means2d [M, 2],
         conics [M, 3], opac [M], depths [M], ext [M, 2] (the half extents of the
         alpha >= 1/255 ellipse, detached)
@@ -231,7 +234,7 @@ def project(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: i
     M = quat_to_rotmat(field.quats[ids]) * torch.exp(field.log_scales[ids])[:, None, :]
     B = J @ (R @ M)                                           # [M, 2, 3]
     cov = B @ B.transpose(1, 2)
-    cxx, cxy, cyy = cov[:, 0, 0] + EPS2D, cov[:, 0, 1], cov[:, 1, 1] + EPS2D
+    cxx, cxy, cyy = cov[:, 0, 0] + eps2d, cov[:, 0, 1], cov[:, 1, 1] + eps2d
     det = cxx * cyy - cxy * cxy
     conics = torch.stack([cyy / det, -cxy / det, cxx / det], dim=-1)
     means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], dim=-1)
@@ -304,7 +307,8 @@ def _empty_output(field: GaussianField, width: int, height: int, backend: str,
 
 def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width: int,
            height: int, *, near: float = 0.01, far: float = 1000.0,
-           backend: Backend = 'auto', tile_size: Optional[int] = None) -> RenderOutput:
+           backend: Backend = 'auto', tile_size: Optional[int] = None,
+           eps2d: float = EPS2D) -> RenderOutput:
     """
     Render the feature map, expected depth and alpha of a Gaussian field in one view.
 
@@ -325,6 +329,8 @@ def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width:
     :param backend: 'auto' (gsplat on CUDA when installed, numba on CPU when installed,
         otherwise torch), 'torch', 'numba' or 'gsplat'
     :param tile_size: tile side in pixels (default per backend, :data:`TILE_SIZE`)
+    :param eps2d: low-pass dilation added to the 2D covariances, pixels^2 (:data:`EPS2D`;
+        scale it by ``k^2`` to render at ``k`` times the resolution the field was trained at)
     :return: features [H, W, D], depth [H, W], alpha [H, W] and :class:`RenderInfo`
     """
     width, height = int(width), int(height)
@@ -332,12 +338,14 @@ def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width:
         raise ValueError(f'image size must be positive, got {width}x{height}')
     if not 0 < near < far:
         raise ValueError(f'need 0 < near < far, got near={near}, far={far}')
+    if not (math.isfinite(eps2d) and eps2d >= 0):
+        raise ValueError(f'eps2d must be finite and >= 0, got {eps2d}')
     backend = _resolve_backend(backend, field.device)
     Kt = _as_tensor(K, (3, 3), 'K', field.means)
     T = _as_tensor(cam_from_world, (4, 4), 'cam_from_world', field.means)
     if backend == 'gsplat':
         from liteloc_ros import _raster_gsplat
-        return _raster_gsplat.render(field, Kt, T, width, height, near, far)
+        return _raster_gsplat.render(field, Kt, T, width, height, near, far, eps2d)
     ts = int(tile_size or TILE_SIZE[backend])
     needs_grad = torch.is_grad_enabled() and (
         T.requires_grad or any(v.requires_grad for v in field.tensors().values()))
@@ -347,9 +355,9 @@ def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width:
         proj = kernels.project(field.means, field.quats, field.log_scales,
                                field.opacity_logits, T[:3, :3], T[:3, 3],
                                [float(Kt[0, 0]), float(Kt[1, 1]), float(Kt[0, 2]),
-                                float(Kt[1, 2])], width, height, near, far, EPS2D)
+                                float(Kt[1, 2])], width, height, near, far, eps2d)
     else:
-        proj = project(field, Kt, T, width, height, near, far)
+        proj = project(field, Kt, T, width, height, near, far, eps2d)
     m = proj['ids'].shape[0]
     if m == 0:
         return _empty_output(field, width, height, backend, ts)

@@ -28,8 +28,9 @@ import pytest
 import torch
 
 CAM = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
-#: Accuracy bound of the end-to-end test with the mapping pipeline's 'fast' preset.
-MAX_T_CM, MAX_R_DEG = 5.0, 1.0
+#: Issue 5's accuracy bound of the end-to-end test (median over the test views), with the
+#: mapping pipeline's 'fast' preset.
+MAX_T_CM, MAX_R_DEG = 1.0, 0.5
 
 
 @pytest.fixture(scope='module')
@@ -123,25 +124,30 @@ def test_end_to_end_synthetic(synthetic_map):
     path, scene = synthetic_map
     loc = Localizer(path, LocalizerConfig())
     frames = load_dataset(scene).split('test')
+    errors = []
     for fr in frames:
         res = loc.localize(read_image(fr.image_path), fr.camera)
         assert res.success, res.reason
-        t_cm, r_deg = pose_error(res.T_cw, fr.T_cw)
-        # the fast mapping preset (300 steps, ~6k Gaussians) gives 1-4 cm here; the 1 cm
-        # target needs a fully trained map
-        assert t_cm < MAX_T_CM and r_deg < MAX_R_DEG, (fr.name, t_cm, r_deg)
+        errors.append(pose_error(res.T_cw, fr.T_cw))
         assert res.source == 'dense' and res.dense_inliers >= 50
         assert 0 < res.condensed_matches <= min(1024, res.dense_matches)
         assert res.covariance.shape == (6, 6)
         assert np.all(np.linalg.eigvalsh(res.covariance) >= 0)
         assert all(res.times[k] > 0 for k in ('descriptors', 'render', 'dense_pnp', 'total'))
+    t_cm, r_deg = np.median(errors, axis=0)
+    print('synthetic errors (cm, deg):', np.round(errors, 3).tolist())
+    assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG, errors
+    # no view is far off either
+    assert all(t < 2 * MAX_T_CM and r < 2 * MAX_R_DEG for t, r in errors), errors
     # a prior close to the truth (dense stage only) gives the same accuracy
     fr = frames[0]
     prior = make_pose(so3_exp([0.02, -0.01, 0.0]) @ fr.T_cw[:3, :3], fr.T_cw[:3, 3] + 0.05)
     res = Localizer(path, LocalizerConfig(prior_mode='always')).localize(
         read_image(fr.image_path), fr.camera, prior_T_cw=prior)
     assert res.success and res.source == 'prior' and res.times['sparse_matching'] == 0.0
-    assert pose_error(res.T_cw, fr.T_cw)[0] < MAX_T_CM
+    t_cm, r_deg = pose_error(res.T_cw, fr.T_cw)
+    print('synthetic error from a prior (cm, deg):', round(t_cm, 3), round(r_deg, 3))
+    assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG
 
 
 @pytest.mark.slow

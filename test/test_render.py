@@ -62,7 +62,7 @@ def make_field(n, dim, seed=0, dtype=torch.float64, z=(2.0, 5.0), spread=1.2,
         features=torch.randn(n, dim, generator=g, dtype=torch.float64)).to(dtype=dtype)
 
 
-def reference(field, K, T_cw, width, height, near=0.01, far=1000.0):
+def reference(field, K, T_cw, width, height, near=0.01, far=1000.0, eps2d=0.3):
     """Brute force: every pixel x every Gaussian, float64, autograd for the gradients."""
     K = torch.as_tensor(K, dtype=torch.float64)
     T = torch.as_tensor(T_cw, dtype=torch.float64)
@@ -91,7 +91,7 @@ def reference(field, K, T_cw, width, height, near=0.01, far=1000.0):
     J = torch.zeros(p.shape[0], 2, 3, dtype=torch.float64)
     J[:, 0, 0], J[:, 0, 2] = fx / z, -fx * tx / z ** 2
     J[:, 1, 1], J[:, 1, 2] = fy / z, -fy * ty / z ** 2
-    cov2 = J @ cov_cam @ J.transpose(1, 2) + 0.3 * torch.eye(2, dtype=torch.float64)
+    cov2 = J @ cov_cam @ J.transpose(1, 2) + eps2d * torch.eye(2, dtype=torch.float64)
     conic = torch.linalg.inv(cov2)
     mean2 = torch.stack([fx * x / z + cx, fy * y / z + cy], -1)
     opac = torch.sigmoid(field.opacity_logits[keep])
@@ -170,6 +170,37 @@ def test_matches_reference_float64(backend, tile_size):
     assert info.means2d.grad is not None and info.means2d.grad.shape == (info.means2d.shape)
     assert torch.all(info.depths[1:] >= info.depths[:-1])
     assert info.n_isect > 0 and info.radii.dtype == torch.int32
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_custom_dilation_matches_reference(backend):
+    field = make_field(80, 6, seed=21)
+    K, T = make_camera(32, 24), look_pose(-3.0, (0.02, 0.0, 0.05))
+    check_against_reference(field, K, T, 32, 24, backend, eps2d=2.7)
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_scaled_dilation_reproduces_the_coarse_render(backend):
+    # A field fitted at one resolution, rendered k times finer with eps2d * k^2, must give the
+    # coarse render back at the coarse pixel centres; the unscaled dilation gives a sharper,
+    # different image there (the localizer renders finer than the training grid).
+    field = make_field(150, 8, seed=5, dtype=torch.float32, log_scale=(-4.0, -3.0))
+    w, h, k = 24, 18, 4
+    K = make_camera(w, h)
+    Kf = K * np.array([[k], [k], [1.0]])
+    T = look_pose(2.0)
+    with torch.no_grad():
+        coarse = render(field, K, T, w, h, backend=backend)
+        errors = []
+        for eps2d in (0.3 * k * k, 0.3):
+            fine = render(field, Kf, T, w * k, h * k, backend=backend, eps2d=eps2d)
+            # a coarse pixel centre lies between the middle 2x2 fine pixels of its block
+            c = slice(k // 2 - 1, k // 2 + 1)
+            mid = fine.features.reshape(h, k, w, k, -1)[:, c, :, c].mean((1, 3))
+            hit = coarse.alpha > 0.5
+            cos = (torch.nn.functional.normalize(mid, dim=-1) * coarse.features).sum(-1)
+            errors.append(float((1 - cos[hit]).mean()))
+    assert errors[0] < 0.01 and errors[1] > 3 * errors[0], errors
 
 
 @pytest.mark.parametrize('backend', BACKENDS)
@@ -298,3 +329,5 @@ def test_bad_inputs():
         render(field, make_camera(8, 8), np.eye(4), 0, 8)
     with pytest.raises(ValueError):
         render(field, make_camera(8, 8), np.eye(4), 8, 8, backend='opengl')
+    with pytest.raises(ValueError):
+        render(field, make_camera(8, 8), np.eye(4), 8, 8, eps2d=float('nan'))

@@ -23,7 +23,8 @@ reuses its output there unless ``overwrite``) and writes the map with
 - ``'indoor'``: 7-Scenes-like RGB-D scenes (depth initialisation, 4,000 steps).
 - ``'outdoor'``: Strecha / Cambridge (triangulated or SfM initialisation, gradient threshold
   4e-4 as STDLoc outdoors, 3,000 steps).
-- ``'fast'``: a few hundred steps and small caps, for tests and smoke runs.
+- ``'fast'``: 2,000 steps and small caps (about 1.5 min for 30 views on 2 cores), for tests
+  and smoke runs.
 
 Without ``--conf`` the preset follows the dataset format (``7scenes`` -> indoor, else outdoor).
 
@@ -103,7 +104,7 @@ def _outdoor() -> MapConf:
 def _fast() -> MapConf:
     return MapConf(name='fast',
                    init=InitConf(max_points=8000, depth_frame_step=2),
-                   train=TrainConf(steps=300, densify_start=100, densify_every=50,
+                   train=TrainConf(steps=2000, densify_start=100, densify_every=50,
                                    max_gaussians=15000, checkpoint_every=100),
                    landmarks=LandmarkConf(num_anchors=2048, max_views=40),
                    detector=DetectorConf(steps=150, max_views=40))
