@@ -84,7 +84,10 @@ class LocalizerConfig:
     :param sparse_min_inlier_ratio: fewest sparse inliers as a fraction of the sparse matches
     :param dense_iters: dense refinement iterations (0: sparse only)
     :param render_downsample: the dense stage renders at ``1 / render_downsample`` of the
-        working resolution (1, 2, 4 or 8) and upsamples the features for fine matching
+        working resolution (1, 2, 4 or 8) and upsamples the features for fine matching.
+        4 (160x120 at 640x480, twice the descriptor grid) was as accurate as 2 or 1 on
+        redkitchen (0.98 vs 0.99 vs 1.12 cm median) at 0.55x the time of 2: the map, not
+        the fine resolution, sets the accuracy
     :param min_alpha: rendered pixels with a lower accumulated opacity are not matched
     :param coarse_temperature: dual-softmax temperature of the coarse matching
     :param coarse_min_confidence: confidence floor of the coarse matches
@@ -136,7 +139,7 @@ class LocalizerConfig:
     sparse_min_inliers: int = 30
     sparse_min_inlier_ratio: float = 0.05
     dense_iters: int = 4
-    render_downsample: int = 2
+    render_downsample: int = 4
     min_alpha: float = 0.05
     coarse_temperature: float = 0.1
     coarse_min_confidence: float = 0.0

@@ -20,7 +20,9 @@ training -> landmarks -> detector) in a work directory (default ``<out>.work/``;
 reuses its output there unless ``overwrite``) and writes the map with
 :func:`liteloc_ros.mapfile.save_map`. Presets (:data:`confs`):
 
-- ``'indoor'``: 7-Scenes-like RGB-D scenes (depth initialisation, 4,000 steps).
+- ``'indoor'``: 7-Scenes-like RGB-D scenes (depth initialisation, 8,000 steps: redkitchen
+  maps in about 26 min on 2 cores; 4,000 steps gave 1.16 cm / 0.44 deg instead of
+  0.98 cm / 0.37 deg).
 - ``'outdoor'``: Strecha / Cambridge (triangulated or SfM initialisation, gradient threshold
   4e-4 as STDLoc outdoors, 3,000 steps).
 - ``'fast'``: 2,000 steps and small caps (about 1.5 min for 30 views on 2 cores), for tests
@@ -92,7 +94,7 @@ class MapConf:
 def _indoor() -> MapConf:
     return MapConf(name='indoor',
                    init=InitConf(source='auto', max_points=40000),
-                   train=TrainConf(steps=4000, grad_threshold=6e-5, max_gaussians=70000))
+                   train=TrainConf(steps=8000, grad_threshold=6e-5, max_gaussians=70000))
 
 
 def _outdoor() -> MapConf:
