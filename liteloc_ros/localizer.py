@@ -86,8 +86,9 @@ class LocalizerConfig:
     :param render_downsample: the dense stage renders at ``1 / render_downsample`` of the
         working resolution (1, 2, 4 or 8) and upsamples the features for fine matching.
         4 (160x120 at 640x480, twice the descriptor grid) was as accurate as 2 or 1 on
-        redkitchen (0.98 vs 0.99 vs 1.12 cm median) at 0.55x the time of 2: the map, not
-        the fine resolution, sets the accuracy
+        redkitchen (medians 0.98 / 0.99 cm at 4 / 2 on 70 queries; 1.07 / 1.10 / 1.12 cm at
+        4 / 2 / 1 on 35 queries of an earlier map) at 0.55x the time of 2: the map, not the
+        fine resolution, sets the accuracy
     :param min_alpha: rendered pixels with a lower accumulated opacity are not matched
     :param coarse_temperature: dual-softmax temperature of the coarse matching
     :param coarse_min_confidence: confidence floor of the coarse matches
