@@ -23,10 +23,9 @@ Mapping (:func:`build`), from posed training images:
    distance among cameras whose optical axes differ by less than 60 degrees).
 2. Geometric verification with the KNOWN poses: Sampson distance to the epipolar geometry of
    the ground-truth relative pose below ``epipolar_px``.
-3. Tracks by union-find, triangulated by multi-view DLT in normalised coordinates with the
-   known poses; observations reprojecting worse than ``reproj_px`` are dropped and the point is
-   triangulated again; points need 2 observations, positive depth and a triangulation angle of
-   at least ``min_angle_deg``.
+3. Tracks by union-find, triangulated with the known poses by pycolmap's LO-RANSAC multi-view
+   triangulation (``estimate_triangulation``, reprojection error below ``reproj_px``); points
+   need 2 inlier images and a triangulation angle of at least ``min_angle_deg``.
 4. Retrieval without ground truth: a VLAD descriptor per image over a ``vlad_words`` RootSIFT
    codebook (faiss K-means), cosine similarity.
 
@@ -190,32 +189,6 @@ def _union_find_tracks(num_nodes: int, edges: np.ndarray) -> np.ndarray:
     return np.array([find(a) for a in range(num_nodes)])
 
 
-def triangulate_tracks(obs_xn: List[np.ndarray], obs_img: List[np.ndarray],
-                       poses: Sequence[np.ndarray]) -> np.ndarray:
-    """
-    Multi-view DLT of many tracks in normalised image coordinates.
-
-    :param obs_xn: per track, ``[L, 2]`` normalised observations.
-    :param obs_img: per track, ``[L]`` image indices into ``poses``.
-    :param poses: 4x4 ``T_cw`` of the images.
-    :return: ``[T, 3]`` points (NaN where the system is degenerate).
-    """
-    P = np.stack([T[:3] for T in poses])
-    out = np.full((len(obs_xn), 3), np.nan)
-    lengths = np.array([len(x) for x in obs_xn])
-    for L in np.unique(lengths):
-        ids = np.flatnonzero(lengths == L)
-        xn = np.stack([obs_xn[t] for t in ids])                 # [T, L, 2]
-        Pm = P[np.stack([obs_img[t] for t in ids])]             # [T, L, 3, 4]
-        A = np.concatenate([xn[..., 0:1] * Pm[:, :, 2] - Pm[:, :, 0],
-                            xn[..., 1:2] * Pm[:, :, 2] - Pm[:, :, 1]], axis=1)
-        A /= np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-12)
-        X = np.linalg.svd(A)[2][:, -1]
-        with np.errstate(divide='ignore', invalid='ignore'):
-            out[ids] = X[:, :3] / X[:, 3:]
-    return out
-
-
 def vlad(desc_rs: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     """Intra- and L2-normalised VLAD of RootSIFT descriptors (float32 ``[k * 128]``)."""
     k = len(centroids)
@@ -355,7 +328,7 @@ def build(frames: Sequence[Any], work_dir: Path, *, max_keypoints: int = 4000,
     order = nodes[np.argsort(labels[nodes], kind='stable')]
     _, starts = np.unique(labels[order], return_index=True)
     tracks = np.split(order, starts[1:])
-    points, kept_tracks = _triangulate_and_filter(tracks, node_img, node_kp, xns, images,
+    points, kept_tracks = _triangulate_and_filter(tracks, node_img, node_kp, uvs, images,
                                                   reproj_px, min_angle_deg)
 
     kp_uv, kp_desc, kp_point, new_offsets = [], [], [], [0]
@@ -392,45 +365,47 @@ def build(frames: Sequence[Any], work_dir: Path, *, max_keypoints: int = 4000,
     return SiftMap(path, data)
 
 
-def _triangulate_and_filter(tracks, node_img, node_kp, xns, images, reproj_px, min_angle_deg):
-    """Triangulate tracks twice (dropping bad observations in between); filter the points."""
-    poses = [im.T_cw for im in images]
-    focal = np.array([im.camera.K[0, 0] for im in images])
-    centres = np.stack([camera_center(T) for T in poses])
-    for _ in range(2):
-        tracks = [t for t in tracks if len(np.unique(node_img[t])) >= 2]
-        obs_xn = [np.stack([xns[node_img[n]][node_kp[n]] for n in t]) for t in tracks]
-        obs_img = [node_img[t] for t in tracks]
-        X = triangulate_tracks(obs_xn, obs_img, poses)
-        new_tracks = []
-        for t, xn, img, Xp in zip(tracks, obs_xn, obs_img, X):
-            if not np.all(np.isfinite(Xp)):
-                continue
-            Xc = np.einsum('lij,j->li', np.stack([poses[i][:3, :3] for i in img]), Xp) + \
-                np.stack([poses[i][:3, 3] for i in img])
-            with np.errstate(divide='ignore', invalid='ignore'):
-                err = np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xn, axis=1) * focal[img]
-            good = (Xc[:, 2] > 0) & (err < reproj_px)
-            # one observation per image: the best one
-            keep = []
-            for i in np.unique(img[good]):
-                cand = np.flatnonzero(good & (img == i))
-                keep.append(cand[np.argmin(err[cand])])
-            new_tracks.append(t[np.array(keep, dtype=np.int64)])
-        tracks = new_tracks
-    tracks = [t for t in tracks if len(t) >= 2]
-    obs_xn = [np.stack([xns[node_img[n]][node_kp[n]] for n in t]) for t in tracks]
-    X = triangulate_tracks(obs_xn, [node_img[t] for t in tracks], poses)
+def _triangulate_and_filter(tracks, node_img, node_kp, uvs, images, reproj_px, min_angle_deg):
+    """
+    Triangulate every track with pycolmap's LO-RANSAC multi-view triangulation.
+
+    Poses are the known ones; an observation is an inlier below ``reproj_px`` reprojection
+    error, a point needs two inlier images and a triangulation angle of ``min_angle_deg``, and
+    an image keeps its best-reprojecting inlier observation of the point.
+    """
+    import pycolmap
+    opts = pycolmap.EstimateTriangulationOptions()
+    opts.residual_type = pycolmap.TriangulationResidualType.REPROJECTION_ERROR
+    opts.ransac.max_error = float(reproj_px)
+    opts.ransac.random_seed = 0
+    opts.min_tri_angle = float(np.radians(min_angle_deg))
+    rigs = [pycolmap.Rigid3d(pycolmap.Rotation3d(im.T_cw[:3, :3]), im.T_cw[:3, 3])
+            for im in images]
+    cams = [pycolmap.Camera(model='PINHOLE', width=im.camera.width, height=im.camera.height,
+                            params=[im.camera.K[0, 0], im.camera.K[1, 1], im.camera.K[0, 2],
+                                    im.camera.K[1, 2]]) for im in images]
     points, kept = [], []
-    for t, Xp in zip(tracks, X):
-        if not np.all(np.isfinite(Xp)):
+    for t in tracks:
+        img = node_img[t]
+        if len(np.unique(img)) < 2:
             continue
-        rays = Xp - centres[node_img[t]]
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        cos = np.clip(rays @ rays.T, -1.0, 1.0)
-        if np.degrees(np.arccos(cos.min())) >= min_angle_deg:
-            points.append(Xp)
-            kept.append(t)
+        uv = np.stack([uvs[i][k] for i, k in zip(img, node_kp[t])]).astype(np.float64)
+        res = pycolmap.estimate_triangulation(uv, [rigs[i] for i in img], [cams[i] for i in img],
+                                              opts)
+        if res is None:
+            continue
+        X, inl = res['xyz'], np.asarray(res['inliers'], bool)
+        T = np.stack([images[i].T_cw for i in img])
+        Xc = np.einsum('lij,j->li', T[:, :3, :3], X) + T[:, :3, 3]
+        K = np.stack([images[i].camera.K for i in img])
+        with np.errstate(divide='ignore', invalid='ignore'):
+            proj = np.einsum('lij,lj->li', K, Xc)
+            err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - uv, axis=1)
+        keep = [c[np.argmin(err[c])] for i in np.unique(img[inl])
+                for c in [np.flatnonzero(inl & (img == i))]]
+        if len(keep) >= 2:
+            points.append(X)
+            kept.append(t[np.array(keep, dtype=np.int64)])
     return np.array(points).reshape(-1, 3), kept
 
 
