@@ -40,11 +40,11 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'localizer = liteloc_ros.node:main',
+            'localizer = liteloc_ros.ros.node:main',
             'liteloc-map = liteloc_ros.mapping.pipeline:cli',
-            'liteloc-eval = liteloc_ros.evaluate:cli',
-            'liteloc-bag = liteloc_ros.tools.bag:main',
-            'liteloc-demo = liteloc_ros.tools.demo:main',
+            'liteloc-eval = liteloc_ros.localization.evaluate:cli',
+            'liteloc-bag = liteloc_ros.ros.bag:main',
+            'liteloc-demo = liteloc_ros.ros.demo:main',
         ],
     },
 )

@@ -33,9 +33,9 @@ import sys
 import time
 
 from liteloc_ros.datasets import load_dataset, read_image
-from liteloc_ros.evaluate import evaluate_frames, summarize
+from liteloc_ros.localization.evaluate import evaluate_frames, summarize
 from liteloc_ros.geometry import pose_error, recall
-from liteloc_ros.localizer import Localizer, LocalizerConfig
+from liteloc_ros.localization.localizer import Localizer, LocalizerConfig
 from liteloc_ros.mapfile import load_map
 import numpy as np
 import torch

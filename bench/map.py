@@ -40,12 +40,12 @@ import time
 from typing import Dict, List, Optional
 
 from liteloc_ros.datasets import Frame, load_dataset, read_image
-from liteloc_ros.detector import SceneDetector
-from liteloc_ros.features import DescriptorExtractor
+from liteloc_ros.networks.detector import SceneDetector
+from liteloc_ros.networks.features import DescriptorExtractor
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.mapping.descriptors import grid_camera
-from liteloc_ros.render import render
+from liteloc_ros.gaussians.render import render
 import numpy as np
 import torch
 

@@ -17,7 +17,7 @@ Time and accuracy of the PnP-RANSAC backends on synthetic correspondences; print
 
 Each trial draws a random camera pose, pixels uniform over a 640x480 image, depths 1-5 m,
 1 px Gaussian pixel noise and a fraction of outliers (uniform random pixels). Every
-candidate runs through :func:`liteloc_ros.pnp.estimate_pose` on the same data.
+candidate runs through :func:`liteloc_ros.localization.pnp.estimate_pose` on the same data.
 
 Run: ``python bench/pnp.py [--trials 10] [--sizes 1024 20000] [--outliers 0.3]``.
 """
@@ -30,7 +30,7 @@ import time
 import cv2
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
-from liteloc_ros.pnp import estimate_pose
+from liteloc_ros.localization.pnp import estimate_pose
 import numpy as np
 import torch
 

@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-Benchmark of :func:`liteloc_ros.render.render` on synthetic room-like scenes.
+Benchmark of :func:`liteloc_ros.gaussians.render.render` on synthetic room-like scenes.
 
 Prints one JSON row per (N, D, resolution, backend):
 ``{N, D, width, height, backend, n_visible, n_isect, fwd_s, fwd_bwd_s, peak_rss_mb, ...}``.
@@ -56,7 +56,7 @@ def room_scene(n: int, dim: int, seed: int = 0):
     import numpy as np
     import torch
 
-    from liteloc_ros.field import GaussianField
+    from liteloc_ros.gaussians.gaussian_field import GaussianField
     g = torch.Generator().manual_seed(seed)
     f, w, h = 525.0, 640, 480
     z = 1.5 + 3.5 * torch.rand(n, generator=g) ** 0.7
@@ -77,7 +77,7 @@ def run_one(n: int, dim: int, width: int, height: int, backend: str, repeats: in
     """Time one configuration in this process."""
     import torch
 
-    from liteloc_ros.render import render
+    from liteloc_ros.gaussians.render import render
     torch.manual_seed(0)
     field, K, T = room_scene(n, dim)
     K = K.copy()

@@ -31,7 +31,7 @@ Mapping (:func:`build`), from posed training images:
 
 Localization (:meth:`SiftMap.localize`): SIFT on the query, the ``top_k`` most similar training
 images by VLAD, ratio-test matches to their triangulated keypoints, 2D-3D correspondences into
-:func:`liteloc_ros.pnp.estimate_pose`.
+:func:`liteloc_ros.localization.pnp.estimate_pose`.
 
 The map (3D points, per image the triangulated keypoints' uint8 SIFT descriptors, pixel
 positions and point ids, the VLAD codebook and image descriptors) is one ``.npz`` file;
@@ -57,7 +57,7 @@ import faiss
 from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import camera_center, pose_error, recall, skew
-from liteloc_ros.pnp import estimate_pose
+from liteloc_ros.localization.pnp import estimate_pose
 import numpy as np
 
 logger = logging.getLogger(__name__)

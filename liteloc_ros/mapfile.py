@@ -40,7 +40,7 @@ import struct
 import tempfile
 from typing import Any, Dict, Union
 
-from liteloc_ros.field import GaussianField
+from .gaussians.gaussian_field import GaussianField
 from safetensors import safe_open
 from safetensors.torch import save_file
 import torch

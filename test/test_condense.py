@@ -14,7 +14,7 @@
 
 """Tests of the K-means dense match condensing."""
 
-from liteloc_ros.condense import condense
+from liteloc_ros.localization.condense import condense
 import numpy as np
 import pytest
 

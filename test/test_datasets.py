@@ -20,8 +20,7 @@ import re
 
 import cv2
 from liteloc_ros.camera import Camera
-from liteloc_ros.datasets import (Dataset, DatasetError, Frame, load_dataset, read_depth,
-                                  read_image)
+from liteloc_ros.datasets import Dataset, DatasetError, Frame, load_dataset, read_depth, read_image
 from liteloc_ros.geometry import (camera_center, invert_pose, make_pose, quat_to_rotmat,
                                   rotmat_to_quat, so3_exp)
 import numpy as np

@@ -17,7 +17,7 @@
 import json
 import os
 
-from liteloc_ros.tools import demo
+from liteloc_ros.ros import demo
 import pytest
 
 

@@ -16,7 +16,7 @@
 
 import time
 
-from liteloc_ros.detector import detect, SceneDetector
+from liteloc_ros.networks.detector import detect, SceneDetector
 import pytest
 import torch
 

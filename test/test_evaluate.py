@@ -17,10 +17,10 @@
 import json
 import math
 
-from liteloc_ros import evaluate
+from liteloc_ros.localization import evaluate
 from liteloc_ros.geometry import make_pose
-from liteloc_ros.localizer import LocalizationResult, TIME_KEYS
-from liteloc_ros.synthetic import generate_scene
+from liteloc_ros.localization.localizer import LocalizationResult, TIME_KEYS
+from liteloc_ros.datasets.synthetic import generate_scene
 import numpy as np
 import pytest
 
@@ -84,7 +84,7 @@ class _FakeLocalizer:
 
 
 def test_main_writes_json_and_plots(monkeypatch, tmp_path):
-    from liteloc_ros import localizer
+    from liteloc_ros.localization import localizer
     from liteloc_ros.datasets import load_dataset
     root = generate_scene(tmp_path / 'scene', n_train=2, n_test=4, width=64, height=48)
     _FakeLocalizer.gt = [f.T_cw for f in load_dataset(root).split('test')]

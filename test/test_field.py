@@ -14,7 +14,7 @@
 
 """Tests of the colour-free Gaussian field container."""
 
-from liteloc_ros.field import GaussianField, knn_scale, PARAM_NAMES
+from liteloc_ros.gaussians.gaussian_field import GaussianField, knn_scale, PARAM_NAMES
 import numpy as np
 import pytest
 import torch

@@ -14,9 +14,9 @@
 
 """Tests of liteloc_ros.geometry: quaternions, SO(3), pose errors, recall, ROS poses."""
 
-from liteloc_ros.geometry import (camera_center, invert_pose, make_pose, pose_error,
-                                  pose_from_ros, pose_to_ros, project_to_so3, quat_to_rotmat,
-                                  recall, rotation_angle_deg, rotmat_to_quat, skew, so3_exp)
+from liteloc_ros.geometry import (camera_center, invert_pose, make_pose, pose_error, pose_from_ros,
+                                  pose_to_ros, project_to_so3, quat_to_rotmat, recall,
+                                  rotation_angle_deg, rotmat_to_quat, skew, so3_exp)
 import numpy as np
 import pytest
 

@@ -18,7 +18,7 @@ import resource
 import time
 
 from liteloc_ros.camera import Camera
-from liteloc_ros.field import GaussianField
+from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.mapping.landmarks import select_landmarks, visible_projections
 import numpy as np
 import torch

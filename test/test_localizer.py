@@ -17,12 +17,12 @@
 from types import SimpleNamespace
 
 from liteloc_ros.camera import Camera
-from liteloc_ros.detector import SceneDetector
-from liteloc_ros.features import DescriptorExtractor
-from liteloc_ros.field import GaussianField
+from liteloc_ros.networks.detector import SceneDetector
+from liteloc_ros.networks.features import DescriptorExtractor
+from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.geometry import make_pose, so3_exp
-from liteloc_ros.localizer import (LocalizationResult, Localizer, LocalizerConfig, TIME_KEYS,
-                                   validate_pose)
+from liteloc_ros.localization.localizer import (LocalizationResult, Localizer, LocalizerConfig,
+                                                TIME_KEYS, validate_pose)
 import numpy as np
 import pytest
 import torch
@@ -110,7 +110,7 @@ def test_prior_always_without_agreement_fails(random_map):
 def synthetic_map(tmp_path_factory):
     """Build a synthetic scene and its map with the mapping pipeline's fast preset, once."""
     from liteloc_ros.mapping import pipeline
-    from liteloc_ros.synthetic import generate_scene
+    from liteloc_ros.datasets.synthetic import generate_scene
     root = tmp_path_factory.mktemp('liteloc_scene')
     scene = generate_scene(root / 'scene', seed=0, n_train=30, n_test=3)
     path = pipeline.main(pipeline.get_conf('fast'), scene, root / 'scene.liteloc')

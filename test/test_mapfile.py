@@ -18,10 +18,9 @@ import json
 import os
 import pickle
 
-from liteloc_ros.field import GaussianField
-from liteloc_ros.mapfile import (FORMAT_VERSION, LiteLocMap, load_map, MapFormatError,
-                                 save_map)
-from liteloc_ros.render import render
+from liteloc_ros.gaussians.gaussian_field import GaussianField
+from liteloc_ros.mapfile import FORMAT_VERSION, LiteLocMap, load_map, MapFormatError, save_map
+from liteloc_ros.gaussians.render import render
 import numpy as np
 import pytest
 from safetensors import safe_open

@@ -18,13 +18,13 @@ from dataclasses import replace
 from pathlib import Path
 
 from liteloc_ros.datasets import load_dataset
-from liteloc_ros.detector import SceneDetector
-from liteloc_ros.field import GaussianField
+from liteloc_ros.networks.detector import SceneDetector
+from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import descriptors, init_points, pipeline, train
 from liteloc_ros.mapping.landmarks import visible_projections
-from liteloc_ros.render import render
-from liteloc_ros.synthetic import generate_scene
+from liteloc_ros.gaussians.render import render
+from liteloc_ros.datasets.synthetic import generate_scene
 import numpy as np
 import pytest
 import torch

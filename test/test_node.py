@@ -37,11 +37,11 @@ from liteloc_msgs.msg import LocalizationStatus
 from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
-from liteloc_ros.localizer import LocalizationResult
-from liteloc_ros.node import LatestSlot, LocalizerNode, PARAMETERS, StartupError
-from liteloc_ros.ros_convert import (camera_to_info, make_header, pose_from_msg, pose_to_msg,
+from liteloc_ros.localization.localizer import LocalizationResult
+from liteloc_ros.ros.node import LatestSlot, LocalizerNode, PARAMETERS, StartupError
+from liteloc_ros.ros.convert import (camera_to_info, make_header, pose_from_msg, pose_to_msg,
                                      rgb_to_image, stamp_to_ns)
-from liteloc_ros.tools import config_path, ros_environment, use_shm_profile
+from liteloc_ros.ros.environment import config_path, ros_environment, use_shm_profile
 import numpy as np
 import pytest
 import rclpy
@@ -341,7 +341,7 @@ def test_scripted_diagnostics(scripted):
 
 
 def test_scripted_runtime_parameters(scripted):
-    from liteloc_ros.localizer import LocalizerConfig
+    from liteloc_ros.localization.localizer import LocalizerConfig
     harness, loc, node = scripted()
     loc.config = LocalizerConfig()
     ok = node.set_parameters([Parameter('dense_iterations', value=2),
@@ -377,7 +377,7 @@ def real_map(request):
     ``LITELOC_TEST_MAP_DIR`` names a prepared ``liteloc-demo --size tiny`` work directory to
     use instead.
     """
-    from liteloc_ros.tools.demo import CONFS, prepare_map
+    from liteloc_ros.ros.demo import CONFS, prepare_map
     if os.environ.get('LITELOC_TEST_MAP_DIR'):
         return prepare_map(Path(os.environ['LITELOC_TEST_MAP_DIR']), CONFS['tiny'])
     key = hashlib.sha1()
@@ -397,7 +397,7 @@ def node_proc(real_map, tmp_path_factory):
     domain = next(DOMAINS)
     env = ros_environment()
     env['ROS_DOMAIN_ID'] = str(domain)
-    cmd = [sys.executable, '-m', 'liteloc_ros.node', '--ros-args', '--params-file', str(params),
+    cmd = [sys.executable, '-m', 'liteloc_ros.ros.node', '--ros-args', '--params-file', str(params),
            '-p', f'map:={real_map.map_file}', '-p', 'condense_k:=256']
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, env=env)
@@ -563,7 +563,7 @@ def test_missing_map_exits_nonzero(tmp_path, args, message):
     args = [a.format(garbage=garbage) for a in args]
     env = ros_environment()
     env['ROS_DOMAIN_ID'] = str(next(DOMAINS))
-    proc = subprocess.run([sys.executable, '-m', 'liteloc_ros.node', '--ros-args'] + args,
+    proc = subprocess.run([sys.executable, '-m', 'liteloc_ros.ros.node', '--ros-args'] + args,
                           env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert message in proc.stderr

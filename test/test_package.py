@@ -31,11 +31,11 @@ import setuptools
 
 REPO = Path(__file__).resolve().parents[1]
 CONSOLE_SCRIPTS = {
-    'localizer': 'liteloc_ros.node:main',
+    'localizer': 'liteloc_ros.ros.node:main',
     'liteloc-map': 'liteloc_ros.mapping.pipeline:cli',
-    'liteloc-eval': 'liteloc_ros.evaluate:cli',
-    'liteloc-bag': 'liteloc_ros.tools.bag:main',
-    'liteloc-demo': 'liteloc_ros.tools.demo:main',
+    'liteloc-eval': 'liteloc_ros.localization.evaluate:cli',
+    'liteloc-bag': 'liteloc_ros.ros.bag:main',
+    'liteloc-demo': 'liteloc_ros.ros.demo:main',
 }
 
 

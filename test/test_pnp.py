@@ -16,7 +16,7 @@
 
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
-from liteloc_ros.pnp import BACKENDS, estimate_pose, reprojection_errors
+from liteloc_ros.localization.pnp import BACKENDS, estimate_pose, reprojection_errors
 import numpy as np
 import pytest
 

@@ -22,8 +22,8 @@ must match its forward values and its gradients for all Gaussian parameters.
 
 import math
 
-from liteloc_ros.field import GaussianField
-from liteloc_ros.render import has_numba, render
+from liteloc_ros.gaussians.gaussian_field import GaussianField
+from liteloc_ros.gaussians.render import has_numba, render
 import numpy as np
 import pytest
 import torch

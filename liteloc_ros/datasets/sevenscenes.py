@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-Reader of the Microsoft 7-Scenes layout (also written by :mod:`liteloc_ros.synthetic`).
+Reader of the Microsoft 7-Scenes layout (also written by :mod:`liteloc_ros.datasets.synthetic`).
 
 Layout of a scene root:
 
@@ -37,8 +37,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .base import (Dataset, DatasetError, find_with_extension, Frame, image_size,
-                   NumberParser, pose_from_cam_to_world, read_lines)
+from .base import (Dataset, DatasetError, find_with_extension, Frame, image_size, NumberParser,
+                   pose_from_cam_to_world, read_lines)
 from ..camera import Camera
 
 logger = logging.getLogger(__name__)

@@ -40,7 +40,7 @@ from tqdm import tqdm
 from ._stage import as_dataset
 from ..camera import Camera
 from ..datasets import Dataset, Frame, read_image
-from ..features import DescriptorExtractor
+from ..networks.features import DescriptorExtractor
 
 logger = logging.getLogger(__name__)
 

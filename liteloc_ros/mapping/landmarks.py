@@ -47,8 +47,8 @@ from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache, sample_descriptors
 from .train import load_field
 from ..datasets import Dataset, Frame
-from ..field import GaussianField
-from ..render import render
+from ..gaussians.gaussian_field import GaussianField
+from ..gaussians.render import render
 
 logger = logging.getLogger(__name__)
 

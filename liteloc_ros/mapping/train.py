@@ -22,13 +22,13 @@ rendered L2-normalised feature map, plus optionally ``depth_weight * L1`` betwee
 measured depth where the dataset has depth. Adam with one optimizer per parameter group
 (features ``lr_features = 1e-3`` as in LiteLoc; positions ``lr_means`` times the scene extent,
 decayed exponentially to 1 % as 3DGS). Adaptive density control comes from
-:mod:`liteloc_ros.strategy`, driven by the feature loss, capped at ``max_gaussians``.
+:mod:`liteloc_ros.gaussians.strategy`, driven by the feature loss, capped at ``max_gaussians``.
 
 Resumable: every ``checkpoint_every`` steps the parameters, the Adam moments and the strategy
 state are written to ``checkpoint.safetensors`` and the step, losses and timings to
 ``checkpoint.json``; a rerun continues from there. Each step seeds torch with
 ``(seed, step)``, so a resumed run takes the same random decisions. Output:
-``field.safetensors`` (the :class:`~liteloc_ros.field.GaussianField` tensors) and
+``field.safetensors`` (the :class:`~liteloc_ros.gaussians.gaussian_field.GaussianField` tensors) and
 ``train.json`` (summary).
 """
 
@@ -51,9 +51,9 @@ from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache
 from ..camera import Camera
 from ..datasets import Dataset, Frame, read_depth
-from ..field import GaussianField, PARAM_NAMES
+from ..gaussians.gaussian_field import GaussianField, PARAM_NAMES
 from ..geometry import camera_center
-from ..render import render
+from ..gaussians.render import render
 
 logger = logging.getLogger(__name__)
 
@@ -198,7 +198,7 @@ class Trainer:
         c = self.conf
         if not c.densify:
             return None, None
-        from .. import strategy as strategy_mod
+        from ..gaussians import strategy as strategy_mod
         stop = int(c.densify_stop * c.steps) if c.densify_stop <= 1 else int(c.densify_stop)
         strat = strategy_mod.DefaultStrategy(
             grow_grad2d=c.grad_threshold, prune_opa=c.prune_opacity,

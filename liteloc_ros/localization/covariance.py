@@ -32,8 +32,8 @@ import logging
 
 import numpy as np
 
-from .camera import Camera
-from .geometry import camera_center, skew
+from ..camera import Camera
+from ..geometry import camera_center, skew
 
 logger = logging.getLogger(__name__)
 

@@ -51,9 +51,9 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
-from .camera import Camera
-from .ros_convert import (camera_from_info, error_status, image_to_rgb, pose_from_msg,
-                          pose_to_msg, result_to_status, stamp_to_ns)
+from ..camera import Camera
+from .convert import (camera_from_info, error_status, image_to_rgb, pose_from_msg, pose_to_msg,
+                      result_to_status, stamp_to_ns)
 
 NODE_NAME = 'localizer'
 PRIOR_MODES = ('auto', 'always', 'never')
@@ -200,7 +200,7 @@ def localizer_config(params: Dict[str, Any], base: Optional[Any] = None):
     :return: the core configuration.
     :raises ValueError: when the core rejects a value (its ``__post_init__`` validates).
     """
-    from .localizer import LocalizerConfig
+    from ..localization.localizer import LocalizerConfig
     k = int(params['condense_k'])
     changes = {'dense_iters': int(params['dense_iterations']), 'condense': k > 0,
                'prior_mode': str(params['prior_mode']), 'device': str(params['device'])}
@@ -220,7 +220,7 @@ def load_localizer(params: Dict[str, Any]):
     """
     import torch
 
-    from .localizer import Localizer
+    from ..localization.localizer import Localizer
     path = str(params['map']).strip()
     if not path:
         raise StartupError("parameter 'map' is required (the path of a .liteloc map file), "
@@ -241,7 +241,7 @@ def load_localizer(params: Dict[str, Any]):
 
 class LocalizerNode(Node):
     """
-    ROS wrapper of one :class:`liteloc_ros.localizer.Localizer`.
+    ROS wrapper of one :class:`liteloc_ros.localization.localizer.Localizer`.
 
     :param localizer: an object with the ``Localizer.localize`` signature to use instead of
         loading the ``map`` parameter (dependency injection for tests and embedding).

@@ -15,7 +15,7 @@
 """
 Device-agnostic tile rasterizer in plain torch, with a hand-written backward.
 
-Private backend of :mod:`liteloc_ros.render`. Tiles are processed in chunks, each chunk padded
+Private backend of :mod:`liteloc_ros.gaussians.render`. Tiles are processed in chunks, each chunk padded
 to its longest tile list; tiles are grouped by list length so that padding stays small. Nothing
 of size [pixels x Gaussians] is kept between forward and backward: the backward recomputes the
 alphas of a chunk and applies the analytic gradient of front-to-back compositing.

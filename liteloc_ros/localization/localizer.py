@@ -28,7 +28,7 @@ Pipeline of :meth:`Localizer.localize` (``docs/design.md``, ``../shared/docs/met
    3D with the bilinearly interpolated rendered depth, K-means condensing to ``condense_k``
    matches, PnP-RANSAC (8 px). An iteration is kept only when its PnP is consistent (enough
    inliers and inlier ratio, a bounded step); otherwise the stage stops.
-4. Covariance of the final pose from its inliers (:func:`liteloc_ros.covariance.pose_covariance`).
+4. Covariance of the final pose from its inliers (:func:`liteloc_ros.localization.covariance.pose_covariance`).
 
 Pixel thresholds are given for a 640-pixel long side and scale with the working image.
 
@@ -51,9 +51,9 @@ import torch
 import torch.nn.functional as F
 
 from . import matching
-from .camera import Camera
+from ..camera import Camera
 from .condense import BACKENDS as CONDENSE_BACKENDS, condense
-from .geometry import rotation_angle_deg
+from ..geometry import rotation_angle_deg
 
 logger = logging.getLogger(__name__)
 
@@ -72,8 +72,8 @@ class LocalizerConfig:
 
     :param device: torch device of the map, the networks and the renderer ('cpu' or 'cuda')
     :param descriptor_weights: weights file of the descriptor network (needed for SuperPoint)
-    :param render_backend: renderer backend (:func:`liteloc_ros.render.render`)
-    :param pnp_backend: PnP backend (:func:`liteloc_ros.pnp.estimate_pose`)
+    :param render_backend: renderer backend (:func:`liteloc_ros.gaussians.render.render`)
+    :param pnp_backend: PnP backend (:func:`liteloc_ros.localization.pnp.estimate_pose`)
     :param nms_radius_px: detector NMS radius in working-image pixels (STDLoc: 4 px), rounded
         to score-map cells
     :param top_k: most keypoints of the sparse stage
@@ -94,7 +94,7 @@ class LocalizerConfig:
     :param coarse_min_confidence: confidence floor of the coarse matches
     :param coarse_radius: 0: all-vs-all coarse matching in every dense iteration (STDLoc);
         R > 0: after the first kept dense iteration, search only within R cells of each query
-        cell (:func:`liteloc_ros.matching.coarse_match_local`), a CPU saving
+        cell (:func:`liteloc_ros.localization.matching.coarse_match_local`), a CPU saving
     :param fine_temperature: dual-softmax temperature of the fine matching
     :param fine_min_confidence: confidence floor of the fine matches
     :param fine_subpixel: sub-pixel refinement of the rendered side of the fine matches
@@ -297,12 +297,12 @@ class Localizer:
     """
 
     def __init__(self, map_or_path, config: Optional[LocalizerConfig] = None):
-        from .detector import SceneDetector
-        from .features import DescriptorExtractor
+        from ..networks.detector import SceneDetector
+        from ..networks.features import DescriptorExtractor
         self.config = config if config is not None else LocalizerConfig()
         self.device = torch.device(self.config.device)
         if isinstance(map_or_path, (str, Path)):
-            from .mapfile import load_map
+            from ..mapfile import load_map
             self.map = load_map(map_or_path, device=self.device)
         else:
             self.map = map_or_path
@@ -465,7 +465,7 @@ class Localizer:
         return (res.T_cw, p2d[res.inliers], p3d[res.inliers]), '', int(res.num_inliers)
 
     def _render(self, T_cw, cam_render, grid_width):
-        from .render import EPS2D, render
+        from ..gaussians.render import EPS2D, render
         # The field was fitted to renders on the descriptor grid (1 / stride of the working
         # image), dilation included: rendering k times finer needs a k^2 larger dilation to
         # reproduce those renders rather than sharper, untrained ones.

@@ -39,7 +39,7 @@ from typing import Any, Dict, List, Optional, Sequence, TYPE_CHECKING, Union
 
 import numpy as np
 
-from .geometry import camera_center, pose_error, recall
+from ..geometry import camera_center, pose_error, recall
 
 if TYPE_CHECKING:
     from .localizer import LocalizerConfig
@@ -57,14 +57,14 @@ def evaluate_frames(localizer, frames: Sequence, progress: bool = True) -> List[
     """
     Localize frames and measure their errors.
 
-    :param localizer: a :class:`liteloc_ros.localizer.Localizer`
+    :param localizer: a :class:`liteloc_ros.localization.localizer.Localizer`
     :param frames: :class:`liteloc_ros.datasets.Frame` objects with ground truth
     :param progress: show a tqdm bar
     :return: one record per frame (errors ``inf`` for failures)
     """
     from tqdm import tqdm
 
-    from .datasets import read_image
+    from ..datasets import read_image
 
     records = []
     for fr in tqdm(frames, desc='liteloc-eval', disable=not progress, unit='query'):
@@ -160,7 +160,7 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
     :param progress: show a progress bar
     :return: the summary dictionary
     """
-    from .datasets import load_dataset
+    from ..datasets import load_dataset
     from .localizer import Localizer, LocalizerConfig
 
     cfg = config if config is not None else LocalizerConfig()

@@ -15,7 +15,7 @@
 """
 CPU tile rasterizer compiled with numba: forward and backward kernels, parallel over tiles.
 
-Private backend of :mod:`liteloc_ros.render`, the default on CPU. The forward composites each
+Private backend of :mod:`liteloc_ros.gaussians.render`, the default on CPU. The forward composites each
 pixel of a tile front to back and remembers its final transmittance and the end of its
 contributing run; the backward walks the run back to front (3DGS), recovering transmittances by
 division, and writes one gradient row per (tile, Gaussian) intersection, so threads never write
@@ -23,7 +23,7 @@ the same memory; the rows are then summed per Gaussian with ``index_add_``. Kern
 on disk (``cache=True``), so numba compiles them once per machine (per float type).
 """
 
-from liteloc_ros._raster_torch import ALPHA_MAX, ALPHA_MIN, T_MIN
+from ._backend_torch import ALPHA_MAX, ALPHA_MIN, T_MIN
 import numba
 import numpy as np
 import torch
@@ -233,10 +233,10 @@ def project(means: Tensor, quats: Tensor, log_scales: Tensor, logits: Tensor, R:
     """
     Cull and EWA-project Gaussians without autograd (the inference path).
 
-    Same computation as :func:`liteloc_ros.render.project`, fused into one pass over the
+    Same computation as :func:`liteloc_ros.gaussians.render.project`, fused into one pass over the
     Gaussians (float64 inside).
 
-    :return: dict like :func:`liteloc_ros.render.project` (ids, means2d, conics, opac,
+    :return: dict like :func:`liteloc_ros.gaussians.render.project` (ids, means2d, conics, opac,
         depths, ext), in depth order, in the dtype of ``means``
     """
     n = means.shape[0]
@@ -345,7 +345,7 @@ def _bin_kernel(m2d, ext, width, height, ts):  # pragma: no cover - compiled
 
 def bin_tiles(means2d: Tensor, ext: Tensor, width: int, height: int, tile_size: int):
     """
-    Counting-sort binning; same contract as :func:`liteloc_ros.render.bin_tiles`.
+    Counting-sort binning; same contract as :func:`liteloc_ros.gaussians.render.bin_tiles`.
 
     :return: (isect ids [I] int64, tile offsets [T + 1] int64)
     """
@@ -419,7 +419,7 @@ def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
     """
     Composite binned, depth-sorted Gaussians front to back (CPU tensors).
 
-    Same contract as :func:`liteloc_ros._raster_torch.rasterize`.
+    Same contract as :func:`liteloc_ros.gaussians._backend_torch.rasterize`.
 
     :param means2d: projected centres (u, v) in pixels [M, 2]
     :param conics: inverse 2D covariances (a, b, c) [M, 3]

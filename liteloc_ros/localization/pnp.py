@@ -44,8 +44,8 @@ from typing import Optional, Tuple
 import cv2
 import numpy as np
 
-from .camera import Camera
-from .geometry import make_pose
+from ..camera import Camera
+from ..geometry import make_pose
 
 logger = logging.getLogger(__name__)
 

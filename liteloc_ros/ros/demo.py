@@ -16,7 +16,7 @@
 ``liteloc-demo``: the whole system end to end, on a synthetic scene, in a few minutes.
 
 1. generate a synthetic 7-Scenes-layout scene with exact ground truth
-   (:func:`liteloc_ros.synthetic.generate_scene`);
+   (:func:`liteloc_ros.datasets.synthetic.generate_scene`);
 2. build a map of its training views (``liteloc-map``'s pipeline, a fast preset);
 3. write its test views as a rosbag2 bag (``liteloc-bag from-dataset``);
 4. replay the bag through the ``localizer`` node, started as its own process
@@ -115,7 +115,7 @@ def prepare_map(work_dir: Path, conf: DemoConf = CONFS['demo'], force: bool = Fa
     :return: the demo's paths.
     """
     from ..mapping import pipeline
-    from ..synthetic import generate_scene
+    from ..datasets.synthetic import generate_scene
 
     paths = DemoPaths.of(work_dir)
     Path(work_dir).mkdir(parents=True, exist_ok=True)

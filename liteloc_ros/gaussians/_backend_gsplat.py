@@ -13,9 +13,9 @@
 # limitations under the License.
 
 """
-gsplat adapter: the same :func:`liteloc_ros.render.render` contract on CUDA via gsplat.
+gsplat adapter: the same :func:`liteloc_ros.gaussians.render.render` contract on CUDA via gsplat.
 
-Imported lazily by :mod:`liteloc_ros.render` only when ``backend='gsplat'`` (or ``'auto'`` on a
+Imported lazily by :mod:`liteloc_ros.gaussians.render` only when ``backend='gsplat'`` (or ``'auto'`` on a
 CUDA device with gsplat installed). gsplat bounds Gaussians by 3 sigma instead of the exact
 alpha >= 1/255 box of the CPU backends, and its ``RenderInfo`` arrays are in gsplat's packed
 order rather than depth order. Not exercised by the CPU test suite (gsplat needs CUDA).
@@ -38,11 +38,11 @@ def render(field, K: Tensor, T_cw: Tensor, width: int, height: int, near: float,
     :param near: near plane
     :param far: far plane
     :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
-    :return: :class:`liteloc_ros.render.RenderOutput`
+    :return: :class:`liteloc_ros.gaussians.render.RenderOutput`
     """
     from gsplat import rasterization
 
-    from liteloc_ros.render import ALPHA_MIN, RenderInfo, RenderOutput
+    from .render import ALPHA_MIN, RenderInfo, RenderOutput
     d = field.dim
     colors, alphas, meta = rasterization(
         field.means, field.quats, field.log_scales.exp(), field.opacity_logits.sigmoid(),

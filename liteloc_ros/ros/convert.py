@@ -34,11 +34,11 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
-from .camera import Camera
-from .geometry import pose_from_ros, pose_to_ros
+from ..camera import Camera
+from ..geometry import pose_from_ros, pose_to_ros
 
 if TYPE_CHECKING:  # pragma: no cover - typing only, avoids importing torch here
-    from .localizer import LocalizationResult
+    from ..localization.localizer import LocalizationResult
 
 #: Supported 8-bit image encodings: channel count and the channel order's name.
 ENCODINGS = {

@@ -37,8 +37,8 @@ import torch
 from torch import Tensor
 import torch.nn.functional as F
 
-from .camera import Camera
-from .geometry import invert_pose
+from ..camera import Camera
+from ..geometry import invert_pose
 
 
 @dataclass

@@ -28,8 +28,8 @@ import logging
 import math
 from typing import Literal, Optional, Tuple, Union
 
-from liteloc_ros import _raster_torch
-from liteloc_ros.field import GaussianField
+from . import _backend_torch as _raster_torch
+from .gaussian_field import GaussianField
 import numpy as np
 import torch
 from torch import Tensor
@@ -344,13 +344,13 @@ def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width:
     Kt = _as_tensor(K, (3, 3), 'K', field.means)
     T = _as_tensor(cam_from_world, (4, 4), 'cam_from_world', field.means)
     if backend == 'gsplat':
-        from liteloc_ros import _raster_gsplat
+        from . import _backend_gsplat as _raster_gsplat
         return _raster_gsplat.render(field, Kt, T, width, height, near, far, eps2d)
     ts = int(tile_size or TILE_SIZE[backend])
     needs_grad = torch.is_grad_enabled() and (
         T.requires_grad or any(v.requires_grad for v in field.tensors().values()))
     if backend == 'numba':
-        from liteloc_ros import _raster_numba as kernels
+        from . import _backend_numba as kernels
     if backend == 'numba' and not needs_grad:
         proj = kernels.project(field.means, field.quats, field.log_scales,
                                field.opacity_logits, T[:3, :3], T[:3, 3],
