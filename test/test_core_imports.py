@@ -118,7 +118,7 @@ def test_probe_blames_the_module_that_imports_rclpy_or_messages(tmp_path):
     (pkg / 'ros' / '__init__.py').write_text('import rclpy\n')
     names = core_modules(pkg, 'fakepkg')
     assert names == ['fakepkg', 'fakepkg.broken', 'fakepkg.msgish', 'fakepkg.plain',
-                     'fakepkg.rosish', 'fakepkg.ros']
+                     'fakepkg.ros', 'fakepkg.rosish']
     results = run_probe(names, tmp_path)
     assert results['fakepkg.plain'] == {'error': '', 'ros': []}
     assert 'ModuleNotFoundError' in results['fakepkg.broken']['error']
