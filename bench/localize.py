@@ -22,7 +22,7 @@ structure-based peer (``bench/sift_peer.py``) built from the dataset's training 
 accuracy, time per query and map size against LiteLoc's.
 
 Run: ``python bench/localize.py --map maps/redkitchen.liteloc
---dataset ../shared/data/7scenes/redkitchen --limit 20``.
+--dataset /data/7scenes/redkitchen --limit 20``.
 """
 
 import argparse
@@ -33,18 +33,19 @@ import sys
 import time
 
 from liteloc_ros.datasets import load_dataset, read_image
-from liteloc_ros.localization.evaluate import evaluate_frames, summarize
 from liteloc_ros.geometry import pose_error, recall
-from liteloc_ros.localization.localizer import Localizer, LocalizerConfig
+from liteloc_ros.localization import Localizer, LocalizerConfig, with_overrides
+from liteloc_ros.localization.evaluate import evaluate_frames, summarize
 from liteloc_ros.mapfile import load_map
 import numpy as np
 import torch
 
+#: Variant name -> overrides of the base configuration (dotted :class:`LocalizerConfig` paths).
 VARIANTS = {
-    'condensed_4': {'condense': True, 'dense_iters': 4},
-    'uncondensed_4': {'condense': False, 'dense_iters': 4},
-    'condensed_1': {'condense': True, 'dense_iters': 1},
-    'uncondensed_1': {'condense': False, 'dense_iters': 1},
+    'condensed_4': {'dense.condense.enabled': True, 'dense.iters': 4},
+    'uncondensed_4': {'dense.condense.enabled': False, 'dense.iters': 4},
+    'condensed_1': {'dense.condense.enabled': True, 'dense.iters': 1},
+    'uncondensed_1': {'dense.condense.enabled': False, 'dense.iters': 1},
 }
 
 
@@ -53,7 +54,7 @@ def run_liteloc(map_path: Path, frames, base: LocalizerConfig) -> dict:
     m = load_map(map_path, device=base.device)
     out = {}
     for name, kw in VARIANTS.items():
-        cfg = LocalizerConfig(**{**base.__dict__, **kw})
+        cfg = with_overrides(base, kw)
         loc = Localizer(m, cfg)
         loc.localize(read_image(frames[0].image_path), frames[0].camera)     # warm-up
         recs = evaluate_frames(loc, frames, progress=False)
@@ -69,6 +70,7 @@ def run_liteloc(map_path: Path, frames, base: LocalizerConfig) -> dict:
 
 def run_sift(frames_train, frames_test, work_dir: Path) -> dict:
     """Build the SIFT peer and localize the queries."""
+    # a sibling script that needs the optional faiss and pycolmap: loaded only without --no-sift
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import sift_peer
     t0 = time.perf_counter()

@@ -17,10 +17,11 @@
 import json
 import math
 
-from liteloc_ros.localization import evaluate
-from liteloc_ros.geometry import make_pose
-from liteloc_ros.localization.localizer import LocalizationResult, TIME_KEYS
+from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
+from liteloc_ros.geometry import make_pose
+from liteloc_ros.localization import evaluate
+from liteloc_ros.localization.localizer import LocalizationResult, TIME_KEYS
 import numpy as np
 import pytest
 
@@ -84,18 +85,17 @@ class _FakeLocalizer:
 
 
 def test_main_writes_json_and_plots(monkeypatch, tmp_path):
-    from liteloc_ros.localization import localizer
-    from liteloc_ros.datasets import load_dataset
     root = generate_scene(tmp_path / 'scene', n_train=2, n_test=4, width=64, height=48)
     _FakeLocalizer.gt = [f.T_cw for f in load_dataset(root).split('test')]
-    monkeypatch.setattr(localizer, 'Localizer', _FakeLocalizer)
+    monkeypatch.setattr(evaluate, 'Localizer', _FakeLocalizer)
     out = tmp_path / 'res.json'
     s = evaluate.main('fake.liteloc', root, out=out, plots=tmp_path / 'plots', limit=3,
                       dense_iters=1, condense=False, progress=False)
     assert s['queries'] == 3 and s['successes'] == 2
     assert s['recall']['2cm2deg'] == pytest.approx(2 / 3)
     doc = json.loads(out.read_text())
-    assert doc['config']['dense_iters'] == 1 and doc['config']['condense'] is False
+    assert doc['config']['dense']['iters'] == 1
+    assert doc['config']['dense']['condense']['enabled'] is False
     q = doc['queries']
     assert len(q) == 3 and q[2]['t_err_cm'] is None and q[2]['reason'] == 'fake failure'
     assert q[0]['t_err_cm'] == pytest.approx(1.0, abs=1e-6)

@@ -14,22 +14,31 @@
 
 """Tests of the Localizer: input validation, clean failures, and end to end on a synthetic map."""
 
+from dataclasses import FrozenInstanceError, replace
+import re
 from types import SimpleNamespace
 
+import cv2
 from liteloc_ros.camera import Camera
+from liteloc_ros.datasets import load_dataset, read_image
+from liteloc_ros.datasets.synthetic import generate_scene
+from liteloc_ros.gaussians.gaussian_field import GaussianField
+from liteloc_ros.geometry import make_pose, pose_error, so3_exp
+from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, Localizer,
+                                      LocalizerConfig, PriorConf, with_overrides)
+from liteloc_ros.localization.localizer import TIME_KEYS, validate_pose
+from liteloc_ros.mapping import pipeline
 from liteloc_ros.networks.detector import SceneDetector
 from liteloc_ros.networks.features import DescriptorExtractor
-from liteloc_ros.gaussians.gaussian_field import GaussianField
-from liteloc_ros.geometry import make_pose, so3_exp
-from liteloc_ros.localization.localizer import (LocalizationResult, Localizer, LocalizerConfig,
-                                                TIME_KEYS, validate_pose)
 import numpy as np
 import pytest
+from skimage import data as skimage_data
 import torch
 
 CAM = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
-#: Issue 5's accuracy bound of the end-to-end test (median over the test views), with the
-#: mapping pipeline's 'fast' preset.
+#: Accuracy bound of the end-to-end test on the synthetic scene mapped with the mapping
+#: pipeline's 'fast' preset: the median over the test views is at most 1 cm / 0.5 deg, no view
+#: exceeds twice that, and a pose refined from a prior meets the same bound.
 MAX_T_CM, MAX_R_DEG = 1.0, 0.5
 
 
@@ -48,17 +57,40 @@ def random_map():
 
 @pytest.fixture(scope='module')
 def random_localizer(random_map):
-    return Localizer(random_map, LocalizerConfig(dense_iters=1))
+    return Localizer(random_map, with_overrides(LocalizerConfig(), {'dense.iters': 1}))
 
 
 def test_config_validation():
     LocalizerConfig()
-    for bad in ({'prior_mode': 'sometimes'}, {'dense_iters': -1}, {'condense_k': 0},
-                {'render_downsample': 3}, {'sparse_threshold_px': 0.0},
-                {'min_alpha': 1.5}, {'condense_backend': 'sklearn'}, {'top_k': 2.5},
-                {'sparse_ratio': 0.0}, {'coarse_temperature': -0.1}):
-        with pytest.raises(ValueError):
-            LocalizerConfig(**bad)
+    assert get_conf('default') == LocalizerConfig()
+    for path, value in (('prior.mode', 'sometimes'), ('dense.iters', -1),
+                        ('dense.condense.k', 0), ('dense.render_downsample', 3),
+                        ('sparse.threshold_px', 0.0), ('dense.min_alpha', 1.5),
+                        ('dense.condense.backend', 'sklearn'), ('sparse.top_k', 2.5),
+                        ('sparse.ratio', 0.0), ('dense.coarse.temperature', -0.1)):
+        with pytest.raises(ValueError, match=re.escape(path)):
+            with_overrides(LocalizerConfig(), {path: value})
+    # sub-configs validate themselves, also when built directly
+    with pytest.raises(ValueError, match='dense.iters'):
+        LocalizerConfig(dense=DenseConf(iters=-1))
+    with pytest.raises(ValueError, match='prior.mode'):
+        replace(LocalizerConfig().prior, mode='sometimes')
+    with pytest.raises(ValueError, match='must be a PriorConf'):
+        LocalizerConfig(prior={'mode': 'never'})
+    with pytest.raises(ValueError, match='no field'):
+        with_overrides(LocalizerConfig(), {'dense.condense_k': 64})
+    with pytest.raises(ValueError, match='unknown localizer preset'):
+        get_conf('fastest')
+    with pytest.raises(FrozenInstanceError):
+        LocalizerConfig().dense.iters = 2
+
+
+def test_config_overrides_rebuild_only_their_path():
+    base = LocalizerConfig(prior=PriorConf(mode='never'))
+    cfg = with_overrides(base, {'dense.iters': 1, 'dense.condense.enabled': False})
+    assert cfg.dense.iters == 1 and cfg.dense.condense.enabled is False
+    assert cfg.dense.condense.k == base.dense.condense.k and cfg.prior.mode == 'never'
+    assert cfg.sparse is base.sparse and base.dense.iters == 4
 
 
 def test_invalid_inputs_raise_clear_errors(random_localizer):
@@ -98,7 +130,8 @@ def test_noise_image_fails_cleanly(random_localizer):
 
 
 def test_prior_always_without_agreement_fails(random_map):
-    loc = Localizer(random_map, LocalizerConfig(prior_mode='always', dense_iters=1))
+    loc = Localizer(random_map, LocalizerConfig(prior=PriorConf(mode='always'),
+                                                dense=DenseConf(iters=1)))
     rng = np.random.default_rng(2)
     img = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
     res = loc.localize(img, CAM, prior_T_cw=np.eye(4))
@@ -109,8 +142,6 @@ def test_prior_always_without_agreement_fails(random_map):
 @pytest.fixture(scope='module')
 def synthetic_map(tmp_path_factory):
     """Build a synthetic scene and its map with the mapping pipeline's fast preset, once."""
-    from liteloc_ros.mapping import pipeline
-    from liteloc_ros.datasets.synthetic import generate_scene
     root = tmp_path_factory.mktemp('liteloc_scene')
     scene = generate_scene(root / 'scene', seed=0, n_train=30, n_test=3)
     path = pipeline.main(pipeline.get_conf('fast'), scene, root / 'scene.liteloc')
@@ -119,8 +150,6 @@ def synthetic_map(tmp_path_factory):
 
 @pytest.mark.slow
 def test_end_to_end_synthetic(synthetic_map):
-    from liteloc_ros.datasets import load_dataset, read_image
-    from liteloc_ros.geometry import pose_error
     path, scene = synthetic_map
     loc = Localizer(path, LocalizerConfig())
     frames = load_dataset(scene).split('test')
@@ -142,7 +171,7 @@ def test_end_to_end_synthetic(synthetic_map):
     # a prior close to the truth (dense stage only) gives the same accuracy
     fr = frames[0]
     prior = make_pose(so3_exp([0.02, -0.01, 0.0]) @ fr.T_cw[:3, :3], fr.T_cw[:3, 3] + 0.05)
-    res = Localizer(path, LocalizerConfig(prior_mode='always')).localize(
+    res = Localizer(path, LocalizerConfig(prior=PriorConf(mode='always'))).localize(
         read_image(fr.image_path), fr.camera, prior_T_cw=prior)
     assert res.success and res.source == 'prior' and res.times['sparse_matching'] == 0.0
     t_cm, r_deg = pose_error(res.T_cw, fr.T_cw)
@@ -152,13 +181,11 @@ def test_end_to_end_synthetic(synthetic_map):
 
 @pytest.mark.slow
 def test_other_scene_fails_on_synthetic_map(synthetic_map):
-    import cv2
-    from skimage import data
     path, _ = synthetic_map
     loc = Localizer(path, LocalizerConfig())
     # photographs that are not among the synthetic scene's textures, and noise
     photos = [cv2.resize(np.repeat(p[..., None], 3, axis=2), (640, 480))
-              for p in (data.moon(), data.clock())]
+              for p in (skimage_data.moon(), skimage_data.clock())]
     noise = np.random.default_rng(3).integers(0, 256, (480, 640, 3), dtype=np.uint8)
     for img in photos + [noise]:
         res = loc.localize(img, CAM)

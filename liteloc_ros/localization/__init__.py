@@ -15,11 +15,16 @@
 """
 Localization pipeline: one query image to a camera pose against a LiteLoc map.
 
-Entry point: ``from liteloc_ros.localization import Localizer, LocalizerConfig``. The stages
-(sparse matching, dense matching, condensing, PnP, covariance) are modules of their own;
+Entry point: ``from liteloc_ros.localization import Localizer, LocalizerConfig``; the
+configuration nests one sub-config per stage (``config``, presets by :func:`get_conf`). The
+stages (sparse matching, dense matching, condensing, PnP, covariance) are modules of their own;
 ``evaluate`` is ``liteloc-eval``.
 """
 
-from .localizer import LocalizationResult, Localizer, LocalizerConfig
+from .config import (CoarseConf, CondenseConf, confs, DenseConf, FineConf, get_conf,
+                     LocalizerConfig, PnPConf, PriorConf, SparseConf, with_overrides)
+from .localizer import LocalizationResult, Localizer
 
-__all__ = ['LocalizationResult', 'Localizer', 'LocalizerConfig']
+__all__ = ['CoarseConf', 'CondenseConf', 'confs', 'DenseConf', 'FineConf', 'get_conf',
+           'LocalizationResult', 'Localizer', 'LocalizerConfig', 'PnPConf', 'PriorConf',
+           'SparseConf', 'with_overrides']

@@ -23,26 +23,29 @@ written as ``null``.
 
 Example::
 
-    liteloc-eval --map maps/redkitchen.liteloc --dataset ../shared/data/7scenes/redkitchen \
+    liteloc-eval --map maps/redkitchen.liteloc --dataset /data/7scenes/redkitchen \
         --out results.json --plots plots/
 """
 
 import argparse
-from dataclasses import replace
+from dataclasses import asdict
 import json
 import logging
 import math
 from pathlib import Path
 import platform
 import sys
-from typing import Any, Dict, List, Optional, Sequence, TYPE_CHECKING, Union
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
+from .config import LocalizerConfig, with_overrides
+from .localizer import Localizer, TIME_KEYS
+from .plots import error_cdf, trajectory_top_view
+from ..datasets import load_dataset, read_image
 from ..geometry import camera_center, pose_error, recall
-
-if TYPE_CHECKING:
-    from .localizer import LocalizerConfig
 
 logger = logging.getLogger(__name__)
 
@@ -62,10 +65,6 @@ def evaluate_frames(localizer, frames: Sequence, progress: bool = True) -> List[
     :param progress: show a tqdm bar
     :return: one record per frame (errors ``inf`` for failures)
     """
-    from tqdm import tqdm
-
-    from ..datasets import read_image
-
     records = []
     for fr in tqdm(frames, desc='liteloc-eval', disable=not progress, unit='query'):
         image = read_image(fr.image_path)
@@ -96,7 +95,6 @@ def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
     :return: counts, median errors (None when more than half failed), recalls (fractions),
         median and mean per-stage times (s)
     """
-    from .localizer import TIME_KEYS
     t = np.array([r['t_err_cm'] for r in records], dtype=np.float64)
     rd = np.array([r['r_err_deg'] for r in records], dtype=np.float64)
     n = len(records)
@@ -128,21 +126,20 @@ def write_plots(records: Sequence[Dict[str, Any]], plot_dir: PathLike, title: st
     :param plot_dir: directory for ``error_cdf.png`` and ``trajectory.png``
     :param title: figure titles
     """
-    from . import plots
     plot_dir = Path(plot_dir)
-    plots.error_cdf([r['t_err_cm'] for r in records], [r['r_err_deg'] for r in records],
-                    plot_dir / 'error_cdf.png', title)
+    error_cdf([r['t_err_cm'] for r in records], [r['r_err_deg'] for r in records],
+              plot_dir / 'error_cdf.png', title)
     gt = np.array([camera_center(np.asarray(r['T_cw_gt'])) for r in records]).reshape(-1, 3)
     est = np.array([camera_center(np.asarray(r['T_cw'])) if r['T_cw'] is not None
                     else np.full(3, np.nan) for r in records]).reshape(-1, 3)
-    plots.trajectory_top_view(gt, est, plot_dir / 'trajectory.png',
-                              [r['success'] for r in records], title)
+    trajectory_top_view(gt, est, plot_dir / 'trajectory.png', [r['success'] for r in records],
+                        title)
 
 
 def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
          dataset_format: str = 'auto', split: str = 'test', dense_iters: Optional[int] = None,
          condense: bool = True, plots: Optional[PathLike] = None, limit: Optional[int] = None,
-         config: Optional['LocalizerConfig'] = None, progress: bool = True) -> Dict[str, Any]:
+         config: Optional[LocalizerConfig] = None, progress: bool = True) -> Dict[str, Any]:
     """
     Evaluate a map on a dataset split.
 
@@ -152,22 +149,19 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
     :param out: JSON file for the configuration, summary and per-query records (optional)
     :param dataset_format: dataset format or 'auto'
     :param split: split to localize ('test' or 'train')
-    :param dense_iters: override of ``LocalizerConfig.dense_iters``
-    :param condense: dense match condensing on (False: the ablation)
+    :param dense_iters: override of ``config.dense.iters``
+    :param condense: ``config.dense.condense.enabled`` (False: the ablation)
     :param plots: directory for the PNG plots (optional)
     :param limit: localize only the first ``limit`` queries
     :param config: base localizer configuration (defaults when None)
     :param progress: show a progress bar
     :return: the summary dictionary
     """
-    from ..datasets import load_dataset
-    from .localizer import Localizer, LocalizerConfig
-
     cfg = config if config is not None else LocalizerConfig()
-    overrides: Dict[str, Any] = {'condense': bool(condense)}
+    overrides: Dict[str, Any] = {'dense.condense.enabled': bool(condense)}
     if dense_iters is not None:
-        overrides['dense_iters'] = int(dense_iters)
-    cfg = replace(cfg, **overrides)
+        overrides['dense.iters'] = int(dense_iters)
+    cfg = with_overrides(cfg, overrides)
     if limit is not None and limit < 1:
         raise ValueError(f'limit must be positive, got {limit}')
     ds = load_dataset(dataset, format=dataset_format)
@@ -188,8 +182,7 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
     if out is not None:
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        import torch
-        doc = {'summary': summary, 'config': cfg.__dict__,
+        doc = {'summary': summary, 'config': asdict(cfg),
                'machine': {'platform': platform.platform(), 'python': sys.version.split()[0],
                            'torch_threads': torch.get_num_threads()},
                'queries': [_json_record(r) for r in records]}
@@ -211,8 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--split', default='test', choices=['test', 'train'], help='split to use')
     p.add_argument('--out', type=Path, default=None, help='results JSON file')
     p.add_argument('--dense-iters', type=int, default=None,
-                   help='dense iterations (default: the localizer default)')
-    p.add_argument('--no-condense', action='store_true', help='disable match condensing')
+                   help='dense iterations, dense.iters (default: the localizer default)')
+    p.add_argument('--no-condense', action='store_true',
+                   help='disable match condensing (dense.condense.enabled)')
     p.add_argument('--plots', type=Path, default=None, help='directory for PNG plots')
     p.add_argument('--limit', type=int, default=None, help='localize the first N queries')
     p.add_argument('--device', default='cpu', help="torch device ('cpu' or 'cuda')")
@@ -229,11 +223,9 @@ def cli(argv: Optional[Sequence[str]] = None) -> int:
     :return: process exit code
     """
     args = build_parser().parse_args(argv)
-    from .localizer import LocalizerConfig
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
     if args.threads is not None:
-        import torch
         torch.set_num_threads(args.threads)
     summary = main(args.map, args.dataset, out=args.out, dataset_format=args.format,
                    split=args.split, dense_iters=args.dense_iters, condense=not args.no_condense,

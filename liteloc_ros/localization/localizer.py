@@ -15,29 +15,28 @@
 """
 Sparse-to-dense localization of one image against a LiteLoc map (the only stateful component).
 
-Pipeline of :meth:`Localizer.localize` (``docs/design.md``, ``../shared/docs/method.md``):
+Pipeline of :meth:`Localizer.localize` (``docs/design.md``); the options of each step are the
+sub-config of :class:`~liteloc_ros.localization.config.LocalizerConfig` named in brackets:
 
 1. The image is undistorted (when the camera has distortion) and resized to the map's
    descriptor input size; everything below works in that pinhole "working" camera, and the
    pose, being independent of the image scale, is reported for the caller's camera.
-2. Sparse stage: scene detector keypoints on the query descriptor map, descriptors sampled
-   there, cosine top-1 against the map's landmarks, PnP-RANSAC (12 px at 640 px) -> coarse pose.
-3. Dense stage, ``dense_iters`` times: render features, depth and alpha at the current pose
-   (at ``1 / render_downsample`` of the working resolution), coarse dual-softmax MNN on the
-   1/8 grids, fine MNN in the 8x8 windows of the full-resolution maps, rendered pixels lifted to
-   3D with the bilinearly interpolated rendered depth, K-means condensing to ``condense_k``
-   matches, PnP-RANSAC (8 px). An iteration is kept only when its PnP is consistent (enough
-   inliers and inlier ratio, a bounded step); otherwise the stage stops.
-4. Covariance of the final pose from its inliers (:func:`liteloc_ros.localization.covariance.pose_covariance`).
-
-Pixel thresholds are given for a 640-pixel long side and scale with the working image.
+2. Sparse stage [``sparse``]: scene detector keypoints on the query descriptor map,
+   descriptors sampled there, cosine top-1 against the map's landmarks, PnP-RANSAC -> coarse
+   pose.
+3. Dense stage [``dense``], ``dense.iters`` times from the sparse pose (or the prior,
+   [``prior``]): render features, depth and alpha at the current pose, coarse dual-softmax MNN
+   on the 1/8 grids [``dense.coarse``], fine MNN in the windows under the coarse matches
+   [``dense.fine``], rendered pixels lifted to 3D with the rendered depth, K-means condensing
+   [``dense.condense``], PnP-RANSAC, acceptance of the step.
+4. Covariance of the final pose from its inliers
+   (:func:`liteloc_ros.localization.covariance.pose_covariance`).
 
 Threads: the localizer never changes torch's thread count; set ``torch.set_num_threads`` in the
-caller (the ROS node, the evaluation CLI). Condensing with ``condense_backend='faiss'`` uses
-faiss' OpenMP threads, also left to the caller (``faiss.omp_set_num_threads``). Importing
-``liteloc_ros`` sets ``OMP_WAIT_POLICY=PASSIVE`` unless it is already set (see its ``__init__``):
-torch's and numba's OpenMP pools spin-waiting against each other made a query take 3-4x more CPU
-time here.
+caller (the ROS node, the evaluation CLI). Condensing with ``dense.condense.backend='faiss'``
+uses faiss' OpenMP threads, also left to the caller (``faiss.omp_set_num_threads``). Importing
+``liteloc_ros`` sets ``OMP_WAIT_POLICY=PASSIVE`` unless it is already set, because spinning
+OpenMP pools of torch and numba starve each other.
 """
 
 from dataclasses import dataclass, field
@@ -46,165 +45,28 @@ from pathlib import Path
 import time
 from typing import Dict, Optional, Tuple
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from . import matching
+from .condense import condense
+from .config import LocalizerConfig, REFERENCE_LONG_SIDE
+from .covariance import pose_covariance
+from .pnp import estimate_pose, PnPResult
 from ..camera import Camera
-from .condense import BACKENDS as CONDENSE_BACKENDS, condense
+from ..gaussians.render import EPS2D, render
 from ..geometry import rotation_angle_deg
+from ..mapfile import load_map
+from ..networks.detector import SceneDetector
+from ..networks.features import DescriptorExtractor
 
 logger = logging.getLogger(__name__)
 
-PRIOR_MODES = ('auto', 'always', 'never')
 SOURCES = ('sparse', 'dense', 'prior', 'none')
 TIME_KEYS = ('descriptors', 'detection', 'sparse_matching', 'sparse_pnp', 'render',
              'coarse_match', 'fine_match', 'clustering', 'dense_pnp', 'total')
-#: Pixel thresholds in :class:`LocalizerConfig` are for this long side.
-REFERENCE_LONG_SIDE = 640.0
-
-
-@dataclass
-class LocalizerConfig:
-    """
-    Options of :class:`Localizer`; validated on construction.
-
-    :param device: torch device of the map, the networks and the renderer ('cpu' or 'cuda')
-    :param descriptor_weights: weights file of the descriptor network (needed for SuperPoint)
-    :param render_backend: renderer backend (:func:`liteloc_ros.gaussians.render.render`)
-    :param pnp_backend: PnP backend (:func:`liteloc_ros.localization.pnp.estimate_pose`)
-    :param nms_radius_px: detector NMS radius in working-image pixels (STDLoc: 4 px), rounded
-        to score-map cells
-    :param top_k: most keypoints of the sparse stage
-    :param sparse_min_similarity: cosine floor of a keypoint-to-landmark match
-    :param sparse_ratio: distance ratio test of the sparse matches (1.0 disables it)
-    :param sparse_threshold_px: RANSAC threshold of the sparse PnP (pixels at 640 px)
-    :param sparse_min_inliers: fewest sparse inliers for a coarse pose
-    :param sparse_min_inlier_ratio: fewest sparse inliers as a fraction of the sparse matches
-    :param dense_iters: dense refinement iterations (0: sparse only)
-    :param render_downsample: the dense stage renders at ``1 / render_downsample`` of the
-        working resolution (1, 2, 4 or 8) and upsamples the features for fine matching.
-        4 (160x120 at 640x480, twice the descriptor grid) was as accurate as 2 or 1 on
-        redkitchen (medians 0.98 / 0.99 cm at 4 / 2 on 70 queries; 1.07 / 1.10 / 1.12 cm at
-        4 / 2 / 1 on 35 queries of an earlier map) at 0.55x the time of 2: the map, not the
-        fine resolution, sets the accuracy
-    :param min_alpha: rendered pixels with a lower accumulated opacity are not matched
-    :param coarse_temperature: dual-softmax temperature of the coarse matching
-    :param coarse_min_confidence: confidence floor of the coarse matches
-    :param coarse_radius: 0: all-vs-all coarse matching in every dense iteration (STDLoc);
-        R > 0: after the first kept dense iteration, search only within R cells of each query
-        cell (:func:`liteloc_ros.localization.matching.coarse_match_local`), a CPU saving
-    :param fine_temperature: dual-softmax temperature of the fine matching
-    :param fine_min_confidence: confidence floor of the fine matches
-    :param fine_subpixel: sub-pixel refinement of the rendered side of the fine matches
-    :param fine_full_res: fine matching in 8x8 windows of full-resolution maps (STDLoc): the
-        rendered features are bilinearly upsampled from the render resolution; otherwise the
-        fine level is the render resolution itself (``8 / render_downsample`` windows)
-    :param depth_max_rel_spread: a rendered depth sample is refused when its four neighbours
-        spread by more than this fraction (an occlusion edge)
-    :param condense: condense the dense matches by K-means before PnP (LiteLoc)
-    :param condense_k: number of clusters K
-    :param kmeans_iters: Lloyd iterations of the condensing
-    :param condense_points_per_centroid: training subsample per cluster
-    :param condense_backend: nearest-centroid search of the condensing ('kdtree' or 'faiss')
-    :param condense_warm_start: start each dense iteration's K-means from the previous one's
-    :param dense_threshold_px: RANSAC threshold of the dense PnP (pixels at 640 px)
-    :param dense_min_inliers: fewest dense inliers for a dense iteration to be kept
-    :param dense_min_inlier_ratio: fewest dense inliers as a fraction of the PnP input
-    :param dense_max_step_m: largest camera-centre move a dense iteration may make (metres)
-    :param dense_max_step_deg: largest rotation a dense iteration may make (degrees)
-    :param dense_keep_best: return the kept dense iteration with the highest inlier ratio
-        instead of the last one (later iterations can drift on an imperfect map)
-    :param require_dense: with ``dense_iters > 0``, fail when no dense iteration is kept
-        (the dense stage then verifies the sparse pose; a wrong sparse pose rarely survives)
-    :param prior_mode: use of a prior pose: 'never' ignores it; 'always' skips the sparse stage
-        and starts the dense stage at the prior; 'auto' runs the sparse stage and falls back
-        to the prior as the dense start when the sparse pose fails or is far from the prior
-    :param prior_max_translation_m: 'auto': farthest a sparse pose may be from the prior
-    :param prior_max_rotation_deg: 'auto': largest rotation between sparse pose and prior
-    :param pnp_max_iters: most RANSAC iterations
-    :param pnp_min_iters: fewest RANSAC iterations
-    :param pose_min_sigma_px: floor of the residual standard deviation of the covariance (px)
-    """
-
-    device: str = 'cpu'
-    descriptor_weights: Optional[str] = None
-    render_backend: str = 'auto'
-    pnp_backend: str = 'auto'
-    nms_radius_px: float = 4.0
-    top_k: int = 2048
-    sparse_min_similarity: float = 0.0
-    sparse_ratio: float = 1.0
-    sparse_threshold_px: float = 12.0
-    sparse_min_inliers: int = 30
-    sparse_min_inlier_ratio: float = 0.05
-    dense_iters: int = 4
-    render_downsample: int = 4
-    min_alpha: float = 0.05
-    coarse_temperature: float = 0.1
-    coarse_min_confidence: float = 0.0
-    coarse_radius: int = 2
-    fine_temperature: float = 0.1
-    fine_min_confidence: float = 0.0
-    fine_subpixel: bool = True
-    fine_full_res: bool = False
-    depth_max_rel_spread: float = 0.1
-    condense: bool = True
-    condense_k: int = 1024
-    kmeans_iters: int = 5
-    condense_points_per_centroid: int = 4
-    condense_backend: str = 'kdtree'
-    condense_warm_start: bool = True
-    dense_threshold_px: float = 8.0
-    dense_min_inliers: int = 50
-    dense_min_inlier_ratio: float = 0.1
-    dense_max_step_m: float = 1.0
-    dense_max_step_deg: float = 20.0
-    dense_keep_best: bool = True
-    require_dense: bool = True
-    prior_mode: str = 'auto'
-    prior_max_translation_m: float = 0.5
-    prior_max_rotation_deg: float = 20.0
-    pnp_max_iters: int = 10000
-    pnp_min_iters: int = 50
-    pose_min_sigma_px: float = 0.3
-
-    def __post_init__(self) -> None:
-        if self.prior_mode not in PRIOR_MODES:
-            raise ValueError(f'prior_mode must be one of {PRIOR_MODES}, got {self.prior_mode!r}')
-        if self.condense_backend not in CONDENSE_BACKENDS:
-            raise ValueError(f'condense_backend must be one of {CONDENSE_BACKENDS}, got '
-                             f'{self.condense_backend!r}')
-        if self.render_downsample not in (1, 2, 4, 8):
-            raise ValueError(f'render_downsample must be 1, 2, 4 or 8, got '
-                             f'{self.render_downsample}')
-        ints = {'top_k': 1, 'sparse_min_inliers': 4, 'dense_min_inliers': 4, 'condense_k': 4,
-                'condense_points_per_centroid': 1, 'pnp_max_iters': 1, 'pnp_min_iters': 0,
-                'dense_iters': 0, 'kmeans_iters': 0, 'coarse_radius': 0}
-        for name, low in ints.items():
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f'{name} must be an integer >= {low}, got {v!r}')
-        positive = ('sparse_threshold_px', 'dense_threshold_px', 'coarse_temperature',
-                    'fine_temperature', 'depth_max_rel_spread', 'dense_max_step_m',
-                    'dense_max_step_deg', 'prior_max_translation_m', 'prior_max_rotation_deg',
-                    'pose_min_sigma_px', 'nms_radius_px')
-        for name in positive:
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f'{name} must be positive, got {v!r}')
-        unit = ('min_alpha', 'coarse_min_confidence', 'fine_min_confidence',
-                'sparse_min_inlier_ratio', 'dense_min_inlier_ratio')
-        for name in unit:
-            v = getattr(self, name)
-            if not 0.0 <= v < 1.0:
-                raise ValueError(f'{name} must be in [0, 1), got {v!r}')
-        if not -1.0 <= self.sparse_min_similarity < 1.0:
-            raise ValueError(f'sparse_min_similarity must be in [-1, 1), got '
-                             f'{self.sparse_min_similarity!r}')
-        if not 0.0 < self.sparse_ratio <= 1.0:
-            raise ValueError(f'sparse_ratio must be in (0, 1], got {self.sparse_ratio!r}')
 
 
 @dataclass
@@ -288,6 +150,80 @@ def _cell_centres(idx: torch.Tensor, w: int) -> torch.Tensor:
     return torch.stack([(idx - rows * w).float() + 0.5, rows.float() + 0.5], dim=1)
 
 
+@dataclass
+class _Estimate:
+    """
+    A pose and the correspondences that support it.
+
+    :param T_cw: world-to-camera pose
+    :param inliers_2d: inlier working-image pixels ``[N, 2]``
+    :param inliers_3d: their world points ``[N, 3]``
+    :param num_inliers: ``N``
+    :param num_matches: matches found (dense: lifted, before condensing)
+    :param num_pnp: matches given to the PnP (dense: after condensing)
+    """
+
+    T_cw: np.ndarray
+    inliers_2d: np.ndarray
+    inliers_3d: np.ndarray
+    num_inliers: int
+    num_matches: int
+    num_pnp: int
+
+
+@dataclass
+class _DenseGrid:
+    """
+    Resolutions of the dense stage for one working camera.
+
+    The fine level is either the working resolution (``dense.fine.full_res``) or the render
+    resolution, ``1 / r`` of the working image: the query's fine map is its 1/8 map bilinearly
+    upsampled to that size (STDLoc upsamples to full resolution), the fine windows are
+    ``stride / f`` pixels wide, and fine pixels map back to working pixels by the factor ``f``
+    (a fine pixel centre ``(j + 0.5)`` is the centre of an ``f x f`` working block).
+
+    :param h: coarse grid rows (descriptor map)
+    :param w: coarse grid columns
+    :param r: render downsampling of the working image
+    :param f: fine level downsampling of the working image (1 or ``r``)
+    :param window: fine window size in fine pixels
+    :param cam_render: camera of the renders
+    """
+
+    h: int
+    w: int
+    r: int
+    f: int
+    window: int
+    cam_render: Camera
+
+    @classmethod
+    def of(cls, cam_w: Camera, stride: int, render_downsample: int,
+           full_res: bool) -> '_DenseGrid':
+        """Grid of the working camera ``cam_w`` with descriptor ``stride``."""
+        s, r = stride, render_downsample
+        h, w = cam_w.height // s, cam_w.width // s
+        f = 1 if full_res else r
+        return cls(h, w, r, f, s // f, cam_w.scaled(w * s // r, h * s // r))
+
+
+@dataclass
+class _View:
+    """
+    A render at the current pose: features ``[D, H, W]``, alpha and depth ``[H, W]``.
+
+    :param T_cw: the pose rendered
+    :param features: rendered features (float32)
+    :param alpha: accumulated opacity (float32)
+    :param depth: rendered depth (renderer's tensor)
+    """
+
+    T_cw: np.ndarray
+    features: torch.Tensor
+    alpha: torch.Tensor
+    depth: torch.Tensor
+
+
 class Localizer:
     """
     Localizes images against one LiteLoc map, loaded once.
@@ -297,12 +233,9 @@ class Localizer:
     """
 
     def __init__(self, map_or_path, config: Optional[LocalizerConfig] = None):
-        from ..networks.detector import SceneDetector
-        from ..networks.features import DescriptorExtractor
         self.config = config if config is not None else LocalizerConfig()
         self.device = torch.device(self.config.device)
         if isinstance(map_or_path, (str, Path)):
-            from ..mapfile import load_map
             self.map = load_map(map_or_path, device=self.device)
         else:
             self.map = map_or_path
@@ -336,7 +269,7 @@ class Localizer:
 
         :param image_rgb: RGB image, uint8 [H, W, 3], the size of ``camera``
         :param camera: intrinsics of the image (distortion allowed)
-        :param prior_T_cw: optional world-to-camera prior pose (see ``prior_mode``)
+        :param prior_T_cw: optional world-to-camera prior pose (see ``config.prior.mode``)
         :return: the result; a failure has ``success=False``, a ``reason`` and no pose
         :raises ValueError: on an invalid image, camera or prior
         """
@@ -368,7 +301,6 @@ class Localizer:
                              f'{camera.width}x{camera.height}')
 
     def _working_view(self, image: np.ndarray, camera: Camera) -> Tuple[np.ndarray, Camera]:
-        import cv2
         if camera.has_distortion:
             image = camera.undistort_image(image)
             camera = camera.undistorted()
@@ -392,16 +324,16 @@ class Localizer:
             desc, _ = self.extractor.describe(image_w)          # [D, h, w]
         px = max(cam_w.width, cam_w.height) / REFERENCE_LONG_SIDE
 
-        use_prior = prior is not None and cfg.prior_mode != 'never'
+        use_prior = prior is not None and cfg.prior.mode != 'never'
         start, source, sparse_inl, sparse = None, 'none', 0, None
         reason = ''
-        if not (use_prior and cfg.prior_mode == 'always'):
+        if not (use_prior and cfg.prior.mode == 'always'):
             sparse, reason, sparse_inl = self._sparse(desc, cam_w, px, times)
             if sparse is not None:
-                start, source = sparse[0], 'sparse'
+                start, source = sparse.T_cw, 'sparse'
                 if use_prior:
                     dt, dr = _pose_step(start, prior)
-                    if dt > cfg.prior_max_translation_m or dr > cfg.prior_max_rotation_deg:
+                    if dt > cfg.prior.max_translation_m or dr > cfg.prior.max_rotation_deg:
                         logger.debug('sparse pose %.2f m / %.1f deg from the prior: using the '
                                      'prior', dt, dr)
                         start, source = None, 'none'
@@ -410,170 +342,210 @@ class Localizer:
             start, source = prior, 'prior'
         if start is None:
             return self._failure(reason or 'no pose', sparse_inl)
-        if cfg.dense_iters == 0:
+        if cfg.dense.iters == 0:
             if source == 'prior':
-                return self._failure('dense_iters is 0: nothing refines the prior', sparse_inl)
-            return self._finish(*sparse, cam_w, 'sparse', sparse_inl, 0, 0, 0)
+                return self._failure('dense.iters is 0: nothing refines the prior', sparse_inl)
+            return self._finish(sparse, cam_w, 'sparse', sparse_inl)
 
         dense = self._dense(desc, cam_w, start, px, times)
         if dense is None:
-            if source == 'sparse' and not cfg.require_dense:
-                return self._finish(*sparse, cam_w, 'sparse', sparse_inl, 0, 0, 0)
+            if source == 'sparse' and not cfg.dense.require:
+                return self._finish(sparse, cam_w, 'sparse', sparse_inl)
             return self._failure(f'dense stage did not confirm the {source} pose', sparse_inl)
-        T, p2d, p3d, n_inl, n_dense, n_cond = dense
-        return self._finish(T, p2d, p3d, cam_w, 'dense' if source == 'sparse' else 'prior',
-                            sparse_inl, n_inl, n_dense, n_cond)
+        return self._finish(dense, cam_w, 'dense' if source == 'sparse' else 'prior',
+                            sparse_inl)
 
-    def _finish(self, T_cw, p2d, p3d, cam_w, source, sparse_inl, dense_inl, n_dense,
-                n_cond) -> LocalizationResult:
-        from .covariance import pose_covariance
-        cov = pose_covariance(T_cw, p2d, p3d, cam_w, min_sigma_px=self.config.pose_min_sigma_px)
-        return LocalizationResult(True, '', T_cw, cov, source, sparse_inl, dense_inl, n_dense,
-                                  n_cond)
+    def _finish(self, est: _Estimate, cam_w: Camera, source: str,
+                sparse_inliers: int) -> LocalizationResult:
+        """Build the result of a sparse (``source='sparse'``) or dense stage estimate."""
+        cov = pose_covariance(est.T_cw, est.inliers_2d, est.inliers_3d, cam_w,
+                              min_sigma_px=self.config.pose_min_sigma_px)
+        if source == 'sparse':
+            return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers, 0, 0, 0)
+        return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers,
+                                  est.num_inliers, est.num_matches, est.num_pnp)
 
-    def _pnp(self, p2d, p3d, cam, threshold, min_inliers, min_ratio):
-        from .pnp import estimate_pose
-        cfg = self.config
-        res = estimate_pose(p2d, p3d, cam, threshold_px=threshold, max_iters=cfg.pnp_max_iters,
-                            min_iters=cfg.pnp_min_iters, min_inliers=min_inliers,
-                            backend=cfg.pnp_backend)
+    def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, cam: Camera, threshold: float,
+             min_inliers: int, min_ratio: float) -> PnPResult:
+        """PnP-RANSAC that also fails below ``min_ratio`` inliers per correspondence."""
+        pnp = self.config.pnp
+        res = estimate_pose(p2d, p3d, cam, threshold_px=threshold, max_iters=pnp.max_iters,
+                            min_iters=pnp.min_iters, min_inliers=min_inliers,
+                            backend=pnp.backend)
         if res.success and res.num_inliers < min_ratio * len(p2d):
             res.success = False
             res.reason = (f'{res.num_inliers} inliers of {len(p2d)} matches, below the ratio '
                           f'{min_ratio}')
         return res
 
-    def _sparse(self, desc, cam_w, px, times):
-        """Sparse stage: ``((T_cw, inlier 2D, inlier 3D) or None, reason, inliers)``."""
-        cfg = self.config
+    # ------------------------------------------------------------------ sparse stage
+
+    def _sparse(self, desc: torch.Tensor, cam_w: Camera, px: float,
+                times: Dict[str, float]) -> Tuple[Optional[_Estimate], str, int]:
+        """Sparse stage: ``(estimate or None, reason of a failure, PnP inliers)``."""
+        cfg = self.config.sparse
         with _Timer(times, 'detection'):
             nms = int(round(cfg.nms_radius_px / self.detector.stride))
             uv, _, _ = self.detector.detect(desc, nms_radius=nms, top_k=cfg.top_k)
         with _Timer(times, 'sparse_matching'):
             qdesc = matching.sample_descriptors(desc, uv, self.stride)
-            m = matching.sparse_match(qdesc, self.landmark_desc, cfg.sparse_min_similarity,
-                                      cfg.sparse_ratio)
-        if len(m) < cfg.sparse_min_inliers:
-            return None, f'{len(m)} sparse matches, fewer than {cfg.sparse_min_inliers}', 0
+            m = matching.sparse_match(qdesc, self.landmark_desc, cfg.min_similarity, cfg.ratio)
+        if len(m) < cfg.min_inliers:
+            return None, f'{len(m)} sparse matches, fewer than {cfg.min_inliers}', 0
         p2d = uv[m.query_idx].double().cpu().numpy()
         p3d = self.landmark_xyz[m.landmark_idx.cpu().numpy()]
         with _Timer(times, 'sparse_pnp'):
-            res = self._pnp(p2d, p3d, cam_w, cfg.sparse_threshold_px * px,
-                            cfg.sparse_min_inliers, cfg.sparse_min_inlier_ratio)
+            res = self._pnp(p2d, p3d, cam_w, cfg.threshold_px * px, cfg.min_inliers,
+                            cfg.min_inlier_ratio)
         if not res.success:
             return None, f'sparse PnP: {res.reason}', int(res.num_inliers)
-        return (res.T_cw, p2d[res.inliers], p3d[res.inliers]), '', int(res.num_inliers)
+        n_inl = int(res.num_inliers)
+        return (_Estimate(res.T_cw, p2d[res.inliers], p3d[res.inliers], n_inl, len(p2d),
+                          len(p2d)), '', n_inl)
 
-    def _render(self, T_cw, cam_render, grid_width):
-        from ..gaussians.render import EPS2D, render
-        # The field was fitted to renders on the descriptor grid (1 / stride of the working
-        # image), dilation included: rendering k times finer needs a k^2 larger dilation to
-        # reproduce those renders rather than sharper, untrained ones.
-        k = cam_render.width / grid_width
-        return render(self.field, cam_render.K, T_cw, cam_render.width, cam_render.height,
-                      backend=self.config.render_backend, eps2d=EPS2D * k * k)
+    # ------------------------------------------------------------------ dense stage
 
-    def _dense(self, desc, cam_w, T_start, px, times):
+    def _dense(self, desc: torch.Tensor, cam_w: Camera, T_start: np.ndarray, px: float,
+               times: Dict[str, float]) -> Optional[_Estimate]:
         """
-        Dense iterations from ``T_start``.
+        Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
-        The fine level is the render resolution, ``1 / render_downsample`` of the working
-        image: the query's fine map is its 1/8 map bilinearly upsampled to that size (STDLoc
-        upsamples to full resolution), the fine windows are ``8 / render_downsample`` pixels
-        wide, and fine pixels map back to working pixels by the factor ``render_downsample``
-        (a fine pixel centre ``(j + 0.5)`` is the centre of an ``r x r`` working block).
-
-        :return: ``(T_cw, inlier 2D, inlier 3D, inliers, dense matches, condensed matches)``
-            of the last kept iteration, or None when none was kept
+        :return: the kept iteration with the best inlier ratio (``dense.keep_best``) or the
+            last kept one; None when none was kept
         """
-        cfg = self.config
-        s = self.stride
-        h, w = cam_w.height // s, cam_w.width // s
-        r = cfg.render_downsample
-        cam_render = cam_w.scaled(w * s // r, h * s // r)
-        # fine level: full working resolution, or the render resolution
-        f = 1 if cfg.fine_full_res else r
-        window = s // f
+        cfg = self.config.dense
+        grid = _DenseGrid.of(cam_w, self.stride, cfg.render_downsample, cfg.fine.full_res)
         query_coarse = desc.permute(1, 2, 0)                      # [h, w, D]
         query_fine = None
         T = T_start
         best, best_ratio = None, 0.0
         centroids = None
-        for it in range(cfg.dense_iters):
+        for it in range(cfg.iters):
             with _Timer(times, 'render'):
-                out = self._render(T, cam_render, w)
+                view = self._render_view(T, grid)
             with _Timer(times, 'coarse_match'):
-                feats = out.features.float()
-                alpha = out.alpha.float()
-                rend_coarse = matching.downsample_map(feats, h, w)
-                a_coarse = F.adaptive_avg_pool2d(alpha[None, None], (h, w))[0, 0]
-                if cfg.coarse_radius > 0 and best is not None:
-                    coarse = matching.coarse_match_local(
-                        query_coarse, rend_coarse, a_coarse > cfg.min_alpha, cfg.coarse_radius,
-                        cfg.coarse_temperature, cfg.coarse_min_confidence)
-                else:
-                    coarse = matching.coarse_match(query_coarse, rend_coarse,
-                                                   a_coarse > cfg.min_alpha,
-                                                   cfg.coarse_temperature,
-                                                   cfg.coarse_min_confidence)
+                coarse = self._coarse_matches(query_coarse, view, grid, local=best is not None)
             if len(coarse) < 3:
                 logger.debug('dense iteration %d: %d coarse matches', it, len(coarse))
                 break
             with _Timer(times, 'fine_match'):
-                if window == 1:
-                    dm = matching.DenseMatches(*[_cell_centres(i, w) for i in
-                                                 (coarse.query_idx, coarse.rendered_idx)],
-                                               coarse.confidence)
-                else:
-                    if query_fine is None:
-                        query_fine = matching.upsample_map(query_coarse, h * window,
-                                                           w * window)
-                    rend_fine, a_fine = feats, alpha
-                    if f != r:
-                        rend_fine = matching.upsample_map(feats, h * window, w * window)
-                        a_fine = F.interpolate(alpha[None, None], size=(h * window, w * window),
-                                               mode='bilinear', align_corners=False)[0, 0]
-                    dm = matching.fine_match(query_fine, rend_fine, coarse, window,
-                                             cfg.fine_temperature, cfg.fine_min_confidence,
-                                             rendered_valid=a_fine > cfg.min_alpha,
-                                             subpixel=cfg.fine_subpixel)
-                # fine pixels -> working pixels (factor f) -> render pixels (factor 1 / r)
-                r_uv = dm.rendered_uv.double().cpu().numpy() * (f / r)
-                X, ok = matching.lift_to_world(r_uv, out.depth.double().cpu().numpy(),
-                                               cam_render, T, cfg.depth_max_rel_spread)
-                q_uv = dm.query_uv.double().cpu().numpy()[ok] * f
-                r_uv = r_uv[ok] * r
-                X = X[ok]
+                if query_fine is None and grid.window > 1:
+                    query_fine = matching.upsample_map(query_coarse, grid.h * grid.window,
+                                                       grid.w * grid.window)
+                dm = self._fine_matches(query_fine, view, coarse, grid)
+                q_uv, r_uv, X = self._lift(dm, view, grid)
             n_dense = len(q_uv)
-            if n_dense < cfg.dense_min_inliers:
+            if n_dense < cfg.min_inliers:
                 logger.debug('dense iteration %d: %d lifted matches', it, n_dense)
                 break
             with _Timer(times, 'clustering'):
-                if cfg.condense:
-                    c = condense(q_uv, r_uv, cfg.condense_k, cfg.kmeans_iters,
-                                 init_centroids=centroids if cfg.condense_warm_start else None,
-                                 points_per_centroid=cfg.condense_points_per_centroid,
-                                 backend=cfg.condense_backend)
-                    centroids = c.centroids
-                    sel = c.indices
-                else:
-                    sel = np.arange(n_dense)
+                sel, centroids = self._condense(q_uv, r_uv, centroids)
             with _Timer(times, 'dense_pnp'):
-                res = self._pnp(q_uv[sel], X[sel], cam_w, cfg.dense_threshold_px * px,
-                                cfg.dense_min_inliers, cfg.dense_min_inlier_ratio)
-            if not res.success:
-                logger.debug('dense iteration %d rejected: %s', it, res.reason)
-                break
-            dt, dr = _pose_step(res.T_cw, T)
-            if dt > cfg.dense_max_step_m or dr > cfg.dense_max_step_deg:
-                logger.debug('dense iteration %d rejected: step %.3f m / %.2f deg', it, dt, dr)
+                res = self._pnp(q_uv[sel], X[sel], cam_w, cfg.threshold_px * px,
+                                cfg.min_inliers, cfg.min_inlier_ratio)
+            if not self._accept(res, T, it, len(sel)):
                 break
             T = res.T_cw
             ratio = res.num_inliers / len(sel)
-            logger.debug('dense iteration %d: %d / %d inliers, step %.4f m / %.3f deg', it,
-                         res.num_inliers, len(sel), dt, dr)
-            if best is None or not cfg.dense_keep_best or ratio >= best_ratio:
+            if best is None or not cfg.keep_best or ratio >= best_ratio:
                 inl = res.inliers
-                best = (T, q_uv[sel][inl], X[sel][inl], int(res.num_inliers), n_dense, len(sel))
+                best = _Estimate(T, q_uv[sel][inl], X[sel][inl], int(res.num_inliers), n_dense,
+                                 len(sel))
                 best_ratio = ratio
         return best
+
+    def _render_view(self, T_cw: np.ndarray, grid: _DenseGrid) -> _View:
+        """Render features, alpha and depth at ``T_cw`` at the render resolution."""
+        cam = grid.cam_render
+        # The field was fitted to renders on the descriptor grid (1 / stride of the working
+        # image), dilation included: rendering k times finer needs a k^2 larger dilation to
+        # reproduce those renders rather than sharper, untrained ones.
+        k = cam.width / grid.w
+        out = render(self.field, cam.K, T_cw, cam.width, cam.height,
+                     backend=self.config.render_backend, eps2d=EPS2D * k * k)
+        return _View(T_cw, out.features.float(), out.alpha.float(), out.depth)
+
+    def _coarse_matches(self, query_coarse: torch.Tensor, view: _View, grid: _DenseGrid,
+                        local: bool) -> matching.CoarseMatches:
+        """
+        Coarse matches between the query grid and the render pooled to it.
+
+        :param local: search near each query cell (``dense.coarse.radius > 0``) instead of
+            all-vs-all; for iterations after a kept one
+        """
+        cfg = self.config.dense
+        rend_coarse = matching.downsample_map(view.features, grid.h, grid.w)
+        a_coarse = F.adaptive_avg_pool2d(view.alpha[None, None], (grid.h, grid.w))[0, 0]
+        if cfg.coarse.radius > 0 and local:
+            return matching.coarse_match_local(
+                query_coarse, rend_coarse, a_coarse > cfg.min_alpha, cfg.coarse.radius,
+                cfg.coarse.temperature, cfg.coarse.min_confidence)
+        return matching.coarse_match(query_coarse, rend_coarse, a_coarse > cfg.min_alpha,
+                                     cfg.coarse.temperature, cfg.coarse.min_confidence)
+
+    def _fine_matches(self, query_fine: Optional[torch.Tensor], view: _View,
+                      coarse: matching.CoarseMatches,
+                      grid: _DenseGrid) -> matching.DenseMatches:
+        """Fine matches in the windows under the coarse matches (cell centres for 1x1 ones)."""
+        cfg = self.config.dense
+        if grid.window == 1:
+            return matching.DenseMatches(*[_cell_centres(i, grid.w) for i in
+                                           (coarse.query_idx, coarse.rendered_idx)],
+                                         coarse.confidence)
+        size = (grid.h * grid.window, grid.w * grid.window)
+        rend_fine, a_fine = view.features, view.alpha
+        if grid.f != grid.r:
+            rend_fine = matching.upsample_map(view.features, *size)
+            a_fine = F.interpolate(view.alpha[None, None], size=size, mode='bilinear',
+                                   align_corners=False)[0, 0]
+        return matching.fine_match(query_fine, rend_fine, coarse, grid.window,
+                                   cfg.fine.temperature, cfg.fine.min_confidence,
+                                   rendered_valid=a_fine > cfg.min_alpha,
+                                   subpixel=cfg.fine.subpixel)
+
+    def _lift(self, dm: matching.DenseMatches, view: _View,
+              grid: _DenseGrid) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Lift the rendered side of fine matches to world points with the rendered depth.
+
+        :return: ``(query uv, rendered uv, world points)`` of the matches with a usable depth,
+            both pixel sets in working-image pixels
+        """
+        f, r = grid.f, grid.r
+        # fine pixels -> working pixels (factor f) -> render pixels (factor 1 / r)
+        r_uv = dm.rendered_uv.double().cpu().numpy() * (f / r)
+        X, ok = matching.lift_to_world(r_uv, view.depth.double().cpu().numpy(),
+                                       grid.cam_render, view.T_cw,
+                                       self.config.dense.depth_max_rel_spread)
+        q_uv = dm.query_uv.double().cpu().numpy()[ok] * f
+        return q_uv, r_uv[ok] * r, X[ok]
+
+    def _condense(self, q_uv: np.ndarray, r_uv: np.ndarray,
+                  centroids: Optional[np.ndarray]) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+        """
+        Pick the matches for the PnP: K-means representatives, or all when condensing is off.
+
+        :param centroids: the previous iteration's centroids (warm start), or None
+        :return: ``(indices into the matches, centroids for the next iteration)``
+        """
+        cfg = self.config.dense.condense
+        if not cfg.enabled:
+            return np.arange(len(q_uv)), centroids
+        c = condense(q_uv, r_uv, cfg.k, cfg.kmeans_iters,
+                     init_centroids=centroids if cfg.warm_start else None,
+                     points_per_centroid=cfg.points_per_centroid, backend=cfg.backend)
+        return c.indices, c.centroids
+
+    def _accept(self, res: PnPResult, T_prev: np.ndarray, it: int, n_input: int) -> bool:
+        """Whether dense iteration ``it`` is kept: its PnP succeeded and its step is bounded."""
+        cfg = self.config.dense
+        if not res.success:
+            logger.debug('dense iteration %d rejected: %s', it, res.reason)
+            return False
+        dt, dr = _pose_step(res.T_cw, T_prev)
+        if dt > cfg.max_step_m or dr > cfg.max_step_deg:
+            logger.debug('dense iteration %d rejected: step %.3f m / %.2f deg', it, dt, dr)
+            return False
+        logger.debug('dense iteration %d: %d / %d inliers, step %.4f m / %.3f deg', it,
+                     res.num_inliers, n_input, dt, dr)
+        return True

@@ -28,6 +28,7 @@ PathLike = Union[str, Path]
 
 
 def _pyplot():
+    # matplotlib is optional and slow to import: only plotting loads it, headless (Agg)
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt

@@ -1,0 +1,389 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Settings of :class:`liteloc_ros.localization.localizer.Localizer`, nested by pipeline stage.
+
+:class:`LocalizerConfig` holds one sub-config per stage: ``sparse`` (keypoints to landmarks,
+coarse pose), ``dense`` (render, ``coarse`` / ``fine`` matching, lifting, ``condense``, PnP
+and acceptance of each refinement iteration), ``prior`` (use of a prior pose) and ``pnp``
+(the RANSAC shared by both PnP stages). Every sub-config validates itself on construction;
+they are frozen, so change them with :func:`dataclasses.replace` or :func:`with_overrides`.
+
+Pixel thresholds are given for a :data:`REFERENCE_LONG_SIDE` long side and scale with the
+working image. Presets (:data:`confs`, :func:`get_conf`): ``'default'``, the defaults below.
+Why the defaults are what they are: ``docs/decisions/localization.md``.
+"""
+
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from typing import Any, Callable, ClassVar, Dict, Iterable, Mapping, Optional
+
+import numpy as np
+
+from .condense import BACKENDS as CONDENSE_BACKENDS
+
+PRIOR_MODES = ('auto', 'always', 'never')
+RENDER_DOWNSAMPLES = (1, 2, 4, 8)
+#: Pixel thresholds of :class:`LocalizerConfig` are for this long side.
+REFERENCE_LONG_SIDE = 640.0
+
+
+def _label(conf: Any, name: str) -> str:
+    return f'{conf._PATH}.{name}' if conf._PATH else name
+
+
+def _check_ints(conf: Any, lows: Mapping[str, int]) -> None:
+    for name, low in lows.items():
+        v = getattr(conf, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ValueError(f'{_label(conf, name)} must be an integer >= {low}, got {v!r}')
+
+
+def _check_positive(conf: Any, names: Iterable[str]) -> None:
+    for name in names:
+        v = getattr(conf, name)
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f'{_label(conf, name)} must be positive, got {v!r}')
+
+
+def _check_unit(conf: Any, names: Iterable[str]) -> None:
+    for name in names:
+        v = getattr(conf, name)
+        if not 0.0 <= v < 1.0:
+            raise ValueError(f'{_label(conf, name)} must be in [0, 1), got {v!r}')
+
+
+def _check_choice(conf: Any, name: str, choices: tuple) -> None:
+    v = getattr(conf, name)
+    if v not in choices:
+        raise ValueError(f'{_label(conf, name)} must be one of {choices}, got {v!r}')
+
+
+def _check_types(conf: Any, types: Mapping[str, type]) -> None:
+    for name, cls in types.items():
+        v = getattr(conf, name)
+        if not isinstance(v, cls):
+            raise ValueError(f'{_label(conf, name)} must be a {cls.__name__}, got {v!r}')
+
+
+@dataclass(frozen=True)
+class SparseConf:
+    """
+    Sparse stage: scene-detector keypoints matched to the map's landmarks, PnP -> coarse pose.
+
+    :param nms_radius_px: detector NMS radius in working-image pixels (STDLoc: 4 px), rounded
+        to score-map cells
+    :param top_k: most keypoints
+    :param min_similarity: cosine floor of a keypoint-to-landmark match
+    :param ratio: distance ratio test of the matches (1.0 disables it)
+    :param threshold_px: RANSAC threshold of the PnP (pixels at 640 px)
+    :param min_inliers: fewest inliers for a coarse pose (and fewest matches to try PnP)
+    :param min_inlier_ratio: fewest inliers as a fraction of the matches
+    """
+
+    _PATH: ClassVar[str] = 'sparse'
+
+    nms_radius_px: float = 4.0
+    top_k: int = 2048
+    min_similarity: float = 0.0
+    ratio: float = 1.0
+    threshold_px: float = 12.0
+    min_inliers: int = 30
+    min_inlier_ratio: float = 0.05
+
+    def __post_init__(self) -> None:
+        _check_ints(self, {'top_k': 1, 'min_inliers': 4})
+        _check_positive(self, ('threshold_px', 'nms_radius_px'))
+        _check_unit(self, ('min_inlier_ratio',))
+        if not -1.0 <= self.min_similarity < 1.0:
+            raise ValueError(f'{self._PATH}.min_similarity must be in [-1, 1), got '
+                             f'{self.min_similarity!r}')
+        if not 0.0 < self.ratio <= 1.0:
+            raise ValueError(f'{self._PATH}.ratio must be in (0, 1], got {self.ratio!r}')
+
+
+@dataclass(frozen=True)
+class CoarseConf:
+    """
+    Coarse dense matching: dual-softmax MNN between the query and rendered 1/8 grids.
+
+    :param temperature: dual-softmax temperature
+    :param min_confidence: confidence floor of a match
+    :param radius: 0: all-vs-all matching in every dense iteration (STDLoc); R > 0: after the
+        first kept iteration, search only within R cells of each query cell
+        (:func:`liteloc_ros.localization.matching.coarse_match_local`), a CPU saving
+    """
+
+    _PATH: ClassVar[str] = 'dense.coarse'
+
+    temperature: float = 0.1
+    min_confidence: float = 0.0
+    radius: int = 2
+
+    def __post_init__(self) -> None:
+        _check_ints(self, {'radius': 0})
+        _check_positive(self, ('temperature',))
+        _check_unit(self, ('min_confidence',))
+
+
+@dataclass(frozen=True)
+class FineConf:
+    """
+    Fine dense matching: dual-softmax MNN inside the windows under each coarse match.
+
+    :param temperature: dual-softmax temperature
+    :param min_confidence: confidence floor of a match
+    :param subpixel: sub-pixel refinement of the rendered side of the matches
+    :param full_res: match in 8x8 windows of full-resolution maps (STDLoc), the rendered
+        features bilinearly upsampled from the render resolution; otherwise the fine level is
+        the render resolution itself (``8 / render_downsample`` windows)
+    """
+
+    _PATH: ClassVar[str] = 'dense.fine'
+
+    temperature: float = 0.1
+    min_confidence: float = 0.0
+    subpixel: bool = True
+    full_res: bool = False
+
+    def __post_init__(self) -> None:
+        _check_positive(self, ('temperature',))
+        _check_unit(self, ('min_confidence',))
+
+
+@dataclass(frozen=True)
+class CondenseConf:
+    """
+    K-means condensing of the dense matches before their PnP (LiteLoc).
+
+    :param enabled: condense (False: every lifted match goes to the PnP, the ablation)
+    :param k: number of clusters K, one representative match each (kept when disabled)
+    :param kmeans_iters: Lloyd iterations
+    :param points_per_centroid: training subsample per cluster
+    :param backend: nearest-centroid search, one of
+        :data:`liteloc_ros.localization.condense.BACKENDS`
+    :param warm_start: start each dense iteration's K-means from the previous one's centroids
+    """
+
+    _PATH: ClassVar[str] = 'dense.condense'
+
+    enabled: bool = True
+    k: int = 1024
+    kmeans_iters: int = 5
+    points_per_centroid: int = 4
+    backend: str = 'kdtree'
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        _check_choice(self, 'backend', CONDENSE_BACKENDS)
+        _check_ints(self, {'k': 4, 'points_per_centroid': 1, 'kmeans_iters': 0})
+
+
+@dataclass(frozen=True)
+class DenseConf:
+    """
+    Dense refinement: ``iters`` times render, match, lift, condense, PnP, accept.
+
+    An iteration is kept only when its PnP is consistent (enough inliers and inlier ratio, a
+    bounded step); otherwise the stage stops.
+
+    :param iters: refinement iterations (0: sparse stage only)
+    :param render_downsample: render at ``1 / render_downsample`` of the working resolution
+        (1, 2, 4 or 8); 4 is as accurate as 2 or 1 at about half the time of 2
+    :param min_alpha: rendered pixels with a lower accumulated opacity are not matched
+    :param depth_max_rel_spread: a rendered depth sample is refused when its four neighbours
+        spread by more than this fraction (an occlusion edge)
+    :param coarse: coarse matching
+    :param fine: fine matching
+    :param condense: condensing of the lifted matches
+    :param threshold_px: RANSAC threshold of the PnP (pixels at 640 px)
+    :param min_inliers: fewest inliers (and fewest lifted matches) for an iteration to be kept
+    :param min_inlier_ratio: fewest inliers as a fraction of the PnP input
+    :param max_step_m: largest camera-centre move an iteration may make (metres)
+    :param max_step_deg: largest rotation an iteration may make (degrees)
+    :param keep_best: return the kept iteration with the highest inlier ratio instead of the
+        last one (later iterations can drift on an imperfect map)
+    :param require: with ``iters > 0``, fail when no iteration is kept (the dense stage then
+        verifies the sparse pose; a wrong sparse pose rarely survives)
+    """
+
+    _PATH: ClassVar[str] = 'dense'
+
+    iters: int = 4
+    render_downsample: int = 4
+    min_alpha: float = 0.05
+    depth_max_rel_spread: float = 0.1
+    coarse: CoarseConf = field(default_factory=CoarseConf)
+    fine: FineConf = field(default_factory=FineConf)
+    condense: CondenseConf = field(default_factory=CondenseConf)
+    threshold_px: float = 8.0
+    min_inliers: int = 50
+    min_inlier_ratio: float = 0.1
+    max_step_m: float = 1.0
+    max_step_deg: float = 20.0
+    keep_best: bool = True
+    require: bool = True
+
+    def __post_init__(self) -> None:
+        _check_types(self, {'coarse': CoarseConf, 'fine': FineConf, 'condense': CondenseConf})
+        _check_choice(self, 'render_downsample', RENDER_DOWNSAMPLES)
+        _check_ints(self, {'min_inliers': 4, 'iters': 0})
+        _check_positive(self, ('threshold_px', 'depth_max_rel_spread', 'max_step_m',
+                               'max_step_deg'))
+        _check_unit(self, ('min_alpha', 'min_inlier_ratio'))
+
+
+@dataclass(frozen=True)
+class PriorConf:
+    """
+    Use of a prior pose given to :meth:`Localizer.localize`.
+
+    :param mode: 'never' ignores it; 'always' skips the sparse stage and starts the dense
+        stage at the prior; 'auto' runs the sparse stage and falls back to the prior as the
+        dense start when the sparse pose fails or is far from the prior
+    :param max_translation_m: 'auto': farthest a sparse pose may be from the prior
+    :param max_rotation_deg: 'auto': largest rotation between sparse pose and prior
+    """
+
+    _PATH: ClassVar[str] = 'prior'
+
+    mode: str = 'auto'
+    max_translation_m: float = 0.5
+    max_rotation_deg: float = 20.0
+
+    def __post_init__(self) -> None:
+        _check_choice(self, 'mode', PRIOR_MODES)
+        _check_positive(self, ('max_translation_m', 'max_rotation_deg'))
+
+
+@dataclass(frozen=True)
+class PnPConf:
+    """
+    PnP-RANSAC of both stages (:func:`liteloc_ros.localization.pnp.estimate_pose`).
+
+    :param backend: PnP backend ('auto', 'poselib', 'opencv' or 'pycolmap')
+    :param max_iters: most RANSAC iterations
+    :param min_iters: fewest RANSAC iterations
+    """
+
+    _PATH: ClassVar[str] = 'pnp'
+
+    backend: str = 'auto'
+    max_iters: int = 10000
+    min_iters: int = 50
+
+    def __post_init__(self) -> None:
+        _check_ints(self, {'max_iters': 1, 'min_iters': 0})
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """
+    Options of :class:`liteloc_ros.localization.localizer.Localizer`; validated on construction.
+
+    :param device: torch device of the map, the networks and the renderer ('cpu' or 'cuda')
+    :param descriptor_weights: weights file of the descriptor network (needed for SuperPoint)
+    :param render_backend: renderer backend (:func:`liteloc_ros.gaussians.render.render`)
+    :param sparse: sparse stage
+    :param dense: dense refinement
+    :param prior: use of a prior pose
+    :param pnp: PnP-RANSAC of both stages
+    :param pose_min_sigma_px: floor of the residual standard deviation of the covariance (px)
+    """
+
+    _PATH: ClassVar[str] = ''
+
+    device: str = 'cpu'
+    descriptor_weights: Optional[str] = None
+    render_backend: str = 'auto'
+    sparse: SparseConf = field(default_factory=SparseConf)
+    dense: DenseConf = field(default_factory=DenseConf)
+    prior: PriorConf = field(default_factory=PriorConf)
+    pnp: PnPConf = field(default_factory=PnPConf)
+    pose_min_sigma_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        _check_types(self, {'sparse': SparseConf, 'dense': DenseConf, 'prior': PriorConf,
+                            'pnp': PnPConf})
+        _check_positive(self, ('pose_min_sigma_px',))
+
+
+def with_overrides(conf: Any, overrides: Mapping[str, Any]) -> Any:
+    """
+    Copy of a configuration with some fields replaced, named by dotted paths.
+
+    Every sub-config on a changed path is rebuilt, so its validation runs again.
+
+    :param conf: a :class:`LocalizerConfig` (or one of its sub-configs)
+    :param overrides: path -> new value, e.g. ``{'dense.iters': 1, 'prior.mode': 'never'}``
+    :return: the new configuration
+    :raises ValueError: for an unknown path or a value the sub-config rejects
+    """
+    for path in overrides:
+        get_field(conf, path)
+    return _replace(conf, overrides)
+
+
+def _replace(conf: Any, overrides: Mapping[str, Any]) -> Any:
+    direct: Dict[str, Any] = {}
+    nested: Dict[str, Dict[str, Any]] = {}
+    for path, value in overrides.items():
+        head, _, rest = path.partition('.')
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            direct[head] = value
+    for head, sub in nested.items():
+        if head in direct:
+            raise ValueError(f'{head!r} is overridden both whole and in part')
+        direct[head] = _replace(getattr(conf, head), sub)
+    return replace(conf, **direct) if direct else conf
+
+
+def get_field(conf: Any, path: str) -> Any:
+    """
+    Value of a configuration field named by a dotted path.
+
+    :param conf: a :class:`LocalizerConfig` (or one of its sub-configs)
+    :param path: e.g. ``'dense.condense.k'``
+    :return: the value
+    :raises ValueError: for an unknown path
+    """
+    value = conf
+    for name in path.split('.'):
+        if not is_dataclass(value) or name not in {f.name for f in fields(value)}:
+            raise ValueError(f'{type(conf).__name__} has no field {path!r}')
+        value = getattr(value, name)
+    return value
+
+
+def _default() -> LocalizerConfig:
+    return LocalizerConfig()
+
+
+#: Named presets: name -> factory of a fresh :class:`LocalizerConfig`.
+confs: Dict[str, Callable[[], LocalizerConfig]] = {'default': _default}
+
+
+def get_conf(name: str) -> LocalizerConfig:
+    """
+    Return a fresh copy of a named preset.
+
+    :param name: a key of :data:`confs`
+    :return: the preset
+    :raises ValueError: for an unknown name
+    """
+    if name not in confs:
+        raise ValueError(f'unknown localizer preset {name!r}; choose from {sorted(confs)}')
+    return confs[name]()
