@@ -1,5 +1,5 @@
 # Parameters of the liteloc_ros `localizer` node, with their defaults
-# (the table PARAMETERS in liteloc_ros/node.py is the source of truth; test_node checks this
+# (the table PARAMETERS in liteloc_ros/ros/node.py is the source of truth; test_node checks this
 # file against it). Use: localizer --ros-args --params-file config/localizer.yaml -p map:=M
 /**:
   ros__parameters:

@@ -31,17 +31,22 @@ import threading
 import time
 from typing import Callable, List, Optional
 
+import cv2
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
 from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
-from liteloc_ros.localization.localizer import LocalizationResult
-from liteloc_ros.ros.node import LatestSlot, LocalizerNode, PARAMETERS, StartupError
+from liteloc_ros.localization import LocalizationResult, LocalizerConfig
+from liteloc_ros.localization.config import get_field
+from liteloc_ros.ros import node as node_module
 from liteloc_ros.ros.convert import (camera_to_info, make_header, pose_from_msg, pose_to_msg,
                                      rgb_to_image, stamp_to_ns)
+from liteloc_ros.ros.demo import CONFS, prepare_map
 from liteloc_ros.ros.environment import config_path, ros_environment, use_shm_profile
+from liteloc_ros.ros.node import (CONFIG_PARAMETERS, LatestSlot, localizer_config, LocalizerNode,
+                                  PARAMETERS, StartupError)
 import numpy as np
 import pytest
 import rclpy
@@ -221,6 +226,33 @@ def test_parameter_table_matches_yaml():
     assert next(s for s in PARAMETERS if s.name == 'map').read_only
 
 
+def test_config_table_maps_node_parameters_onto_the_config():
+    """Every row of the table names a node parameter and a config field; defaults agree."""
+    defaults = {spec.name: spec.default for spec in PARAMETERS}
+    assert {row.param for row in CONFIG_PARAMETERS} == \
+        {'dense_iterations', 'condense_k', 'prior_mode', 'device'}
+    for row in CONFIG_PARAMETERS:
+        assert row.param in defaults
+        get_field(LocalizerConfig(), row.path)        # raises on an unknown path
+    assert localizer_config(defaults) == LocalizerConfig()
+    cfg = localizer_config(dict(defaults, dense_iterations=2, condense_k=64, prior_mode='never'))
+    assert (cfg.dense.iters, cfg.dense.condense.enabled, cfg.dense.condense.k,
+            cfg.prior.mode) == (2, True, 64, 'never')
+    off = localizer_config(dict(defaults, condense_k=0), base=cfg)
+    assert off.dense.condense.enabled is False and off.dense.condense.k == 64
+    with pytest.raises(ValueError, match='dense.condense.k'):
+        localizer_config(dict(defaults, condense_k=2))
+
+
+def test_config_table_is_documented():
+    """The node module's docstring shows exactly the rows of ``CONFIG_PARAMETERS``."""
+    lines = node_module.__doc__.split('\n')
+    rules = [i for i, line in enumerate(lines) if line.startswith('====')]
+    assert len(rules) == 3
+    rows = [line.split(None, 2) for line in lines[rules[1] + 1:rules[2]]]
+    assert rows == [[r.param, r.path, r.doc] for r in CONFIG_PARAMETERS]
+
+
 def test_latest_slot_drops_older_items():
     slot = LatestSlot()
     assert slot.get(timeout=0.01) is None
@@ -341,19 +373,18 @@ def test_scripted_diagnostics(scripted):
 
 
 def test_scripted_runtime_parameters(scripted):
-    from liteloc_ros.localization.localizer import LocalizerConfig
     harness, loc, node = scripted()
     loc.config = LocalizerConfig()
     ok = node.set_parameters([Parameter('dense_iterations', value=2),
                               Parameter('condense_k', value=0),
                               Parameter('prior_mode', value='never')])
     assert all(r.successful for r in ok)
-    assert (loc.config.dense_iters, loc.config.condense, loc.config.prior_mode) == \
-        (2, False, 'never')
+    assert (loc.config.dense.iters, loc.config.dense.condense.enabled,
+            loc.config.prior.mode) == (2, False, 'never')
     assert not node.set_parameters([Parameter('prior_mode', value='sometimes')])[0].successful
     assert not node.set_parameters([Parameter('condense_k', value=2)])[0].successful
     assert not node.set_parameters([Parameter('map', value='/other.liteloc')])[0].successful
-    assert loc.config.prior_mode == 'never'
+    assert loc.config.prior.mode == 'never'
 
 
 def test_invalid_choice_is_a_startup_error():
@@ -377,7 +408,6 @@ def real_map(request):
     ``LITELOC_TEST_MAP_DIR`` names a prepared ``liteloc-demo --size tiny`` work directory to
     use instead.
     """
-    from liteloc_ros.ros.demo import CONFS, prepare_map
     if os.environ.get('LITELOC_TEST_MAP_DIR'):
         return prepare_map(Path(os.environ['LITELOC_TEST_MAP_DIR']), CONFS['tiny'])
     key = hashlib.sha1()
@@ -397,8 +427,8 @@ def node_proc(real_map, tmp_path_factory):
     domain = next(DOMAINS)
     env = ros_environment()
     env['ROS_DOMAIN_ID'] = str(domain)
-    cmd = [sys.executable, '-m', 'liteloc_ros.ros.node', '--ros-args', '--params-file', str(params),
-           '-p', f'map:={real_map.map_file}', '-p', 'condense_k:=256']
+    cmd = [sys.executable, '-m', 'liteloc_ros.ros.node', '--ros-args', '--params-file',
+           str(params), '-p', f'map:={real_map.map_file}', '-p', 'condense_k:=256']
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, env=env)
     harness = Harness(domain)
@@ -519,7 +549,6 @@ def test_e2e_bad_prior_then_good_frame(node_proc, q, why):
 
 def _distort(rgb: np.ndarray, camera: Camera, dist: np.ndarray) -> np.ndarray:
     """Render what a lens with OpenCV distortion ``dist`` would have seen (same ``K``)."""
-    import cv2
     h, w = rgb.shape[:2]
     K_cv = camera.K.copy()
     K_cv[:2, 2] -= 0.5                    # OpenCV pixel centres (docs/conventions.md)

@@ -25,14 +25,29 @@ Localization runs on a worker thread fed by a latest-only slot of length 1: a fr
 arrives while another waits replaces it and is counted as dropped, so nothing queues up.
 Malformed input is answered at once with a ``BAD_INPUT`` / ``NO_CAMERA_INFO`` status and the
 node keeps serving.
+
+Parameters: :data:`PARAMETERS`. Those that set the localizer's
+:class:`~liteloc_ros.localization.config.LocalizerConfig` do so through
+:data:`CONFIG_PARAMETERS` (a test keeps this table equal to it):
+
+================  ======================  =========================================
+node parameter    config path             conversion
+================  ======================  =========================================
+dense_iterations  dense.iters             int
+condense_k        dense.condense.enabled  condense_k > 0
+condense_k        dense.condense.k        condense_k if > 0, else the base value
+prior_mode        prior.mode              str
+device            device                  str
+================  ======================  =========================================
 """
 
 import argparse
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
+import sys
 import threading
 import time
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -50,13 +65,15 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
+import torch
 
-from ..camera import Camera
 from .convert import (camera_from_info, error_status, image_to_rgb, pose_from_msg, pose_to_msg,
                       result_to_status, stamp_to_ns)
+from ..camera import Camera
+from ..localization.config import LocalizerConfig, PRIOR_MODES, with_overrides
+from ..localization.localizer import Localizer
 
 NODE_NAME = 'localizer'
-PRIOR_MODES = ('auto', 'always', 'never')
 IMAGE_QOS = ('sensor_data', 'reliable')
 DEVICES = ('cpu', 'cuda')
 
@@ -191,25 +208,65 @@ class _Job:
     prior_T_cw: Optional[np.ndarray]
 
 
-def localizer_config(params: Dict[str, Any], base: Optional[Any] = None):
+#: A :attr:`ConfigParam.convert` result that leaves the config field as the base has it.
+KEEP = object()
+
+
+@dataclass(frozen=True)
+class ConfigParam:
     """
-    ``LocalizerConfig`` of the node's parameter values.
+    How one node parameter sets one field of the localizer configuration.
+
+    :param param: node parameter name (in :data:`PARAMETERS`).
+    :param path: dotted field path in :class:`LocalizerConfig`, e.g. ``'dense.iters'``.
+    :param convert: parameter value -> field value, or :data:`KEEP`.
+    :param doc: the conversion in words (the module docstring's table shows it).
+    """
+
+    param: str
+    path: str
+    convert: Callable[[Any], Any]
+    doc: str
+
+
+def _condense_enabled(k: Any) -> bool:
+    return int(k) > 0
+
+
+def _condense_k(k: Any) -> Any:
+    return int(k) if int(k) > 0 else KEEP
+
+
+#: Node parameter -> localizer configuration field, one row per field (``localizer_config``).
+CONFIG_PARAMETERS: Tuple[ConfigParam, ...] = (
+    ConfigParam('dense_iterations', 'dense.iters', int, 'int'),
+    ConfigParam('condense_k', 'dense.condense.enabled', _condense_enabled, 'condense_k > 0'),
+    ConfigParam('condense_k', 'dense.condense.k', _condense_k,
+                'condense_k if > 0, else the base value'),
+    ConfigParam('prior_mode', 'prior.mode', str, 'str'),
+    ConfigParam('device', 'device', str, 'str'),
+)
+
+
+def localizer_config(params: Dict[str, Any],
+                     base: Optional[LocalizerConfig] = None) -> LocalizerConfig:
+    """
+    ``LocalizerConfig`` of the node's parameter values, by :data:`CONFIG_PARAMETERS`.
 
     :param params: parameter name -> value (the localizer-related ones are read).
     :param base: configuration to start from (default: ``LocalizerConfig()``).
     :return: the core configuration.
     :raises ValueError: when the core rejects a value (its ``__post_init__`` validates).
     """
-    from ..localization.localizer import LocalizerConfig
-    k = int(params['condense_k'])
-    changes = {'dense_iters': int(params['dense_iterations']), 'condense': k > 0,
-               'prior_mode': str(params['prior_mode']), 'device': str(params['device'])}
-    if k > 0:
-        changes['condense_k'] = k
-    return replace(base if base is not None else LocalizerConfig(), **changes)
+    changes = {}
+    for row in CONFIG_PARAMETERS:
+        value = row.convert(params[row.param])
+        if value is not KEEP:
+            changes[row.path] = value
+    return with_overrides(base if base is not None else LocalizerConfig(), changes)
 
 
-def load_localizer(params: Dict[str, Any]):
+def load_localizer(params: Dict[str, Any]) -> Localizer:
     """
     Load the map named by the parameters and build the :class:`Localizer`.
 
@@ -218,9 +275,6 @@ def load_localizer(params: Dict[str, Any]):
     :raises StartupError: no map given, the file is missing or not a valid map, or the
         localizer parameters are invalid.
     """
-    import torch
-
-    from ..localization.localizer import Localizer
     path = str(params['map']).strip()
     if not path:
         raise StartupError("parameter 'map' is required (the path of a .liteloc map file), "
@@ -476,7 +530,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         ROS arguments (``--ros-args -p map:=... --params-file ...``) included.
     :return: exit status: 0 after a clean shutdown, 1 when the node cannot start.
     """
-    import sys
     args = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(
         prog=NODE_NAME, description='LiteLoc visual localization node. Parameters: '
