@@ -38,8 +38,8 @@ import threading
 import time
 from typing import Dict, List, Optional
 
-from liteloc_ros.ros.environment import ros_environment
 from liteloc_ros.ros.bag import _node_command, replay_eval, stop_node
+from liteloc_ros.ros.environment import ros_environment
 from rosbags.rosbag2 import Reader
 
 logger = logging.getLogger('soak')

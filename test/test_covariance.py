@@ -15,8 +15,8 @@
 """Tests of the Gauss-Newton pose covariance, against finite differences and Monte Carlo."""
 
 from liteloc_ros.camera import Camera
-from liteloc_ros.localization.covariance import pose_covariance, pose_jacobian
 from liteloc_ros.geometry import camera_center, invert_pose, make_pose, so3_exp
+from liteloc_ros.localization.covariance import pose_covariance, pose_jacobian
 from liteloc_ros.localization.pnp import estimate_pose
 import numpy as np
 import pytest

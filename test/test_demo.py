@@ -17,6 +17,7 @@
 import json
 import os
 
+from liteloc_ros.mapping import pipeline
 from liteloc_ros.ros import demo
 import pytest
 
@@ -24,7 +25,6 @@ import pytest
 def test_demo_confs_are_consistent():
     for name, conf in demo.CONFS.items():
         assert conf.n_train > 0 and conf.n_test > 0 and conf.rate > 0, name
-        from liteloc_ros.mapping import pipeline
         assert demo.map_conf(conf).name == pipeline.get_conf(conf.map_preset).name
 
 

@@ -16,9 +16,9 @@
 
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import invert_pose, make_pose, so3_exp
-from liteloc_ros.localization.matching import (coarse_match, downsample_map, fine_match,
-                                               lift_to_world, sample_descriptors, sparse_match,
-                                               upsample_map)
+from liteloc_ros.localization.matching import (coarse_match, coarse_match_local,
+                                               downsample_map, fine_match, lift_to_world,
+                                               sample_descriptors, sparse_match, upsample_map)
 import numpy as np
 import pytest
 import torch
@@ -156,7 +156,6 @@ def test_lift_to_world_inverts_projection_and_rejects_edges():
 
 
 def test_local_coarse_match_matches_global_on_small_shift():
-    from liteloc_ros.localization.matching import coarse_match_local
     q = _random_map(30, 40, seed=9, smooth=1)
     r = _shift(q, 1, -2)
     valid = r.norm(dim=-1) > 0

@@ -18,6 +18,7 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
+from liteloc_ros.localization.localizer import LocalizationResult
 from liteloc_ros.ros.convert import (camera_from_info, camera_to_info, error_status, image_to_rgb,
                                      make_header, ns_to_stamp, pose_from_msg, pose_stamped,
                                      pose_to_msg, result_to_status, rgb_to_image, stamp_to_ns)
@@ -228,7 +229,6 @@ def test_error_status():
 
 
 def test_result_to_status():
-    from liteloc_ros.localization.localizer import LocalizationResult
     times = {'descriptors': 0.05, 'detection': 0.01, 'sparse_matching': 0.02,
              'sparse_pnp': 0.003, 'render': 0.2, 'coarse_match': 0.04, 'fine_match': 0.06,
              'clustering': 0.1, 'dense_pnp': 0.01, 'total': 0.5}

@@ -19,15 +19,14 @@ Every dense match is the 4D point ``(query u, query v, rendered u, rendered v)``
 Lloyd's K-means with K clusters (1024 in LiteLoc, at most 5 iterations) groups them, and each
 cluster keeps the input match nearest to its centroid; robust PnP then runs on K matches only.
 
-Cost on a 2-core CPU. Stock ``faiss.Kmeans`` of 20k 4D points into 1024 clusters took 0.23-0.39 s
-here, far more than the PnP it saves. Three changes make it cheap without losing coverage:
+Stock K-means over every match costs more than the PnP it saves, so (measurements in
+``docs/decisions/localization.md``):
 
 - the centroids are trained on a uniform random subsample of ``points_per_centroid * K`` matches
   (the same idea as faiss' ``max_points_per_centroid``), and the representatives are drawn from
   that subsample, so the full set is never assigned;
-- the nearest-centroid search uses a k-d tree (``backend='kdtree'``, scipy): in 4D it beat
-  faiss' exhaustive ``IndexFlatL2`` (``backend='faiss'``, kept as an option) by ~5x here
-  (5 Lloyd iterations on 2048 / 4096 points: 5 / 9 ms vs 35-60 ms);
+- the nearest-centroid search uses a k-d tree (``backend='kdtree'``, scipy), faster in 4D than
+  faiss' exhaustive ``IndexFlatL2`` (``backend='faiss'``, kept as an option);
 - the previous dense iteration's centroids can warm-start the next one (``init_centroids``).
 
 The subsample is uniform, so the representatives cover the image as the full set does (tested by
@@ -38,6 +37,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 BACKENDS = ('kdtree', 'faiss')
 
@@ -61,9 +61,8 @@ class CondenseResult:
 def _nearest(points: np.ndarray, centroids: np.ndarray, backend: str) -> np.ndarray:
     """Index of the nearest centroid of every point."""
     if backend == 'kdtree':
-        from scipy.spatial import cKDTree
         return cKDTree(centroids).query(points, 1)[1].astype(np.int64)
-    import faiss
+    import faiss  # optional dependency: only backend='faiss' needs it
     # Centred coordinates keep faiss' float32 |x|^2 - 2 x.c + |c|^2 expansion accurate.
     mid = centroids.mean(axis=0)
     index = faiss.IndexFlatL2(points.shape[1])

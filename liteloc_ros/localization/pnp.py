@@ -17,16 +17,12 @@ Robust absolute camera pose (PnP-RANSAC) from 2D-3D correspondences.
 
 Backends: ``'poselib'`` (LO-RANSAC with P3P and a Cauchy-loss refinement, STDLoc's choice),
 ``'opencv'`` (``solvePnPRansac`` with AP3P, then Levenberg-Marquardt on the inliers) and
-``'pycolmap'`` (``estimate_and_refine_absolute_pose``). ``'auto'`` is ``'poselib'``, chosen
-with ``bench/pnp.py`` on this machine (2 cores, 1 px noise): all backends were equally accurate;
-with 30 % outliers poselib (``min_iters=50``) took 2 / 42 ms on 1,024 / 20,000 matches against
-OpenCV AP3P's 2 / 31 ms and pycolmap's 6 / 142 ms, but with 70 % / 90 % outliers on 1,024
-matches poselib took 7 / 47 ms against OpenCV's 35 / 490 ms and pycolmap's 18 / 225 ms.
-poselib's own default of 1,000 minimum iterations cost 4x more (8 / 179 ms) for no accuracy.
+``'pycolmap'`` (``estimate_and_refine_absolute_pose``). ``'auto'`` is ``'poselib'`` with
+``min_iters=50``: as accurate as the others and the fastest once outliers dominate
+(``bench/pnp.py``; numbers in ``docs/decisions/localization.md``).
 
-Chance consensus grows with the number of matches: random correspondences in a 640x480 image
-reached 6 / 8 / 13 "inliers" at 12 px for 100 / 500 / 2,000 matches, so ``min_inliers`` should
-grow with the match count.
+Chance consensus grows with the number of matches, so ``min_inliers`` should grow with the
+match count.
 
 Pixels follow the +0.5 pixel-centre convention (``docs/conventions.md``), as do poselib's and
 COLMAP's. The pinhole equations ``u = fx x / z + cx`` hold in any pixel convention as long as
@@ -94,7 +90,7 @@ def reprojection_errors(T_cw: np.ndarray, points2d: np.ndarray, points3d: np.nda
 
 
 def _poselib(p2d, p3d, camera, threshold_px, max_iters, min_iters, confidence, refine):
-    import poselib
+    import poselib  # optional dependency: only this backend needs it
     fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
     cam = {'model': 'PINHOLE', 'width': camera.width, 'height': camera.height,
            'params': [fx, fy, cx, cy]}
@@ -120,7 +116,7 @@ def _opencv(p2d, p3d, camera, threshold_px, max_iters, min_iters, confidence, re
 
 
 def _pycolmap(p2d, p3d, camera, threshold_px, max_iters, min_iters, confidence, refine):
-    import pycolmap
+    import pycolmap  # optional dependency: only this backend needs it
     fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
     cam = pycolmap.Camera(model='PINHOLE', width=camera.width, height=camera.height,
                           params=[fx, fy, cx, cy])

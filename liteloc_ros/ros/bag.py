@@ -56,11 +56,12 @@ from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterEr
 from rosbags.typesys import get_typestore, Stores
 import yaml
 
+from .convert import (camera_to_info, make_header, pose_from_msg, pose_stamped, rgb_to_image,
+                      stamp_to_ns, TIME_FIELDS)
 from .environment import ros_environment, use_shm_profile
 from ..datasets import load_dataset, read_image
 from ..geometry import pose_error
-from .convert import (camera_to_info, make_header, pose_from_msg, pose_stamped, rgb_to_image,
-                      stamp_to_ns, TIME_FIELDS)
+from ..localization.evaluate import summarize as eval_summarize, write_plots
 
 logger = logging.getLogger(__name__)
 
@@ -322,7 +323,6 @@ def summarize(records: List[FrameRecord]) -> Dict[str, Any]:
     :return: :func:`liteloc_ros.localization.evaluate.summarize` of the records, plus frame counts
         (sent, dropped, failed, per status) and latency median / p95 (image stamp to receipt).
     """
-    from ..localization.evaluate import summarize as eval_summarize
     out = eval_summarize([asdict(r) for r in records])
     lat = np.array([r.latency_s for r in records if math.isfinite(r.latency_s)])
     out.update(
@@ -463,7 +463,6 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
         Path(out).write_text(json.dumps(summary, indent=1))
         logger.info('wrote %s', out)
     if plots is not None and sent:
-        from ..localization.evaluate import write_plots
         write_plots([asdict(r) for r in sent if r.T_cw_gt is not None], plots,
                     title=f'replay of {Path(bag).name}')
     return summary

@@ -35,6 +35,8 @@ import time
 from typing import Any, Dict, Optional, Sequence
 
 from .bag import format_summary, from_dataset, replay_eval
+from ..datasets.synthetic import generate_scene
+from ..mapping import pipeline
 
 logger = logging.getLogger(__name__)
 
@@ -74,14 +76,13 @@ CONFS = {
 }
 
 
-def map_conf(conf: DemoConf):
+def map_conf(conf: DemoConf) -> pipeline.MapConf:
     """
     Build the mapping settings of a demo size: its preset with the demo's overrides.
 
     :param conf: demo size.
     :return: a :class:`liteloc_ros.mapping.pipeline.MapConf`.
     """
-    from ..mapping import pipeline
     mc = pipeline.with_overrides(pipeline.get_conf(conf.map_preset), steps=conf.map_steps)
     if conf.long_side is not None:
         mc = replace(mc, descriptors=replace(mc.descriptors, long_side=conf.long_side))
@@ -114,9 +115,6 @@ def prepare_map(work_dir: Path, conf: DemoConf = CONFS['demo'], force: bool = Fa
     :param force: redo both steps.
     :return: the demo's paths.
     """
-    from ..mapping import pipeline
-    from ..datasets.synthetic import generate_scene
-
     paths = DemoPaths.of(work_dir)
     Path(work_dir).mkdir(parents=True, exist_ok=True)
     if force or not (paths.scene / 'TestSplit.txt').is_file():
