@@ -111,16 +111,16 @@ def test_probe_blames_the_module_that_imports_rclpy_or_messages(tmp_path):
     pkg = tmp_path / 'fakepkg'
     (pkg / 'ros').mkdir(parents=True)
     (pkg / '__init__.py').write_text('')
-    (pkg / 'plain.py').write_text('import math\n')
+    (pkg / 'calm.py').write_text('import math\n')
     (pkg / 'msgish.py').write_text('from geometry_msgs.msg import Pose  # noqa\n')
     (pkg / 'rosish.py').write_text('import rclpy\n')
     (pkg / 'broken.py').write_text('import not_a_module_anywhere\n')
     (pkg / 'ros' / '__init__.py').write_text('import rclpy\n')
     names = core_modules(pkg, 'fakepkg')
-    assert names == ['fakepkg', 'fakepkg.broken', 'fakepkg.msgish', 'fakepkg.plain',
+    assert names == ['fakepkg', 'fakepkg.broken', 'fakepkg.calm', 'fakepkg.msgish',
                      'fakepkg.ros', 'fakepkg.rosish']
     results = run_probe(names, tmp_path)
-    assert results['fakepkg.plain'] == {'error': '', 'ros': []}
+    assert results['fakepkg.calm'] == {'error': '', 'ros': []}
     assert 'ModuleNotFoundError' in results['fakepkg.broken']['error']
     assert 'geometry_msgs' in results['fakepkg.msgish']['ros']
     assert 'rclpy' in results['fakepkg.rosish']['ros']
