@@ -20,23 +20,41 @@ matrices with OpenCV camera axes; quaternions are ``(w, x, y, z)`` in the core a
 ``(x, y, z, w)`` only at the ROS boundary.
 """
 
+import sys
 from typing import Dict, Iterable, Sequence, Tuple
 
 import numpy as np
 
 
-def quat_to_rotmat(q_wxyz: Sequence[float]) -> np.ndarray:
-    """Rotation matrix of a ``(w, x, y, z)`` quaternion (normalised here)."""
-    q = np.asarray(q_wxyz, dtype=np.float64)
-    n = np.linalg.norm(q)
-    if not np.isfinite(n) or n < 1e-12:
-        raise ValueError(f'quaternion {q.tolist()} is not finite or has zero norm')
-    w, x, y, z = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+def quat_to_rotmat(q_wxyz):
+    """
+    Rotation matrix of ``(w, x, y, z)`` quaternions, normalised here.
+
+    A torch tensor ``[..., 4]`` gives ``[..., 3, 3]`` in its dtype, differentiably, with the
+    norm clamped at 1e-12 (a Gaussian's quaternion may pass near zero during training); anything
+    else is one quaternion, read as float64, and gives a ``[3, 3]`` array.
+
+    :raises ValueError: when a single (non-tensor) quaternion is not finite or has zero norm
+    """
+    # A tensor can only exist once torch is loaded: looking it up instead of importing it keeps
+    # this module (used by the dataset readers and the ROS tools) free of the torch import.
+    torch = sys.modules.get('torch')
+    is_tensor = torch is not None and isinstance(q_wxyz, torch.Tensor)
+    if is_tensor:
+        q = q_wxyz / q_wxyz.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        w, x, y, z = q.unbind(-1)
+    else:
+        q = np.asarray(q_wxyz, dtype=np.float64)
+        n = np.linalg.norm(q)
+        if not np.isfinite(n) or n < 1e-12:
+            raise ValueError(f'quaternion {q.tolist()} is not finite or has zero norm')
+        w, x, y, z = q / n
+    m = [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
+    if is_tensor:
+        return torch.stack(m, dim=-1).reshape(q.shape[:-1] + (3, 3))
+    return np.array(m).reshape(3, 3)
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from liteloc_ros.geometry import (camera_center, invert_pose, make_pose, pose_er
                                   rotation_angle_deg, rotmat_to_quat, skew, so3_exp)
 import numpy as np
 import pytest
+import torch
 
 
 def random_rotations(n, seed=0):
@@ -51,6 +52,20 @@ def test_quaternion_known_values_and_branches():
         quat_to_rotmat([0, 0, 0, 0])
     with pytest.raises(ValueError):
         quat_to_rotmat([np.nan, 0, 0, 1])
+
+
+def test_quaternion_tensors_batched_and_differentiable():
+    q = np.random.default_rng(2).normal(size=(5, 2, 4))
+    qt = torch.tensor(q, requires_grad=True)
+    R = quat_to_rotmat(qt)
+    assert R.shape == (5, 2, 3, 3) and R.dtype == torch.float64
+    for i, j in np.ndindex(5, 2):
+        np.testing.assert_allclose(R[i, j].detach().numpy(), quat_to_rotmat(q[i, j]),
+                                   atol=1e-12)
+    R.sum().backward()
+    assert qt.grad is not None and bool(torch.isfinite(qt.grad).all())
+    # a tensor quaternion of zero norm is clamped, not an error (training may pass through it)
+    assert bool(torch.isfinite(quat_to_rotmat(torch.zeros(4))).all())
 
 
 def test_so3_exp_skew_and_angle():

@@ -17,18 +17,26 @@ Renderer tests against a brute-force reference written here.
 
 The reference composites every pixel with every Gaussian in float64 (sorted by depth, no
 tiles, no culling beyond the near/far planes) and differentiates with autograd; every backend
-must match its forward values and its gradients for all Gaussian parameters.
+of the renderer's table that runs on CPU must match its forward values and its gradients for
+all Gaussian parameters, and every other backend must agree with the torch backend where it
+runs.
 """
 
 import math
 
 from liteloc_ros.gaussians.gaussian_field import GaussianField
-from liteloc_ros.gaussians.render import has_numba, render
+from liteloc_ros.gaussians.render import available, BACKENDS as TABLE, has_numba, render
 import numpy as np
 import pytest
 import torch
 
-BACKENDS = ['torch'] + (['numba'] if has_numba() else [])
+#: Backends of the renderer's table that run on CPU tensors here.
+BACKENDS = [name for name, spec in TABLE.items()
+            if spec.device in (None, 'cpu') and available(name)]
+#: How each backend is compared with the torch backend: (tile size, tolerance, reference
+#: alpha above which features are compared, None: everywhere). gsplat bounds its Gaussians by
+#: 3 sigma instead of the exact alpha >= 1/255 box, so faint fringes differ.
+AGREEMENT = {'numba': (8, 1e-5, None), 'gsplat': (16, 2e-2, 0.5)}
 
 
 def make_camera(width, height, f_scale=1.0):
@@ -287,15 +295,36 @@ def test_no_grad_matches_grad_path(backend):
     torch.testing.assert_close(a.depth, b.depth.detach())
 
 
-def test_backends_agree_float32():
-    if len(BACKENDS) < 2:
-        pytest.skip('only one backend available')
-    field = make_field(200, 32, seed=13, dtype=torch.float32)
+def test_cpu_backends_cover_the_table():
+    assert 'torch' in BACKENDS
+    assert ('numba' in BACKENDS) == has_numba()
+    assert set(AGREEMENT) == set(TABLE) - {'torch'}
+
+
+@pytest.mark.parametrize('backend', [name for name in TABLE if name != 'torch'])
+def test_backend_agrees_with_torch_float32(backend):
+    if not available(backend):
+        pytest.skip(f'backend {backend} cannot run here')
+    tile_size, tol, min_alpha = AGREEMENT[backend]
+    device = TABLE[backend].device or 'cpu'
+    field = make_field(200, 32, seed=13, dtype=torch.float32).to(device=device)
     K, T = make_camera(40, 30), look_pose(-2.0)
-    outs = [render(field, K, T, 40, 30, backend=b, tile_size=8) for b in BACKENDS]
-    for o in outs[1:]:
-        torch.testing.assert_close(o.features, outs[0].features, rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(o.alpha, outs[0].alpha, rtol=1e-5, atol=1e-5)
+    ref = render(field, K, T, 40, 30, backend='torch', tile_size=8)
+    out = render(field, K, T, 40, 30, backend=backend, tile_size=tile_size)
+    assert out.info.backend == backend and out.features.device == field.device
+    hit = slice(None) if min_alpha is None else ref.alpha.detach() > min_alpha
+    torch.testing.assert_close(out.features[hit], ref.features[hit], rtol=tol, atol=tol)
+    torch.testing.assert_close(out.alpha, ref.alpha, rtol=tol, atol=tol)
+
+
+def test_auto_and_explicit_backends_follow_the_table():
+    field = make_field(20, 3, seed=1)
+    out = render(field, make_camera(16, 12), look_pose(), 16, 12)
+    assert out.info.backend == ('numba' if has_numba() else 'torch')
+    for name, spec in TABLE.items():
+        if spec.device not in (None, 'cpu'):
+            with pytest.raises(ValueError, match=name):
+                render(field, make_camera(16, 12), look_pose(), 16, 12, backend=name)
 
 
 def test_pixel_centre_convention():

@@ -20,8 +20,10 @@ stateless :func:`render` returning :class:`RenderOutput`. Conventions are in
 ``docs/conventions.md``; the rasterizer backends are private modules behind :func:`render`.
 """
 
-from .gaussian_field import GaussianField
-from .render import EPS2D, has_gsplat, has_numba, render, RenderInfo, RenderOutput
+from .constants import EPS2D
+from .gaussian_field import GaussianField, load_field, save_field
+from .render import has_gsplat, has_numba, render
+from .render_types import RenderInfo, RenderOutput
 
-__all__ = ['EPS2D', 'GaussianField', 'has_gsplat', 'has_numba', 'render', 'RenderInfo',
-           'RenderOutput']
+__all__ = ['EPS2D', 'GaussianField', 'has_gsplat', 'has_numba', 'load_field', 'render',
+           'RenderInfo', 'RenderOutput', 'save_field']

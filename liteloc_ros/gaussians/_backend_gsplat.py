@@ -13,10 +13,10 @@
 # limitations under the License.
 
 """
-gsplat adapter: the same :func:`liteloc_ros.gaussians.render.render` contract on CUDA via gsplat.
+gsplat backend: the :func:`render_view` contract of the tile backends, on CUDA, via gsplat.
 
-Imported lazily by :mod:`liteloc_ros.gaussians.render` only when ``backend='gsplat'`` (or ``'auto'`` on a
-CUDA device with gsplat installed). gsplat bounds Gaussians by 3 sigma instead of the exact
+Imported by :mod:`liteloc_ros.gaussians.render` only when ``backend='gsplat'`` (or ``'auto'`` on
+a CUDA device with gsplat installed). gsplat bounds Gaussians by 3 sigma instead of the exact
 alpha >= 1/255 box of the CPU backends, and its ``RenderInfo`` arrays are in gsplat's packed
 order rather than depth order. Not exercised by the CPU test suite (gsplat needs CUDA).
 """
@@ -24,9 +24,13 @@ order rather than depth order. Not exercised by the CPU test suite (gsplat needs
 from torch import Tensor
 import torch.nn.functional as F
 
+from .constants import ALPHA_MIN
+from .gaussian_field import GaussianField
+from .render_types import RenderInfo, RenderOutput
 
-def render(field, K: Tensor, T_cw: Tensor, width: int, height: int, near: float, far: float,
-           eps2d: float):
+
+def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
+                near: float, far: float, eps2d: float, tile_size: int) -> RenderOutput:
     """
     Render with ``gsplat.rasterization`` (packed mode, expected depth).
 
@@ -38,16 +42,17 @@ def render(field, K: Tensor, T_cw: Tensor, width: int, height: int, near: float,
     :param near: near plane
     :param far: far plane
     :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
-    :return: :class:`liteloc_ros.gaussians.render.RenderOutput`
+    :param tile_size: tile side in pixels
+    :return: :class:`~liteloc_ros.gaussians.render_types.RenderOutput`
     """
-    from gsplat import rasterization
+    from gsplat import rasterization  # optional dependency: this module imports without it
 
-    from .render import ALPHA_MIN, RenderInfo, RenderOutput
     d = field.dim
     colors, alphas, meta = rasterization(
         field.means, field.quats, field.log_scales.exp(), field.opacity_logits.sigmoid(),
         F.normalize(field.features, dim=-1), T_cw[None], K[None], width, height,
-        near_plane=near, far_plane=far, eps2d=eps2d, packed=True, render_mode='RGB+ED')
+        near_plane=near, far_plane=far, eps2d=eps2d, packed=True, tile_size=tile_size,
+        render_mode='RGB+ED')
     out, alpha = colors[0], alphas[0, ..., 0]
     means2d = meta['means2d']
     if means2d.requires_grad:

@@ -15,19 +15,25 @@
 """
 CPU tile rasterizer compiled with numba: forward and backward kernels, parallel over tiles.
 
-Private backend of :mod:`liteloc_ros.gaussians.render`, the default on CPU. The forward composites each
-pixel of a tile front to back and remembers its final transmittance and the end of its
-contributing run; the backward walks the run back to front (3DGS), recovering transmittances by
-division, and writes one gradient row per (tile, Gaussian) intersection, so threads never write
-the same memory; the rows are then summed per Gaussian with ``index_add_``. Kernels are cached
-on disk (``cache=True``), so numba compiles them once per machine (per float type).
+Private backend of :mod:`liteloc_ros.gaussians.render` (:func:`render_view`), the default on
+CPU. The forward composites each pixel of a tile front to back and remembers its final
+transmittance and the end of its contributing run; the backward walks the run back to front
+(3DGS), recovering transmittances by division, and writes one gradient row per (tile, Gaussian)
+intersection, so threads never write the same memory; the rows are then summed per Gaussian with
+``index_add_``. Without autograd, projection, colours and normalisation run compiled too.
+Kernels are cached on disk (``cache=True``), so numba compiles them once per machine (per float
+type).
 """
 
-from ._backend_torch import ALPHA_MAX, ALPHA_MIN, T_MIN
 import numba
 import numpy as np
 import torch
 from torch import Tensor
+
+from ._tile_pipeline import render_tiles, Steps
+from .constants import ALPHA_MAX, ALPHA_MIN, T_MIN
+from .gaussian_field import GaussianField
+from .render_types import RenderOutput
 
 # Rows of [intersections, channels] gradient buffers processed per backward chunk (memory cap).
 _BWD_CHUNK_ELEMS = 1 << 24
@@ -227,25 +233,28 @@ def _project_kernel(means, quats, log_scales, logits, R, t, intr, width, height,
         ext[n, 0], ext[n, 1] = ex, ey
 
 
-def project(means: Tensor, quats: Tensor, log_scales: Tensor, logits: Tensor, R: Tensor,
-            t: Tensor, intr, width: int, height: int, near: float, far: float,
-            eps2d: float):
+def project(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
+            near: float, far: float, eps2d: float):
     """
     Cull and EWA-project Gaussians without autograd (the inference path).
 
-    Same computation as :func:`liteloc_ros.gaussians.render.project`, fused into one pass over the
-    Gaussians (float64 inside).
+    Same computation and contract as :func:`liteloc_ros.gaussians._tile_pipeline.project`,
+    fused into one pass over the Gaussians (float64 inside).
 
-    :return: dict like :func:`liteloc_ros.gaussians.render.project` (ids, means2d, conics, opac,
-        depths, ext), in depth order, in the dtype of ``means``
+    :return: dict of ids, means2d, conics, opac, depths, ext, in depth order, in the dtype of
+        the field's means
     """
+    means = field.means
+    R, t = T_cw[:3, :3], T_cw[:3, 3]
+    intr = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
     n = means.shape[0]
     dt = _np(means).dtype
     m2d, con, ext = np.zeros((n, 2), dt), np.zeros((n, 3), dt), np.zeros((n, 2))
     op, depth, keep = np.zeros(n, dt), np.zeros(n, dt), np.zeros(n, dtype=np.bool_)
-    _project_kernel(_np(means), _np(quats), _np(log_scales), _np(logits),
-                    _np(R.double()), _np(t.double()), np.asarray(intr, dtype=np.float64),
-                    width, height, near, far, eps2d, m2d, con, op, depth, ext, keep)
+    _project_kernel(_np(means), _np(field.quats), _np(field.log_scales),
+                    _np(field.opacity_logits), _np(R.double()), _np(t.double()),
+                    np.asarray(intr, dtype=np.float64), width, height, near, far, eps2d,
+                    m2d, con, op, depth, ext, keep)
     ids = np.nonzero(keep)[0]
     ids = ids[np.argsort(depth[ids], kind='stable')]
     return {'ids': torch.from_numpy(ids), 'means2d': torch.from_numpy(m2d[ids]),
@@ -345,7 +354,7 @@ def _bin_kernel(m2d, ext, width, height, ts):  # pragma: no cover - compiled
 
 def bin_tiles(means2d: Tensor, ext: Tensor, width: int, height: int, tile_size: int):
     """
-    Counting-sort binning; same contract as :func:`liteloc_ros.gaussians.render.bin_tiles`.
+    Counting-sort binning; same contract as :func:`._backend_torch.bin_tiles`.
 
     :return: (isect ids [I] int64, tile offsets [T + 1] int64)
     """
@@ -419,7 +428,7 @@ def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
     """
     Composite binned, depth-sorted Gaussians front to back (CPU tensors).
 
-    Same contract as :func:`liteloc_ros.gaussians._backend_torch.rasterize`.
+    Same contract as :func:`._backend_torch.rasterize`.
 
     :param means2d: projected centres (u, v) in pixels [M, 2]
     :param conics: inverse 2D covariances (a, b, c) [M, 3]
@@ -434,3 +443,16 @@ def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
     """
     return RasterizeNumba.apply(means2d, conics, opac, colors, isect_ids, offsets,
                                 width, height, tile_size)
+
+
+def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
+                near: float, far: float, eps2d: float, tile_size: int) -> RenderOutput:
+    """
+    Render one view; same contract as :func:`._backend_torch.render_view` (CPU tensors).
+
+    With autograd the projection, colours and normalisation are torch's (differentiable);
+    binning and compositing are compiled either way.
+    """
+    return render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'numba',
+                        bin_tiles=bin_tiles, rasterize=rasterize,
+                        inference=Steps(project, blend_colors, finish))

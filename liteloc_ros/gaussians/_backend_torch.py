@@ -15,10 +15,11 @@
 """
 Device-agnostic tile rasterizer in plain torch, with a hand-written backward.
 
-Private backend of :mod:`liteloc_ros.gaussians.render`. Tiles are processed in chunks, each chunk padded
-to its longest tile list; tiles are grouped by list length so that padding stays small. Nothing
-of size [pixels x Gaussians] is kept between forward and backward: the backward recomputes the
-alphas of a chunk and applies the analytic gradient of front-to-back compositing.
+Private backend of :mod:`liteloc_ros.gaussians.render` (:func:`render_view`). Tiles are
+processed in chunks, each chunk padded to its longest tile list; tiles are grouped by list
+length so that padding stays small. Nothing of size [pixels x Gaussians] is kept between forward
+and backward: the backward recomputes the alphas of a chunk and applies the analytic gradient of
+front-to-back compositing.
 """
 
 from typing import Iterator, Tuple
@@ -26,9 +27,10 @@ from typing import Iterator, Tuple
 import torch
 from torch import Tensor
 
-ALPHA_MIN = 1.0 / 255.0
-ALPHA_MAX = 0.99
-T_MIN = 1e-4
+from ._tile_pipeline import render_tiles
+from .constants import ALPHA_MAX, ALPHA_MIN, T_MIN
+from .gaussian_field import GaussianField
+from .render_types import RenderOutput
 
 # Upper bound on the elements of one [tiles, pixels, K] chunk (memory vs kernel launches).
 _CHUNK_ELEMS = 1 << 22
@@ -209,3 +211,57 @@ def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
     """
     return RasterizeTorch.apply(means2d, conics, opac, colors, isect_ids, offsets,
                                 width, height, tile_size)
+
+
+def bin_tiles(means2d: Tensor, ext: Tensor, width: int, height: int,
+              tile_size: int) -> Tuple[Tensor, Tensor]:
+    """
+    Intersections of depth-sorted Gaussians with screen tiles.
+
+    :param means2d: projected centres, in depth order [M, 2]
+    :param ext: half extents (x, y) of each Gaussian's support in pixels [M, 2]
+    :param width: image width W
+    :param height: image height H
+    :param tile_size: tile side in pixels
+    :return: (Gaussian id of every intersection, sorted by tile and then depth [I] int64,
+        start of each tile's run [T + 1] int64)
+    """
+    dev = means2d.device
+    tiles_x, tiles_y = -(-width // tile_size), -(-height // tile_size)
+    n_tiles = tiles_x * tiles_y
+    m = means2d.detach()
+    # pixel j is covered when |j + 0.5 - u| <= ex
+    j0 = torch.ceil(m[:, 0] - ext[:, 0] - 0.5).clamp(0, width - 1).long() // tile_size
+    j1 = torch.floor(m[:, 0] + ext[:, 0] - 0.5).clamp(0, width - 1).long() // tile_size
+    i0 = torch.ceil(m[:, 1] - ext[:, 1] - 0.5).clamp(0, height - 1).long() // tile_size
+    i1 = torch.floor(m[:, 1] + ext[:, 1] - 0.5).clamp(0, height - 1).long() // tile_size
+    nx, ny = j1 - j0 + 1, i1 - i0 + 1
+    counts = nx * ny
+    gid = torch.repeat_interleave(torch.arange(m.shape[0], device=dev), counts)
+    start = torch.cumsum(counts, 0) - counts
+    local = torch.arange(gid.shape[0], device=dev) - start[gid]
+    tile = (i0[gid] + local // nx[gid]) * tiles_x + j0[gid] + local % nx[gid]
+    tile, perm = torch.sort(tile, stable=True)
+    offsets = torch.zeros(n_tiles + 1, dtype=torch.long, device=dev)
+    offsets[1:] = torch.cumsum(torch.bincount(tile, minlength=n_tiles), 0)
+    return gid[perm], offsets
+
+
+def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
+                near: float, far: float, eps2d: float, tile_size: int) -> RenderOutput:
+    """
+    Render one view: the contract every backend module shares (checked by ``render``).
+
+    :param field: the Gaussians (N, D), on any device
+    :param K: intrinsics [3, 3], the field's device and dtype
+    :param T_cw: world-to-camera transform [4, 4], the field's device and dtype
+    :param width: image width W
+    :param height: image height H
+    :param near: near plane (camera z, metres)
+    :param far: far plane (camera z, metres)
+    :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
+    :param tile_size: tile side in pixels
+    :return: the render, as :func:`liteloc_ros.gaussians.render.render` documents it
+    """
+    return render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'torch',
+                        bin_tiles=bin_tiles, rasterize=rasterize)

@@ -17,18 +17,25 @@ Colour-free 3D Gaussian feature field (LiteLoc's decoupled feature map).
 
 Every Gaussian carries a position, a rotation (``(w, x, y, z)`` quaternion, not necessarily
 normalised), log-scales, an opacity logit and a feature vector; there is no colour. Shapes
-follow gsplat's letters: N Gaussians, D feature channels.
+follow gsplat's letters: N Gaussians, D feature channels. :func:`save_field` and
+:func:`load_field` store the tensors alone in a safetensors file (the mapping stages' format;
+the map file is :mod:`liteloc_ros.mapfile`).
 """
 
 from dataclasses import dataclass, fields
 import math
+from pathlib import Path
 from typing import Dict, Iterable, Optional, Union
 
 import numpy as np
+from safetensors.torch import load_file, save_file
+from scipy.spatial import cKDTree
 import torch
 from torch import Tensor
 
 PARAM_NAMES = ('means', 'quats', 'log_scales', 'opacity_logits', 'features')
+
+PathLike = Union[str, Path]
 
 
 @dataclass
@@ -241,8 +248,19 @@ def knn_scale(points: np.ndarray, k: int = 3) -> np.ndarray:
     k = min(k, n - 1)
     if k <= 0:
         return np.full(n, 0.01)
-    from scipy.spatial import cKDTree
     dist, _ = cKDTree(points).query(points, k=k + 1)
     d = np.sqrt(np.mean(dist[:, 1:] ** 2, axis=1))
     floor = max(float(np.median(d)) * 1e-3, 1e-7)
     return np.maximum(d, floor)
+
+
+def save_field(field: GaussianField, path: PathLike, meta: Optional[Dict[str, str]] = None):
+    """Write the tensors of a field to a safetensors file."""
+    save_file({k: v.detach().cpu().float().contiguous() for k, v in field.tensors().items()},
+              str(path), metadata=meta)
+
+
+def load_field(path: PathLike, device: str = 'cpu') -> GaussianField:
+    """Read a field written by :func:`save_field`."""
+    t = load_file(str(path), device=device)
+    return GaussianField(**{k: t[k] for k in PARAM_NAMES})

@@ -16,10 +16,10 @@
 Densification, pruning and opacity reset of a Gaussian field during training.
 
 Kept apart from the renderer, as gsplat's ``DefaultStrategy``: the strategy only reads the
-:class:`~liteloc_ros.gaussians.render.RenderInfo` of each training render (projected centres with their
-gradient, radii, visible ids) and edits the field and its optimizers' state in place. Defaults
-are STDLoc's (``docs/method.md``): refine every 100 steps from step 500 to 15k, image-space
-gradient threshold 2e-4, prune opacity < 0.005, opacity reset every 3000 steps.
+:class:`~liteloc_ros.gaussians.render_types.RenderInfo` of each training render (projected
+centres with their gradient, radii, visible ids) and edits the field and its optimizers' state in
+place. Defaults are STDLoc's: refine every 100 steps from step 500 to 15k, image-space gradient
+threshold 2e-4, prune opacity < 0.005, opacity reset every 3000 steps.
 
 Usage::
 
@@ -43,10 +43,12 @@ import logging
 import math
 from typing import Any, Callable, Dict, Iterable, Mapping, Union
 
-from .gaussian_field import GaussianField, PARAM_NAMES
-from .render import RenderInfo
 import torch
 from torch import Tensor
+
+from .gaussian_field import GaussianField, PARAM_NAMES
+from .render_types import RenderInfo
+from ..geometry import quat_to_rotmat
 
 logger = logging.getLogger(__name__)
 
@@ -277,7 +279,6 @@ def split_gaussians(field: GaussianField, optimizers: Optimizers, mask: Tensor,
     :param shrink: scale factor of the halves
     :param generator: random generator of the new centres
     """
-    from .render import quat_to_rotmat
     sel = torch.nonzero(mask).reshape(-1)
     rest = torch.nonzero(~mask).reshape(-1)
     scales = torch.exp(field.log_scales.detach()[sel])

@@ -1,0 +1,33 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Constants of the tile rasterizer that every backend shares (3DGS's values).
+
+Kept in one module so that the backends and :mod:`.render` read the same numbers without
+importing each other.
+"""
+
+#: Low-pass dilation added to every 2D covariance (pixels^2), as in 3DGS. A field trained at
+#: one resolution and rendered at k times it must be rendered with ``eps2d = EPS2D * k^2`` to
+#: give the same (smoother) image: the dilation is part of what training fitted.
+EPS2D = 0.3
+#: Contributions with alpha below this are skipped (3DGS).
+ALPHA_MIN = 1.0 / 255.0
+#: Alpha is clamped to this value (3DGS).
+ALPHA_MAX = 0.99
+#: Compositing of a pixel stops once its transmittance would fall below this (3DGS).
+T_MIN = 1e-4
+#: Default tile side (pixels) per backend (gsplat's own default for gsplat).
+TILE_SIZE = {'torch': 8, 'numba': 16, 'gsplat': 16}
