@@ -25,8 +25,8 @@ one query descriptor map.
 
 Example::
 
-    python bench/map.py --dataset ../shared/data/7scenes/redkitchen \\
-        --out /work/maps/redkitchen.liteloc --json bench_map_redkitchen.json
+    python bench/map.py --dataset /data/7scenes/redkitchen \\
+        --out /maps/redkitchen.liteloc --json bench_map_redkitchen.json
 """
 
 import argparse
@@ -40,12 +40,12 @@ import time
 from typing import Dict, List, Optional
 
 from liteloc_ros.datasets import Frame, load_dataset, read_image
-from liteloc_ros.networks.detector import SceneDetector
-from liteloc_ros.networks.features import DescriptorExtractor
+from liteloc_ros.gaussians.render import render
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.mapping.descriptors import grid_camera
-from liteloc_ros.gaussians.render import render
+from liteloc_ros.networks.detector import SceneDetector
+from liteloc_ros.networks.features import DescriptorExtractor
 import numpy as np
 import torch
 
@@ -102,7 +102,7 @@ def main(argv: Optional[List[str]] = None) -> Dict:
     logging.basicConfig(level=logging.INFO,
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
     ds = load_dataset(args.dataset)
-    name = args.conf or ('indoor' if ds.format == '7scenes' else 'outdoor')
+    name = args.conf or pipeline.preset_for_format(ds.format)
     conf = pipeline.with_overrides(pipeline.get_conf(name), steps=args.steps)
     t0 = time.perf_counter()
     mapped = False

@@ -35,6 +35,11 @@ import subprocess
 import sys
 import time
 
+from liteloc_ros.gaussians.gaussian_field import GaussianField
+from liteloc_ros.gaussians.render import render
+import numpy as np
+import torch
+
 logger = logging.getLogger('bench.render')
 
 CONFIGS = [(n, d, w, h) for n in (50_000, 200_000) for d in (64, 256)
@@ -53,10 +58,6 @@ def room_scene(n: int, dim: int, seed: int = 0):
 
     :return: (field, K for 640x480, cam_from_world)
     """
-    import numpy as np
-    import torch
-
-    from liteloc_ros.gaussians.gaussian_field import GaussianField
     g = torch.Generator().manual_seed(seed)
     f, w, h = 525.0, 640, 480
     z = 1.5 + 3.5 * torch.rand(n, generator=g) ** 0.7
@@ -75,9 +76,6 @@ def room_scene(n: int, dim: int, seed: int = 0):
 def run_one(n: int, dim: int, width: int, height: int, backend: str, repeats: int,
             do_bwd: bool) -> dict:
     """Time one configuration in this process."""
-    import torch
-
-    from liteloc_ros.gaussians.render import render
     torch.manual_seed(0)
     field, K, T = room_scene(n, dim)
     K = K.copy()

@@ -31,7 +31,7 @@ as a ``training`` summary) is kept as given. :func:`load_map` validates all of i
 :class:`MapFormatError`, naming the file and the problem, on anything unexpected.
 """
 
-from dataclasses import dataclass, field as dc_field
+import dataclasses
 import json
 import logging
 import os
@@ -40,11 +40,12 @@ import struct
 import tempfile
 from typing import Any, Dict, Union
 
-from .gaussians.gaussian_field import GaussianField
 from safetensors import safe_open
 from safetensors.torch import save_file
 import torch
 from torch import Tensor
+
+from .gaussians.gaussian_field import GaussianField
 
 logger = logging.getLogger(__name__)
 
@@ -65,7 +66,7 @@ class MapFormatError(ValueError):
     """A map file that cannot be read: the message names the file and the problem."""
 
 
-@dataclass
+@dataclasses.dataclass
 class LiteLocMap:
     """
     Everything the localizer needs about one scene.
@@ -79,8 +80,8 @@ class LiteLocMap:
 
     field: GaussianField
     landmark_ids: Tensor
-    detector_state: Dict[str, Tensor] = dc_field(default_factory=dict)
-    meta: Dict[str, Any] = dc_field(default_factory=dict)
+    detector_state: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
+    meta: Dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def _check_backbone(meta: Dict[str, Any], dim: int, where: str) -> None:

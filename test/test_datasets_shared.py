@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-Dataset readers on the real data in ``../shared/data``, and the convention proof.
+Dataset readers on the real research data (located by ``conftest.py``), and the convention proof.
 
 The proof: SIFT matches between neighbouring views must obey the epipolar geometry of the
 ground-truth poses and intrinsics as read (median Sampson error below 2 px), while the same

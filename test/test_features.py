@@ -15,7 +15,8 @@
 """Tests of the dense descriptor extractor (XFeat and SuperPoint backbones)."""
 
 import cv2
-from liteloc_ros.networks.features import DescriptorExtractor, SuperPointNet
+from liteloc_ros.networks.features import (_xfeat_default_weights, DescriptorExtractor,
+                                           SuperPointNet)
 import numpy as np
 import pytest
 import torch
@@ -137,7 +138,6 @@ def test_weights_errors(tmp_path, superpoint_weights):
     with pytest.raises(ValueError, match='cannot read'):
         DescriptorExtractor('superpoint', weights=garbage)
     # XFeat parameters do not fit SuperPoint, and vice versa
-    from liteloc_ros.networks.features import _xfeat_default_weights
     with pytest.raises(ValueError, match='does not fit'):
         DescriptorExtractor('superpoint', weights=_xfeat_default_weights())
     with pytest.raises(ValueError, match='does not fit'):

@@ -19,8 +19,8 @@ import os
 import pickle
 
 from liteloc_ros.gaussians.gaussian_field import GaussianField
-from liteloc_ros.mapfile import FORMAT_VERSION, LiteLocMap, load_map, MapFormatError, save_map
 from liteloc_ros.gaussians.render import render
+from liteloc_ros.mapfile import FORMAT_VERSION, LiteLocMap, load_map, MapFormatError, save_map
 import numpy as np
 import pytest
 from safetensors import safe_open

@@ -17,14 +17,15 @@
 from dataclasses import replace
 from pathlib import Path
 
+from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset
-from liteloc_ros.networks.detector import SceneDetector
+from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField
+from liteloc_ros.gaussians.render import render
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import descriptors, init_points, pipeline, train
 from liteloc_ros.mapping.landmarks import visible_projections
-from liteloc_ros.gaussians.render import render
-from liteloc_ros.datasets.synthetic import generate_scene
+from liteloc_ros.networks.detector import SceneDetector
 import numpy as np
 import pytest
 import torch
@@ -149,9 +150,9 @@ def test_training_resume_is_deterministic(mapped):
     b2 = fresh()
     b2.load_state_tensors(state, 6)
     run(b2, 6)
-    assert a.gfield.num == b2.gfield.num > len(keep)
-    for k, v in a.gfield.tensors().items():
-        torch.testing.assert_close(v, b2.gfield.tensors()[k], msg=k)
+    assert a.field.num == b2.field.num > len(keep)
+    for k, v in a.field.tensors().items():
+        torch.testing.assert_close(v, b2.field.tensors()[k], msg=k)
 
 
 def test_voxel_downsample_caps_points_and_averages_features():
@@ -166,7 +167,6 @@ def test_voxel_downsample_caps_points_and_averages_features():
 
 
 def test_grid_camera_and_descriptor_sampling():
-    from liteloc_ros.camera import Camera
     cam = descriptors.grid_camera(Camera.pinhole(640, 480, 525, 525, 320, 240), (640, 480))
     assert cam.size == (80, 60)
     np.testing.assert_allclose(cam.K[:2, 2], [40.0, 30.0])

@@ -12,12 +12,12 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""Tests of liteloc_ros.datasets.synthetic: determinism, layout, and colour/depth/pose consistency."""
+"""Tests of liteloc_ros.datasets.synthetic: determinism, layout, colour/depth/pose consistency."""
 
 import cv2
 from liteloc_ros.datasets import load_dataset, read_depth, read_image
-from liteloc_ros.geometry import camera_center, invert_pose, make_pose, so3_exp
 from liteloc_ros.datasets.synthetic import generate_scene
+from liteloc_ros.geometry import camera_center, invert_pose, make_pose, so3_exp
 import numpy as np
 import pytest
 

@@ -15,10 +15,13 @@
 """
 Dataset readers into one common form: 7-Scenes, COLMAP, Cambridge Landmarks, NeRF.
 
-``load_dataset(path)`` detects the layout; see :mod:`.base` for :class:`Frame` and
-:class:`Dataset`, and each reader module for its layout and conventions.
+``load_dataset(path)`` detects the layout (:mod:`.loader`, formats :data:`FORMATS`); see
+:mod:`.base` for :class:`Frame` and :class:`Dataset`, and each reader module for its layout and
+conventions.
 """
 
-from .base import Dataset, DatasetError, Frame, load_dataset, read_depth, read_image
+from .base import Dataset, DatasetError, Frame, read_depth, read_image
+from .loader import detect_format, FORMATS, load_dataset
 
-__all__ = ['Dataset', 'DatasetError', 'Frame', 'load_dataset', 'read_depth', 'read_image']
+__all__ = ['Dataset', 'DatasetError', 'detect_format', 'Frame', 'FORMATS', 'load_dataset',
+           'read_depth', 'read_image']

@@ -13,18 +13,19 @@
 # limitations under the License.
 
 """
-Common dataset form (:class:`Frame`, :class:`Dataset`), image/depth readers, format detection.
+Common dataset form (:class:`Frame`, :class:`Dataset`) and the file helpers the readers share.
 
 Every reader turns its layout into the same form: one :class:`Frame` per image with its
 :class:`~liteloc_ros.camera.Camera`, an exactly orthonormal world-to-camera pose ``T_cw`` and a
-split (``'train'`` or ``'test'``). Conventions are in ``docs/conventions.md``.
+split (``'train'`` or ``'test'``). Conventions are in ``docs/conventions.md``; format detection
+and dispatch to the readers are in :mod:`.loader`.
 """
 
 from dataclasses import dataclass
 import logging
 from pathlib import Path
 import re
-from typing import Any, List, Optional, Sequence, Tuple, Union
+from typing import List, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
@@ -35,7 +36,6 @@ from ..geometry import invert_pose, make_pose, project_to_so3
 logger = logging.getLogger(__name__)
 
 SPLITS = ('train', 'test')
-FORMATS = ('7scenes', 'colmap', 'cambridge', 'nerf')
 IMAGE_EXTENSIONS = ('.png', '.jpg', '.jpeg', '.JPG', '.JPEG', '.PNG')
 
 PathLike = Union[str, Path]
@@ -87,7 +87,7 @@ class Dataset:
     A scene: its frames and, when the model has them, SfM points.
 
     :param root: directory the dataset was read from.
-    :param format: ``'7scenes'``, ``'colmap'``, ``'cambridge'`` or ``'nerf'``.
+    :param format: one of :data:`liteloc_ros.datasets.FORMATS`.
     :param frames: all frames, in file order.
     :param points3d: ``[N, 3]`` float64 SfM points, or ``None``.
     """
@@ -241,55 +241,3 @@ class NumberParser:
 def pose_from_cam_to_world(T_wc: np.ndarray) -> np.ndarray:
     """``T_cw`` from a camera-to-world matrix whose rotation is projected onto SO(3)."""
     return invert_pose(make_pose(project_to_so3(T_wc[:3, :3]), T_wc[:3, 3]))
-
-
-def detect_format(path: Path) -> str:
-    """
-    Guess the layout of a dataset directory.
-
-    :param path: dataset root.
-    :return: one of :data:`FORMATS`.
-    :raises DatasetError: when no known layout is found.
-    """
-    if not path.is_dir():
-        raise DatasetError(f'{path}: dataset directory not found')
-    if any((path / n).is_file() for n in
-           ('transforms.json', 'transforms_train.json', 'transforms_test.json')):
-        return 'nerf'
-    if (path / 'dataset_train.txt').is_file() or (path / 'dataset_test.txt').is_file():
-        return 'cambridge'
-    if ((path / 'TrainSplit.txt').is_file() or (path / 'TestSplit.txt').is_file()
-            or any(path.glob('seq-*'))):
-        return '7scenes'
-    for d in (path / 'sparse' / '0', path / 'sparse', path):
-        if (d / 'cameras.txt').is_file() or (d / 'cameras.bin').is_file():
-            return 'colmap'
-    raise DatasetError(
-        f'{path}: no known dataset layout (expected transforms.json, dataset_train.txt, '
-        'TrainSplit.txt/seq-XX, or a COLMAP model in sparse/0, sparse or the directory itself)')
-
-
-def load_dataset(path: PathLike, format: str = 'auto',  # noqa: A002 (docs/design.md)
-                 **options: Any) -> Dataset:
-    """
-    Load a dataset into the common form.
-
-    :param path: dataset root directory (for COLMAP also the model directory itself).
-    :param format: ``'auto'`` (detect from the files) or one of :data:`FORMATS`.
-    :param options: reader-specific keyword arguments, e.g. ``camera=`` to override the
-        default intrinsics of 7-Scenes or Cambridge, ``image_dir=`` for COLMAP.
-    :return: the dataset.
-    :raises DatasetError: when a file is missing or malformed (the message names it).
-    """
-    from . import cambridge, colmap, nerf, sevenscenes
-
-    path = Path(path)
-    fmt = detect_format(path) if format == 'auto' else format
-    readers = {'7scenes': sevenscenes.load_7scenes, 'colmap': colmap.load_colmap,
-               'cambridge': cambridge.load_cambridge, 'nerf': nerf.load_nerf}
-    if fmt not in readers:
-        raise ValueError(f'unknown dataset format {fmt!r}, expected auto or one of {FORMATS}')
-    ds = readers[fmt](path, **options)
-    logger.info('loaded %s dataset %s: %d train, %d test frames', fmt, path,
-                len(ds.split('train')), len(ds.split('test')))
-    return ds

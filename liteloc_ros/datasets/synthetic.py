@@ -36,6 +36,7 @@ from typing import List, Optional, Tuple, Union
 
 import cv2
 import numpy as np
+from skimage import data
 
 from ..geometry import make_pose
 
@@ -64,8 +65,6 @@ class _Face:
 
 def _photos() -> List[np.ndarray]:
     """RGB uint8 photographs that ship inside scikit-image (no download)."""
-    from skimage import data
-
     colour = [data.astronaut(), data.coffee(), data.chelsea(), data.rocket(),
               data.immunohistochemistry(), data.hubble_deep_field(), data.retina(),
               data.stereo_motorcycle()[0]]

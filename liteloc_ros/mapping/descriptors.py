@@ -32,6 +32,7 @@ from pathlib import Path
 import time
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 import torch
 import torch.nn.functional as F
@@ -132,7 +133,6 @@ class DescriptorCache:
 
     def input_size(self, name: str) -> Tuple[int, int]:
         """Network input size ``(W, H)`` a frame was described at."""
-        from safetensors import safe_open
         with safe_open(str(self.file(name)), framework='pt') as f:
             meta = f.metadata()
         return int(meta['input_width']), int(meta['input_height'])
@@ -165,7 +165,6 @@ def sample_descriptors(desc: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
 
 
 def _meta_matches(path: Path, expect: Dict[str, str]) -> bool:
-    from safetensors import safe_open
     try:
         with safe_open(str(path), framework='pt') as f:
             meta = f.metadata() or {}

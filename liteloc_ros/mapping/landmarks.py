@@ -39,15 +39,15 @@ from typing import List, Optional, Tuple, Union
 
 import numpy as np
 from safetensors.torch import load_file, save_file
+from scipy.spatial import cKDTree
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
 from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache, sample_descriptors
-from .train import load_field
 from ..datasets import Dataset, Frame
-from ..gaussians.gaussian_field import GaussianField
+from ..gaussians.gaussian_field import GaussianField, load_field
 from ..gaussians.render import render
 
 logger = logging.getLogger(__name__)
@@ -163,8 +163,6 @@ def select_landmarks(means: np.ndarray, scores: np.ndarray, num_anchors: int = 1
     :param eligible: boolean mask ``[N]`` of candidate Gaussians (all when None).
     :return: unique landmark indices ``[L]`` int64 (``L <= num_anchors``), in anchor order.
     """
-    from scipy.spatial import cKDTree
-
     means = np.asarray(means, dtype=np.float64).reshape(-1, 3)
     scores = np.asarray(scores, dtype=np.float64).reshape(-1)
     cand = np.arange(len(means)) if eligible is None else np.nonzero(eligible)[0]

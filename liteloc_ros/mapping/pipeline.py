@@ -20,15 +20,14 @@ training -> landmarks -> detector) in a work directory (default ``<out>.work/``;
 reuses its output there unless ``overwrite``) and writes the map with
 :func:`liteloc_ros.mapfile.save_map`. Presets (:data:`confs`):
 
-- ``'indoor'``: 7-Scenes-like RGB-D scenes (depth initialisation, 8,000 steps: redkitchen
-  maps in about 26 min on 2 cores; 4,000 steps gave 1.16 cm / 0.44 deg instead of
-  0.98 cm / 0.37 deg).
+- ``'indoor'``: 7-Scenes-like RGB-D scenes (depth initialisation, 8,000 steps: more accurate
+  maps than 4,000).
 - ``'outdoor'``: Strecha / Cambridge (triangulated or SfM initialisation, gradient threshold
-  4e-4 as STDLoc outdoors, 3,000 steps).
-- ``'fast'``: 2,000 steps and small caps (about 1.5 min for 30 views on 2 cores), for tests
-  and smoke runs.
+  twice the indoor one as STDLoc outdoors, 3,000 steps).
+- ``'fast'``: 2,000 steps and small caps, for tests and smoke runs.
 
-Without ``--conf`` the preset follows the dataset format (``7scenes`` -> indoor, else outdoor).
+Without ``--conf`` the preset follows the dataset format (:func:`preset_for_format`). The
+measurements behind the presets are in ``docs/decisions/mapping-and-rendering.md``.
 
 Example::
 
@@ -36,7 +35,7 @@ Example::
 """
 
 import argparse
-from dataclasses import asdict, dataclass, field, replace
+import dataclasses
 import logging
 from pathlib import Path
 import resource
@@ -54,7 +53,8 @@ from .landmarks import LandmarkConf
 from .train import TrainConf
 from .train_detector import DetectorConf
 from .. import mapfile
-from ..datasets import load_dataset
+from ..datasets import detect_format, FORMATS, load_dataset
+from ..gaussians.gaussian_field import load_field
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ MAP_CONVENTIONS = {
 }
 
 
-@dataclass
+@dataclasses.dataclass
 class MapConf:
     """
     All settings of one mapping run.
@@ -83,11 +83,11 @@ class MapConf:
     """
 
     name: str = 'indoor'
-    descriptors: DescriptorConf = field(default_factory=DescriptorConf)
-    init: InitConf = field(default_factory=InitConf)
-    train: TrainConf = field(default_factory=TrainConf)
-    landmarks: LandmarkConf = field(default_factory=LandmarkConf)
-    detector: DetectorConf = field(default_factory=DetectorConf)
+    descriptors: DescriptorConf = dataclasses.field(default_factory=DescriptorConf)
+    init: InitConf = dataclasses.field(default_factory=InitConf)
+    train: TrainConf = dataclasses.field(default_factory=TrainConf)
+    landmarks: LandmarkConf = dataclasses.field(default_factory=LandmarkConf)
+    detector: DetectorConf = dataclasses.field(default_factory=DetectorConf)
     half_features: bool = True
 
 
@@ -116,6 +116,11 @@ def _fast() -> MapConf:
 confs = {'indoor': _indoor, 'outdoor': _outdoor, 'fast': _fast}
 
 
+def preset_for_format(fmt: str) -> str:
+    """Name of the preset for a dataset format: indoor for 7-Scenes (RGB-D), else outdoor."""
+    return 'indoor' if fmt == '7scenes' else 'outdoor'
+
+
 def get_conf(name: str) -> MapConf:
     """Return a fresh copy of a named preset."""
     if name not in confs:
@@ -137,14 +142,14 @@ def with_overrides(conf: MapConf, backbone: Optional[str] = None,
     :return: the new settings.
     """
     d = conf.descriptors
-    d = replace(d, backbone=backbone or d.backbone,
-                weights=str(weights) if weights is not None else d.weights)
-    t = conf.train if steps is None else replace(conf.train, steps=int(steps))
+    d = dataclasses.replace(d, backbone=backbone or d.backbone,
+                            weights=str(weights) if weights is not None else d.weights)
+    t = conf.train if steps is None else dataclasses.replace(conf.train, steps=int(steps))
     lm, det = conf.landmarks, conf.detector
     if device is not None:
-        d, t = replace(d, device=device), replace(t, device=device)
-        lm, det = replace(lm, device=device), replace(det, device=device)
-    return replace(conf, descriptors=d, train=t, landmarks=lm, detector=det)
+        d, t = dataclasses.replace(d, device=device), dataclasses.replace(t, device=device)
+        lm, det = dataclasses.replace(lm, device=device), dataclasses.replace(det, device=device)
+    return dataclasses.replace(conf, descriptors=d, train=t, landmarks=lm, detector=det)
 
 
 def _bounds(means: np.ndarray) -> Dict[str, List[float]]:
@@ -199,32 +204,32 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
                                    overwrite)
     times['detector'] = time.perf_counter() - t
 
-    gfield = train.load_field(field_path)
+    field = load_field(field_path)
     cache = descriptors.DescriptorCache(desc_dir)
     summary = train.summary(work / 'train')
     summary.pop('losses', None)
     meta = {
         'backbone': cache.backbone,
         'conventions': MAP_CONVENTIONS,
-        'bounds': _bounds(gfield.means.numpy()),
+        'bounds': _bounds(field.means.numpy()),
         'preset': conf.name,
-        'conf': asdict(conf),
+        'conf': dataclasses.asdict(conf),
         'dataset': {'path': str(Path(dataset_path).resolve()), 'format': ds.format,
                     'train_frames': len(ds.split('train'))},
         'detector': {'upsample': conf.detector.upsample,
                      'stride': cache.backbone['stride'] / conf.detector.upsample},
-        'training': dict(summary, num_gaussians=gfield.num,
+        'training': dict(summary, num_gaussians=field.num,
                          num_landmarks=int(landmarks.load(lm_path).numel()),
                          phase_s=times),
     }
-    m = mapfile.LiteLocMap(field=gfield, landmark_ids=landmarks.load(lm_path).long(),
+    m = mapfile.LiteLocMap(field=field, landmark_ids=landmarks.load(lm_path).long(),
                            detector_state=train_detector.load(det_path), meta=meta)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(out_path.name + '.tmp')
     mapfile.save_map(tmp, m, half_features=conf.half_features)
     shutil.move(str(tmp), str(out_path))
     logger.info('map %s: %d Gaussians, %d landmarks, %.1f MB, phases %s, peak RSS %.0f MiB',
-                out_path, gfield.num, m.landmark_ids.numel(), out_path.stat().st_size / 1e6,
+                out_path, field.num, m.landmark_ids.numel(), out_path.stat().st_size / 1e6,
                 {k: round(v, 1) for k, v in times.items()}, peak_rss_mb())
     return out_path
 
@@ -233,8 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     """Argument parser of ``liteloc-map``."""
     p = argparse.ArgumentParser(prog='liteloc-map', description='Build a LiteLoc map file.')
     p.add_argument('--dataset', type=Path, required=True, help='dataset root directory')
-    p.add_argument('--format', default='auto',
-                   choices=['auto', '7scenes', 'colmap', 'cambridge', 'nerf'])
+    p.add_argument('--format', default='auto', choices=('auto',) + FORMATS)
     p.add_argument('--out', type=Path, required=True, help='map file to write')
     p.add_argument('--conf', default=None, choices=sorted(confs),
                    help='preset (default: indoor for 7scenes, outdoor otherwise)')
@@ -255,9 +259,8 @@ def cli(argv: Optional[List[str]] = None) -> int:
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
     name = args.conf
     if name is None:
-        from ..datasets.base import detect_format
         fmt = args.format if args.format != 'auto' else detect_format(args.dataset)
-        name = 'indoor' if fmt == '7scenes' else 'outdoor'
+        name = preset_for_format(fmt)
     conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps, args.device)
     if conf.train.device == 'cuda' and not torch.cuda.is_available():
         raise SystemExit('liteloc-map: --device cuda but CUDA is not available')

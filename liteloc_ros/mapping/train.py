@@ -28,7 +28,7 @@ Resumable: every ``checkpoint_every`` steps the parameters, the Adam moments and
 state are written to ``checkpoint.safetensors`` and the step, losses and timings to
 ``checkpoint.json``; a rerun continues from there. Each step seeds torch with
 ``(seed, step)``, so a resumed run takes the same random decisions. Output:
-``field.safetensors`` (the :class:`~liteloc_ros.gaussians.gaussian_field.GaussianField` tensors) and
+``field.safetensors`` (the field's tensors, :func:`liteloc_ros.gaussians.save_field`) and
 ``train.json`` (summary).
 """
 
@@ -51,9 +51,10 @@ from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache
 from ..camera import Camera
 from ..datasets import Dataset, Frame, read_depth
-from ..gaussians.gaussian_field import GaussianField, PARAM_NAMES
-from ..geometry import camera_center
+from ..gaussians.gaussian_field import GaussianField, PARAM_NAMES, save_field
 from ..gaussians.render import render
+from ..gaussians.strategy import DefaultStrategy
+from ..geometry import camera_center
 
 logger = logging.getLogger(__name__)
 
@@ -177,13 +178,13 @@ class Trainer:
         self.conf = conf
         self.extent = extent
         self.device = torch.device(conf.device)
-        self.gfield = GaussianField(**{
+        self.field = GaussianField(**{
             k: torch.nn.Parameter(v.detach().to(self.device, torch.float32).contiguous())
             for k, v in field.tensors().items()})
         lrs = self.base_lrs()
         self.optimizers = {k: torch.optim.Adam([{'params': [p], 'lr': lrs[k], 'name': k}],
                                                eps=1e-15)
-                           for k, p in self.gfield.tensors().items()}
+                           for k, p in self.field.tensors().items()}
         self.strategy, self.strategy_state = self._make_strategy()
         self.step = 0
 
@@ -198,9 +199,8 @@ class Trainer:
         c = self.conf
         if not c.densify:
             return None, None
-        from ..gaussians import strategy as strategy_mod
         stop = int(c.densify_stop * c.steps) if c.densify_stop <= 1 else int(c.densify_stop)
-        strat = strategy_mod.DefaultStrategy(
+        strat = DefaultStrategy(
             grow_grad2d=c.grad_threshold, prune_opa=c.prune_opacity,
             refine_start_iter=c.densify_start, refine_stop_iter=stop,
             refine_every=c.densify_every,
@@ -218,7 +218,7 @@ class Trainer:
         """One render, loss, backward, optimizer and density-control step."""
         torch.manual_seed(self.conf.seed * 1_000_003 + self.step)
         self.set_lr()
-        f = self.gfield
+        f = self.field
         cam = view.camera
         out = render(f, cam.K, view.T_cw, cam.width, cam.height, backend=self.conf.backend)
         gt = view.desc.to(self.device, torch.float32)
@@ -245,7 +245,7 @@ class Trainer:
     def state_tensors(self) -> Dict[str, torch.Tensor]:
         """Parameters, Adam moments and strategy state for a checkpoint."""
         out = {}
-        for k, p in self.gfield.tensors().items():
+        for k, p in self.field.tensors().items():
             out[f'param.{k}'] = p.detach().cpu().contiguous()
             st = self.optimizers[k].state.get(p, {})
             for s in ('exp_avg', 'exp_avg_sq', 'step'):
@@ -262,7 +262,7 @@ class Trainer:
         """Restore :meth:`state_tensors` (shapes may differ from the initial field)."""
         for k in PARAM_NAMES:
             p = torch.nn.Parameter(t[f'param.{k}'].to(self.device))
-            setattr(self.gfield, k, p)
+            setattr(self.field, k, p)
             opt = self.optimizers[k]
             opt.param_groups[0]['params'] = [p]
             opt.state.clear()
@@ -284,18 +284,6 @@ def _save_checkpoint(trainer: Trainer, out_dir: Path, record: Dict) -> None:
     save_file(trainer.state_tensors(), str(tmp))
     tmp.replace(out_dir / 'checkpoint.safetensors')
     (out_dir / 'checkpoint.json').write_text(json.dumps(dict(record, step=trainer.step)))
-
-
-def save_field(field: GaussianField, path: PathLike, meta: Optional[Dict[str, str]] = None):
-    """Write the tensors of a field to a safetensors file."""
-    save_file({k: v.detach().cpu().float().contiguous() for k, v in field.tensors().items()},
-              str(path), metadata=meta)
-
-
-def load_field(path: PathLike, device: str = 'cpu') -> GaussianField:
-    """Read a field written by :func:`save_field`."""
-    t = load_file(str(path), device=device)
-    return GaussianField(**{k: t[k] for k in PARAM_NAMES})
 
 
 def view_order(n: int, seed: int, step: int) -> int:
@@ -347,7 +335,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
         ema = r['loss'] if ema is None else 0.95 * ema + 0.05 * r['loss']
         if trainer.step % 50 == 0:
             record['losses'].append([trainer.step, ema, r['depth_loss']])
-            bar.set_postfix(loss=f'{ema:.4f}', n=trainer.gfield.num)
+            bar.set_postfix(loss=f'{ema:.4f}', n=trainer.field.num)
         bar.update(1)
         if conf.checkpoint_every > 0 and trainer.step % conf.checkpoint_every == 0 \
                 and trainer.step < conf.steps:
@@ -356,7 +344,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
             _save_checkpoint(trainer, out_dir, record)
     bar.close()
     record['train_s'] += time.perf_counter() - t1
-    final = trainer.gfield.detach()
+    final = trainer.field.detach()
     summary = {'steps': conf.steps, 'final_loss': ema if ema is not None else float('nan'),
                'num_gaussians': final.num, 'num_init': int(means.shape[0]),
                'scene_extent': extent, 'load_s': t_load, 'train_s': record['train_s'],

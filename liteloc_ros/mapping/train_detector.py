@@ -17,12 +17,13 @@ Mapping stage 5: the scene-specific detector, trained self-supervised (STDLoc).
 
 For up to ``max_views`` training views the landmarks visible in the field's render (same test
 as :func:`.landmarks.visible_projections`) are projected; the target score map (at the
-detector's resolution, stride ``8 / upsample`` input pixels, see :mod:`liteloc_ros.networks.detector`)
-is 1 in the cells they fall into and 0 elsewhere. The detector sees the cached training
-descriptor maps and is fit with binary cross-entropy, positives weighted by the
-negative/positive ratio (capped at ``max_pos_weight``), Adam, mini-batches of views of the same
-size. Output: ``detector.safetensors`` (state dict) with metadata, plus ``detector.json``
-(loss, precision of the top-k detections within one cell of a target).
+detector's resolution, stride ``8 / upsample`` input pixels, see
+:mod:`liteloc_ros.networks.detector`) is 1 in the cells they fall into and 0 elsewhere. The
+detector sees the cached training descriptor maps and is fit with binary cross-entropy,
+positives weighted by the negative/positive ratio (capped at ``max_pos_weight``), Adam,
+mini-batches of views of the same size. Output: ``detector.safetensors`` (state dict) with
+metadata, plus ``detector.json`` (loss, precision of the top-k detections within one cell of a
+target).
 """
 
 import argparse
@@ -42,8 +43,8 @@ from tqdm import tqdm
 from . import landmarks as landmarks_mod
 from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache
-from .train import load_field
 from ..datasets import Dataset
+from ..gaussians.gaussian_field import load_field
 from ..networks.detector import detect, SceneDetector
 
 logger = logging.getLogger(__name__)

@@ -12,9 +12,7 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""
-Networks both pipelines run: the dense descriptor extractor and the scene-specific detector.
-"""
+"""Networks both pipelines run: the dense descriptor extractor and the scene-specific detector."""
 
 from .detector import detect, SceneDetector
 from .features import DescriptorExtractor

@@ -23,7 +23,7 @@ negligible cost (only the 1x1 output layer grows).
 
 Architecture: 1x1 conv ``D -> 128``, 3x3 ``128 -> 64``, 3x3 ``64 -> 32``, 1x1 ``32 -> u^2``,
 SiLU between layers, sigmoid at the end (STDLoc's four layers; the first is 1x1 to keep the
-CPU cost at a few ms: ~4.5 ms for 80x60 x 64-D on 2 cores, measured here).
+CPU cost at a few ms, ``docs/decisions/mapping-and-rendering.md``).
 
 Keypoints (:func:`detect`) are returned in input-image pixels with the +0.5 pixel-centre
 convention (``docs/conventions.md``): score cell ``(i, j)`` of a map at stride ``s`` covers
