@@ -39,6 +39,7 @@ from typing import Any, Dict, List, Optional, Sequence, TYPE_CHECKING, Union
 
 import numpy as np
 
+from ..datasets import FORMATS
 from ..geometry import camera_center, pose_error, recall
 
 if TYPE_CHECKING:
@@ -205,8 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument('--map', required=True, type=Path, help='LiteLoc map file')
     p.add_argument('--dataset', required=True, type=Path, help='dataset directory')
-    p.add_argument('--format', default='auto',
-                   choices=['auto', '7scenes', 'colmap', 'cambridge', 'nerf'],
+    p.add_argument('--format', default='auto', choices=('auto',) + FORMATS,
                    help='dataset format')
     p.add_argument('--split', default='test', choices=['test', 'train'], help='split to use')
     p.add_argument('--out', type=Path, default=None, help='results JSON file')

@@ -57,7 +57,7 @@ from rosbags.typesys import get_typestore, Stores
 import yaml
 
 from .environment import ros_environment, use_shm_profile
-from ..datasets import load_dataset, read_image
+from ..datasets import FORMATS, load_dataset, read_image
 from ..geometry import pose_error
 from .convert import (camera_to_info, make_header, pose_from_msg, pose_stamped, rgb_to_image,
                       stamp_to_ns, TIME_FIELDS)
@@ -494,7 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
     fd.add_argument('--storage', choices=sorted(STORAGES), default='mcap')
     fd.add_argument('--split', choices=('train', 'test'), default='test')
     fd.add_argument('--rate', type=float, default=1.0, help='frames per second (default 1)')
-    fd.add_argument('--format', default='auto', help='dataset format (default: detect)')
+    fd.add_argument('--format', default='auto', choices=('auto',) + FORMATS,
+                    help='dataset format (default: detect)')
     fd.add_argument('--limit', type=int, default=None, help='write at most N frames')
     re = sub.add_parser('replay-eval', help='replay a bag through the localizer and score it')
     re.add_argument('bag', type=Path)
