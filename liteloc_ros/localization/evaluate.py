@@ -44,7 +44,7 @@ from tqdm import tqdm
 from .config import LocalizerConfig, with_overrides
 from .localizer import Localizer, TIME_KEYS
 from .plots import error_cdf, trajectory_top_view
-from ..datasets import load_dataset, read_image
+from ..datasets import FORMATS, load_dataset, read_image
 from ..geometry import camera_center, pose_error, recall
 
 logger = logging.getLogger(__name__)
@@ -198,8 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument('--map', required=True, type=Path, help='LiteLoc map file')
     p.add_argument('--dataset', required=True, type=Path, help='dataset directory')
-    p.add_argument('--format', default='auto',
-                   choices=['auto', '7scenes', 'colmap', 'cambridge', 'nerf'],
+    p.add_argument('--format', default='auto', choices=('auto',) + FORMATS,
                    help='dataset format')
     p.add_argument('--split', default='test', choices=['test', 'train'], help='split to use')
     p.add_argument('--out', type=Path, default=None, help='results JSON file')
