@@ -40,7 +40,7 @@ import time
 from typing import Dict, List, Optional
 
 from liteloc_ros.datasets import Frame, load_dataset, read_image
-from liteloc_ros.gaussians.render import render
+from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.mapping.descriptors import grid_camera

@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-Benchmark of :func:`liteloc_ros.gaussians.render.render` on synthetic room-like scenes.
+Benchmark of :func:`liteloc_ros.gaussians.rendering.render` on synthetic room-like scenes.
 
 Prints one JSON row per (N, D, resolution, backend):
 ``{N, D, width, height, backend, n_visible, n_isect, fwd_s, fwd_bwd_s, peak_rss_mb, ...}``.
@@ -36,7 +36,7 @@ import sys
 import time
 
 from liteloc_ros.gaussians.gaussian_field import GaussianField
-from liteloc_ros.gaussians.render import render
+from liteloc_ros.gaussians.rendering import render
 import numpy as np
 import torch
 

@@ -129,7 +129,7 @@ def test_probe_blames_the_module_that_imports_rclpy_or_messages(tmp_path):
 def test_discovery_finds_core_and_skips_ros_layer():
     assert 'liteloc_ros.geometry' in CORE_MODULES
     assert 'liteloc_ros.camera' in CORE_MODULES
-    assert 'liteloc_ros.gaussians.render' in CORE_MODULES
+    assert 'liteloc_ros.gaussians.rendering' in CORE_MODULES
     assert 'liteloc_ros.localization.localizer' in CORE_MODULES
     assert not any(m == 'liteloc_ros.ros' or m.startswith('liteloc_ros.ros.')
                    for m in CORE_MODULES)

@@ -19,7 +19,7 @@ import os
 import pickle
 
 from liteloc_ros.gaussians.gaussian_field import GaussianField
-from liteloc_ros.gaussians.render import render
+from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.mapfile import FORMAT_VERSION, LiteLocMap, load_map, MapFormatError, save_map
 import numpy as np
 import pytest

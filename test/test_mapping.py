@@ -21,7 +21,7 @@ from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField
-from liteloc_ros.gaussians.render import render
+from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import descriptors, init_points, pipeline, train
 from liteloc_ros.mapping.landmarks import visible_projections

@@ -25,7 +25,7 @@ runs.
 import math
 
 from liteloc_ros.gaussians.gaussian_field import GaussianField
-from liteloc_ros.gaussians.render import available, BACKENDS as TABLE, has_numba, render
+from liteloc_ros.gaussians.rendering import available, BACKENDS as TABLE, has_numba, render
 import numpy as np
 import pytest
 import torch

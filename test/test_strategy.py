@@ -15,7 +15,7 @@
 """Tests of densification / pruning / opacity reset driven by RenderInfo."""
 
 from liteloc_ros.gaussians.gaussian_field import GaussianField
-from liteloc_ros.gaussians.render import render
+from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.gaussians.strategy import DefaultStrategy, duplicate, remove
 import numpy as np
 import pytest

@@ -22,7 +22,7 @@ stateless :func:`render` returning :class:`RenderOutput`. Conventions are in
 
 from .constants import EPS2D
 from .gaussian_field import GaussianField, load_field, save_field
-from .render import has_gsplat, has_numba, render
+from .rendering import has_gsplat, has_numba, render
 from .render_types import RenderInfo, RenderOutput
 
 __all__ = ['EPS2D', 'GaussianField', 'has_gsplat', 'has_numba', 'load_field', 'render',

@@ -15,7 +15,7 @@
 """
 gsplat backend: the :func:`render_view` contract of the tile backends, on CUDA, via gsplat.
 
-Imported by :mod:`liteloc_ros.gaussians.render` only when ``backend='gsplat'`` (or ``'auto'`` on
+Imported by :mod:`liteloc_ros.gaussians.rendering` only when ``backend='gsplat'`` (or ``'auto'`` on
 a CUDA device with gsplat installed). gsplat bounds Gaussians by 3 sigma instead of the exact
 alpha >= 1/255 box of the CPU backends, and its ``RenderInfo`` arrays are in gsplat's packed
 order rather than depth order. Not exercised by the CPU test suite (gsplat needs CUDA).

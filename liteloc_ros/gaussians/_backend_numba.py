@@ -15,7 +15,7 @@
 """
 CPU tile rasterizer compiled with numba: forward and backward kernels, parallel over tiles.
 
-Private backend of :mod:`liteloc_ros.gaussians.render` (:func:`render_view`), the default on
+Private backend of :mod:`liteloc_ros.gaussians.rendering` (:func:`render_view`), the default on
 CPU. The forward composites each pixel of a tile front to back and remembers its final
 transmittance and the end of its contributing run; the backward walks the run back to front
 (3DGS), recovering transmittances by division, and writes one gradient row per (tile, Gaussian)

@@ -15,7 +15,7 @@
 """
 Device-agnostic tile rasterizer in plain torch, with a hand-written backward.
 
-Private backend of :mod:`liteloc_ros.gaussians.render` (:func:`render_view`). Tiles are
+Private backend of :mod:`liteloc_ros.gaussians.rendering` (:func:`render_view`). Tiles are
 processed in chunks, each chunk padded to its longest tile list; tiles are grouped by list
 length so that padding stays small. Nothing of size [pixels x Gaussians] is kept between forward
 and backward: the backward recomputes the alphas of a chunk and applies the analytic gradient of
@@ -261,7 +261,7 @@ def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, heigh
     :param far: far plane (camera z, metres)
     :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
     :param tile_size: tile side in pixels
-    :return: the render, as :func:`liteloc_ros.gaussians.render.render` documents it
+    :return: the render, as :func:`liteloc_ros.gaussians.rendering.render` documents it
     """
     return render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'torch',
                         bin_tiles=bin_tiles, rasterize=rasterize)

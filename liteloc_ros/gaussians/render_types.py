@@ -12,7 +12,7 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""What :func:`~liteloc_ros.gaussians.render.render` returns, whichever backend rasterized."""
+"""What :func:`~liteloc_ros.gaussians.rendering.render` returns, whichever backend rasterized."""
 
 from dataclasses import dataclass
 

@@ -294,7 +294,7 @@ class LocalizerConfig:
 
     :param device: torch device of the map, the networks and the renderer ('cpu' or 'cuda')
     :param descriptor_weights: weights file of the descriptor network (needed for SuperPoint)
-    :param render_backend: renderer backend (:func:`liteloc_ros.gaussians.render.render`)
+    :param render_backend: renderer backend (:func:`liteloc_ros.gaussians.rendering.render`)
     :param sparse: sparse stage
     :param dense: dense refinement
     :param prior: use of a prior pose

@@ -56,7 +56,7 @@ from .config import LocalizerConfig, REFERENCE_LONG_SIDE
 from .covariance import pose_covariance
 from .pnp import estimate_pose, PnPResult
 from ..camera import Camera
-from ..gaussians.render import EPS2D, render
+from ..gaussians.rendering import EPS2D, render
 from ..geometry import rotation_angle_deg
 from ..mapfile import load_map
 from ..networks.detector import SceneDetector

@@ -48,7 +48,7 @@ from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache, sample_descriptors
 from ..datasets import Dataset, Frame
 from ..gaussians.gaussian_field import GaussianField, load_field
-from ..gaussians.render import render
+from ..gaussians.rendering import render
 
 logger = logging.getLogger(__name__)
 

@@ -52,7 +52,7 @@ from .descriptors import DescriptorCache
 from ..camera import Camera
 from ..datasets import Dataset, Frame, read_depth
 from ..gaussians.gaussian_field import GaussianField, PARAM_NAMES, save_field
-from ..gaussians.render import render
+from ..gaussians.rendering import render
 from ..gaussians.strategy import DefaultStrategy
 from ..geometry import camera_center
 
