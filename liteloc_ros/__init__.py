@@ -15,15 +15,16 @@
 """
 LiteLoc visual localization on a compact colour-free Gaussian feature map.
 
-The modules of this package form a ROS-free core; only ``node`` and ``tools`` import rclpy.
+Two pipelines, ``mapping`` and ``localization``, over one Gaussian field and renderer
+(``gaussians``), with a thin ROS 2 layer (``ros``), the only subpackage that imports rclpy or
+ROS messages. Entry point of the library: ``from liteloc_ros.localization import Localizer``.
 """
 
 import os
 
-# torch's OpenMP workers spin after each parallel region and then starve the numba rasterizer's
-# threads (and every other process on a small robot CPU): measured here, one query took 6.6 s of
-# CPU time with the default policy and 1.8 s with PASSIVE. It must be set before torch is first
-# imported; a value the user set wins.
+# torch's OpenMP workers spin after each parallel region and starve the numba rasterizer's
+# threads (docs/decisions/localization.md). It must be set before torch is first imported, so
+# this module imports nothing heavy; a value the user set wins.
 os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
 
 __version__ = '0.1.0'

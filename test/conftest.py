@@ -24,7 +24,7 @@ SHARED_DATA = Path(os.environ.get('LITELOC_SHARED_DATA', REPO.parent / 'shared' 
 
 
 def shared_path(*parts: str) -> Path:
-    """Path under ``../shared/data``; skips the calling test when it is absent."""
+    """Path under the shared data root (``LITELOC_SHARED_DATA``); skips the test when absent."""
     p = SHARED_DATA.joinpath(*parts)
     if not p.exists():
         pytest.skip(f'shared data not found: {p}')

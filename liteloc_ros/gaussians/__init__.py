@@ -22,8 +22,8 @@ stateless :func:`render` returning :class:`RenderOutput`. Conventions are in
 
 from .constants import EPS2D
 from .gaussian_field import GaussianField, load_field, save_field
-from .rendering import has_gsplat, has_numba, render
 from .render_types import RenderInfo, RenderOutput
+from .rendering import has_gsplat, has_numba, render
 
 __all__ = ['EPS2D', 'GaussianField', 'has_gsplat', 'has_numba', 'load_field', 'render',
            'RenderInfo', 'RenderOutput', 'save_field']

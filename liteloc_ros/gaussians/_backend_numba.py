@@ -428,18 +428,7 @@ def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
     """
     Composite binned, depth-sorted Gaussians front to back (CPU tensors).
 
-    Same contract as :func:`._backend_torch.rasterize`.
-
-    :param means2d: projected centres (u, v) in pixels [M, 2]
-    :param conics: inverse 2D covariances (a, b, c) [M, 3]
-    :param opac: opacities in (0, 1) [M]
-    :param colors: channels to blend [M, C]
-    :param isect_ids: Gaussian id of every tile intersection, sorted by tile then depth [I]
-    :param offsets: start of each tile's run in ``isect_ids`` [T + 1]
-    :param width: image width W
-    :param height: image height H
-    :param tile_size: tile side in pixels
-    :return: sum_i c_i alpha_i T_i per pixel [H, W, C]
+    Same arguments, shapes and result as :func:`._backend_torch.rasterize`, its reference.
     """
     return RasterizeNumba.apply(means2d, conics, opac, colors, isect_ids, offsets,
                                 width, height, tile_size)
