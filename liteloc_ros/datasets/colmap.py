@@ -165,7 +165,7 @@ def read_points3d_text(path: Path) -> Optional[np.ndarray]:
 
 
 def _read_binary(model_dir: Path):
-    import pycolmap
+    import pycolmap  # heavy to import, and only binary models need it
 
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
