@@ -16,7 +16,8 @@
 # Set up liteloc_ros on a fresh Debian 12 / Python 3.11 machine, with nothing but PyPI:
 #   1. a virtual environment (.venv in the repository root, or $LITELOC_VENV);
 #   2. the pinned requirements (torch alone first, so nothing pulls a CUDA build);
-#   3. the liteloc_msgs interface package, built with rosidl into the venv prefix;
+#   3. the interface packages, built with rosidl into the venv prefix: liteloc_msgs (msg/, srv/)
+#      and, only where `import tf2_msgs` fails, a tf2_msgs stand-in (interfaces/tf2_msgs);
 #   4. liteloc_ros itself, editable (`pip install -e .`), with its console scripts.
 # Idempotent: every step records a stamp of its inputs and is skipped when they did not change.
 #
@@ -36,7 +37,7 @@ for arg in "$@"; do
   case "$arg" in
     --msgs-only) MSGS_ONLY=1 ;;
     --force) FORCE=1 ;;
-    -h|--help) sed -n '16,27p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '16,28p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "install.sh: unknown argument '$arg'" >&2; exit 2 ;;
   esac
 done
@@ -86,7 +87,7 @@ if [[ "$MSGS_ONLY" == 0 ]]; then
   fi
 fi
 
-# --- 3. messages (interfaces/liteloc_msgs, from msg/*.msg) ---------------------------------------
+# --- 3. interfaces (liteloc_msgs from msg/ and srv/; tf2_msgs where missing) --------------------
 # The ROS wheels' exported *rosidl_generator_py cmake files name the wheel build machine's
 # Python and numpy include dirs; point them at this venv's (idempotent: only those strings change).
 PY_INC="$("$VPY" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
@@ -110,30 +111,55 @@ for path in share.glob('*/cmake/*rosidl_generator_py*.cmake'):
         path.write_text(new)
 EOF
 
-MSG_BUILD="$VENV/var/liteloc_msgs-build"
-MSG_HASH="$(inputs_hash "$VENV" "$REPO"/msg/*.msg "$REPO/interfaces/liteloc_msgs/CMakeLists.txt" \
-  "$REPO/interfaces/liteloc_msgs/package.xml")"
-if stamp_ok msgs "$MSG_HASH" && "$VPY" -c 'import liteloc_msgs.msg' 2> /dev/null; then
-  log 'liteloc_msgs up to date'
-else
-  log "building liteloc_msgs into $VENV"
-  rm -rf "$MSG_BUILD"
-  mkdir -p "$MSG_BUILD"
-  export AMENT_PREFIX_PATH="$VENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
-  export CMAKE_PREFIX_PATH="$VENV${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
-  CMAKE="$VENV/bin/cmake"
-  [[ -x "$CMAKE" ]] || CMAKE=cmake
-  GEN=()
-  if command -v ninja > /dev/null; then GEN=(-G Ninja); fi
-  PATH="$VENV/bin:$PATH" "$CMAKE" -S "$REPO/interfaces/liteloc_msgs" -B "$MSG_BUILD" "${GEN[@]}" \
+# Build one ament_cmake interface package into the venv prefix (cmake configure, build, install)
+# unless the hash of its inputs is the one recorded, and check that it imports.
+# Usage: build_interfaces NAME SOURCE_DIR PYTHON_MODULE INPUT_FILE...
+build_interfaces() {
+  local name="$1" src="$2" module="$3"
+  shift 3
+  local build="$VENV/var/$name-build"
+  local hash
+  hash="$(inputs_hash "$VENV" "$@")"
+  if stamp_ok "$name" "$hash" && "$VPY" -c "import $module" 2> /dev/null; then
+    log "$name up to date"
+    return
+  fi
+  log "building $name into $VENV"
+  rm -rf "$build"
+  mkdir -p "$build"
+  local cmake="$VENV/bin/cmake"
+  [[ -x "$cmake" ]] || cmake=cmake
+  local gen=()
+  if command -v ninja > /dev/null; then gen=(-G Ninja); fi
+  AMENT_PREFIX_PATH="$VENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}" \
+    CMAKE_PREFIX_PATH="$VENV${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}" PATH="$VENV/bin:$PATH" \
+    "$cmake" -S "$src" -B "$build" "${gen[@]}" \
     -DCMAKE_INSTALL_PREFIX="$VENV" -DCMAKE_BUILD_TYPE=Release -DBUILD_TESTING=OFF \
-    -DPython3_EXECUTABLE="$VPY" -DPython3_FIND_VIRTUALENV=ONLY > "$MSG_BUILD.log" 2>&1 \
-    || { cat "$MSG_BUILD.log" >&2; exit 1; }
-  PATH="$VENV/bin:$PATH" "$CMAKE" --build "$MSG_BUILD" --target install -j "$(nproc)" \
-    >> "$MSG_BUILD.log" 2>&1 || { cat "$MSG_BUILD.log" >&2; exit 1; }
-  "$VPY" -c 'import liteloc_msgs.msg' \
-    || { echo 'install.sh: liteloc_msgs built but does not import' >&2; exit 1; }
-  stamp_write msgs "$MSG_HASH"
+    -DPython3_EXECUTABLE="$VPY" -DPython3_FIND_VIRTUALENV=ONLY > "$build.log" 2>&1 \
+    || { cat "$build.log" >&2; exit 1; }
+  AMENT_PREFIX_PATH="$VENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}" \
+    CMAKE_PREFIX_PATH="$VENV${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}" PATH="$VENV/bin:$PATH" \
+    "$cmake" --build "$build" --target install -j "$(nproc)" >> "$build.log" 2>&1 \
+    || { cat "$build.log" >&2; exit 1; }
+  "$VPY" -c "import $module" \
+    || { echo "install.sh: $name built but does not import" >&2; exit 1; }
+  stamp_write "$name" "$hash"
+}
+
+# liteloc_msgs: msg/*.msg and srv/*.srv of this repository
+build_interfaces liteloc_msgs "$REPO/interfaces/liteloc_msgs" 'liteloc_msgs.msg, liteloc_msgs.srv' \
+  "$REPO"/msg/*.msg "$REPO"/srv/*.srv "$REPO/interfaces/liteloc_msgs/CMakeLists.txt" \
+  "$REPO/interfaces/liteloc_msgs/package.xml"
+
+# tf2_msgs (for map -> odom on /tf) is not on PyPI: where no real one imports, build the stand-in
+# of interfaces/tf2_msgs (Jazzy's TFMessage.msg verbatim, so the type hash is upstream's).
+# A venv where this script built it before is rebuilt when the stand-in's sources change.
+TF2_SRC="$REPO/interfaces/tf2_msgs"
+if [[ -f "$STAMPS/tf2_msgs" ]] || ! "$VPY" -c 'import tf2_msgs.msg' 2> /dev/null; then
+  build_interfaces tf2_msgs "$TF2_SRC" 'tf2_msgs.msg' "$TF2_SRC/msg/TFMessage.msg" \
+    "$TF2_SRC/CMakeLists.txt" "$TF2_SRC/package.xml"
+else
+  log 'tf2_msgs found (not built here)'
 fi
 [[ "$MSGS_ONLY" == 1 ]] && exit 0
 

@@ -12,15 +12,33 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""The liteloc_msgs interface package: generated types, constants and a real DDS round trip."""
+"""
+The interface packages: liteloc_msgs (types, constants, a DDS round trip) and tf2_msgs.
 
+tf2_msgs is not on PyPI; scripts/install.sh builds a stand-in from Jazzy's TFMessage.msg where
+none imports, and its type hash must be upstream's so real ROS 2 nodes accept our /tf.
+"""
+
+import json
 import os
 from pathlib import Path
 import re
+import sys
 import threading
 import time
 
+import liteloc_msgs.msg
+from liteloc_msgs.msg import LocalizationStatus
+import liteloc_msgs.srv
+from liteloc_msgs.srv import LoadMap
 import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
+from rosbags.typesys import get_typestore, Stores
+import tf2_msgs.msg
+from tf2_msgs.msg import TFMessage
 
 REPO = Path(__file__).resolve().parents[1]
 MSG_DIR = REPO / 'msg'
@@ -44,18 +62,18 @@ def _msg_fields(path: Path):
     return constants, fields
 
 
-def test_every_msg_file_is_generated():
-    import liteloc_msgs.msg
-
+def test_every_msg_and_srv_file_is_generated():
     names = sorted(p.stem for p in MSG_DIR.glob('*.msg'))
     assert names, 'no .msg files in msg/'
     for name in names:
         assert hasattr(liteloc_msgs.msg, name), f'liteloc_msgs.msg.{name} not generated'
+    services = sorted(p.stem for p in (REPO / 'srv').glob('*.srv'))
+    assert services == ['LoadMap']
+    for name in services:
+        assert hasattr(liteloc_msgs.srv, name), f'liteloc_msgs.srv.{name} not generated'
 
 
 def test_localization_status_matches_its_definition():
-    from liteloc_msgs.msg import LocalizationStatus
-
     constants, fields = _msg_fields(MSG_DIR / 'LocalizationStatus.msg')
     for name, value in constants.items():
         assert getattr(LocalizationStatus, name) == value
@@ -65,8 +83,6 @@ def test_localization_status_matches_its_definition():
 
 
 def test_localization_status_field_types():
-    from liteloc_msgs.msg import LocalizationStatus
-
     # rosidl's names for the .msg primitive types used here
     rosidl_type = {'std_msgs/Header': 'std_msgs/Header', 'uint8': 'uint8', 'uint32': 'uint32',
                    'string': 'string', 'float32': 'float'}
@@ -76,8 +92,6 @@ def test_localization_status_field_types():
 
 
 def _status():
-    from liteloc_msgs.msg import LocalizationStatus
-
     msg = LocalizationStatus()
     msg.header.frame_id = 'camera_optical_frame'
     msg.header.stamp.sec = 12
@@ -96,13 +110,6 @@ def _status():
 @pytest.mark.ros
 def test_localization_status_round_trips_over_dds(monkeypatch):
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
-
-    from liteloc_msgs.msg import LocalizationStatus
-
     context = Context()
     rclpy.init(context=context, domain_id=DOMAIN_ID)
     executor = SingleThreadedExecutor(context=context)
@@ -136,4 +143,67 @@ def test_localization_status_round_trips_over_dds(monkeypatch):
         executor.shutdown()
         if thread is not None:
             thread.join(timeout=5.0)
+        rclpy.try_shutdown(context=context)
+
+
+def _srv_parts(path: Path):
+    """Parse a .srv file into ``(request fields, response fields)`` ``{name: type}``."""
+    request, response = path.read_text().split('\n---\n')
+
+    def fields(text):
+        out = {}
+        for line in text.splitlines():
+            line = line.split('#', 1)[0].strip()
+            if line:
+                type_, name = line.split()
+                out[name] = type_
+        return out
+    return fields(request), fields(response)
+
+
+def test_load_map_service_matches_its_definition():
+    request, response = _srv_parts(REPO / 'srv' / 'LoadMap.srv')
+    rosidl_type = {'string': 'string', 'bool': 'boolean'}
+    assert LoadMap.Request.get_fields_and_field_types() == \
+        {k: rosidl_type[v] for k, v in request.items()} == {'path': 'string'}
+    assert LoadMap.Response.get_fields_and_field_types() == \
+        {k: rosidl_type[v] for k, v in response.items()}
+    assert list(LoadMap.Response.get_fields_and_field_types()) == ['success', 'message']
+
+
+#: Type hash of Jazzy's tf2_msgs/msg/TFMessage. Sources: rosbags 0.11.9's ROS2_JAZZY typestore
+#: (``get_typestore(Stores.ROS2_JAZZY).hash_rihs01('tf2_msgs/msg/TFMessage')``) and a
+#: published table of Jazzy type hashes; both give this value.
+TF_MESSAGE_HASH = 'RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087'
+
+
+def test_tf2_msgs_type_hash_is_upstreams():
+    """Whether installed or built by scripts/install.sh, TFMessage hashes as upstream's."""
+    assert get_typestore(Stores.ROS2_JAZZY).hash_rihs01('tf2_msgs/msg/TFMessage') == \
+        TF_MESSAGE_HASH
+    prefixes = [sys.prefix] + os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep)
+    described = [Path(p) / 'share/tf2_msgs/msg/TFMessage.json' for p in prefixes if p]
+    described = [p for p in described if p.is_file()]
+    assert described, 'tf2_msgs installs no type description'
+    hashes = json.loads(described[0].read_text())['type_hashes']
+    assert hashes[0] == {'type_name': 'tf2_msgs/msg/TFMessage', 'hash_string': TF_MESSAGE_HASH}
+    assert list(tf2_msgs.msg.TFMessage.get_fields_and_field_types()) == ['transforms']
+
+
+@pytest.mark.ros
+def test_tf2_msgs_advertises_upstreams_hash_over_dds(monkeypatch):
+    """The type hash a TFMessage publisher advertises in discovery is upstream's."""
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+    context = Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID + 20)
+    try:
+        node = rclpy.create_node('test_tf2_hash', context=context)
+        node.create_publisher(TFMessage, '/tf', 10)
+        deadline = time.monotonic() + 10.0
+        while not node.get_publishers_info_by_topic('/tf') and time.monotonic() < deadline:
+            time.sleep(0.05)
+        info = node.get_publishers_info_by_topic('/tf')
+        assert info and str(info[0].topic_type_hash) == TF_MESSAGE_HASH
+    finally:
         rclpy.try_shutdown(context=context)

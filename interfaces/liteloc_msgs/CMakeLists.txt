@@ -12,9 +12,10 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-# Interface package of liteloc_ros. The .msg files live in the repository's top-level msg/
-# folder (two levels up); rosidl_generate_interfaces takes them as "<absolute base>:<relative>"
-# tuples, so the generated types are named liteloc_msgs/msg/<Name>.
+# Interface package of liteloc_ros. The .msg and .srv files live in the repository's top-level
+# msg/ and srv/ folders (two levels up); rosidl_generate_interfaces takes them as
+# "<absolute base>:<relative>" tuples, so the generated types are named liteloc_msgs/msg/<Name>
+# and liteloc_msgs/srv/<Name>.
 cmake_minimum_required(VERSION 3.16)
 project(liteloc_msgs C CXX)
 
@@ -25,12 +26,15 @@ find_package(std_msgs REQUIRED)
 get_filename_component(LITELOC_REPO_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/../.." ABSOLUTE)
 file(GLOB _msg_files RELATIVE "${LITELOC_REPO_ROOT}" CONFIGURE_DEPENDS
   "${LITELOC_REPO_ROOT}/msg/*.msg")
+file(GLOB _srv_files RELATIVE "${LITELOC_REPO_ROOT}" CONFIGURE_DEPENDS
+  "${LITELOC_REPO_ROOT}/srv/*.srv")
 list(SORT _msg_files)
+list(SORT _srv_files)
 if(NOT _msg_files)
   message(FATAL_ERROR "no .msg files found in ${LITELOC_REPO_ROOT}/msg")
 endif()
 set(_interfaces "")
-foreach(_msg ${_msg_files})
+foreach(_msg ${_msg_files} ${_srv_files})
   list(APPEND _interfaces "${LITELOC_REPO_ROOT}:${_msg}")
 endforeach()
 
