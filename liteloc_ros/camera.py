@@ -15,11 +15,14 @@
 """
 Pinhole camera with OpenCV distortion: projection, unprojection, scaling, undistortion.
 
-Pixel centres are at integer + 0.5 (``docs/conventions.md``).
+Pixel centres are at integer + 0.5 (``docs/conventions.md``). A map records the field of view
+and aspect ratio of its training cameras (:func:`camera_record`); :func:`camera_mismatch` says
+how a query camera differs from them.
 """
 
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+import math
+from typing import Any, Dict, Iterable, Mapping, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -77,6 +80,19 @@ class Camera:
     def size(self) -> Tuple[int, int]:
         """``(width, height)``."""
         return self.width, self.height
+
+    @property
+    def fov_deg(self) -> Tuple[float, float]:
+        """
+        Horizontal and vertical field of view of the pinhole ``K``, degrees.
+
+        Measured from the principal point to both image borders, so an off-centre principal
+        point is accounted for; distortion is ignored.
+        """
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        fov_x = math.atan2(cx, fx) + math.atan2(self.width - cx, fx)
+        fov_y = math.atan2(cy, fy) + math.atan2(self.height - cy, fy)
+        return math.degrees(fov_x), math.degrees(fov_y)
 
     @property
     def has_distortion(self) -> bool:
@@ -139,3 +155,66 @@ class Camera:
         K_cv = self.K.copy()
         K_cv[:2, 2] -= 0.5
         return cv2.undistort(image, K_cv, self.dist)
+
+
+#: Quantities compared by :func:`camera_mismatch`: record key -> words for a message.
+_RECORD_KEYS = {'fov_x_deg': 'horizontal field of view', 'fov_y_deg': 'vertical field of view',
+                'aspect': 'aspect ratio'}
+
+
+def _summary_values(camera: Camera) -> Dict[str, float]:
+    fov_x, fov_y = camera.fov_deg
+    return {'fov_x_deg': fov_x, 'fov_y_deg': fov_y, 'aspect': camera.width / camera.height}
+
+
+def camera_record(cameras: Iterable[Camera]) -> Dict[str, Any]:
+    """
+    Summary of a map's training cameras, stored in the map's metadata (key ``cameras``).
+
+    :param cameras: the training cameras (at least one).
+    :return: ``{'count': n, 'sizes': [[w, h], ...] (distinct, at most 8),
+        'fov_x_deg': [min, max], 'fov_y_deg': [min, max], 'aspect': [min, max]}``.
+    :raises ValueError: when ``cameras`` is empty.
+    """
+    cams = list(cameras)
+    if not cams:
+        raise ValueError('no training cameras to summarise')
+    values = [_summary_values(c) for c in cams]
+    sizes = sorted({c.size for c in cams})[:8]
+    out: Dict[str, Any] = {'count': len(cams), 'sizes': [list(s) for s in sizes]}
+    for key in _RECORD_KEYS:
+        out[key] = [min(v[key] for v in values), max(v[key] for v in values)]
+    return out
+
+
+def camera_mismatch(camera: Camera, record: Optional[Mapping[str, Any]],
+                    tolerance: float) -> str:
+    """
+    How a query camera differs from a map's training cameras, in words ('' when it does not).
+
+    A quantity (horizontal / vertical field of view, aspect ratio) differs when it lies
+    outside the training range widened by the fraction ``tolerance`` on both sides. Wrong
+    intrinsics (another resolution's ``K``, a zoomed or cropped image) are the usual cause of
+    wild poses, so the node reports this.
+
+    :param camera: the query camera.
+    :param record: :func:`camera_record` of the map, or None (nothing to compare: '').
+    :param tolerance: allowed relative difference, e.g. 0.1 for 10 %.
+    :return: a message naming each quantity that differs, or ''.
+    """
+    if not record or not all(key in record for key in _RECORD_KEYS):
+        return ''
+    values = _summary_values(camera)
+    issues = []
+    for key, words in _RECORD_KEYS.items():
+        lo, hi = (float(v) for v in record[key])
+        if values[key] < lo * (1.0 - tolerance) or values[key] > hi * (1.0 + tolerance):
+            unit = ' deg' if key.endswith('_deg') else ''
+            span = f'{lo:.2f}{unit}' if math.isclose(lo, hi, rel_tol=1e-3) else \
+                f'{lo:.2f}-{hi:.2f}{unit}'
+            issues.append(f'{words} {values[key]:.2f}{unit} (map: {span})')
+    if not issues:
+        return ''
+    return (f"camera differs from the map's training cameras by more than "
+            f'{100 * tolerance:.0f} %: ' + ', '.join(issues) +
+            ' (check that CameraInfo belongs to these images and their resolution)')

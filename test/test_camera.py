@@ -14,7 +14,7 @@
 
 """Tests of liteloc_ros.camera: projection, unprojection, scaling, undistortion, equality."""
 
-from liteloc_ros.camera import Camera
+from liteloc_ros.camera import Camera, camera_mismatch, camera_record
 import numpy as np
 import pytest
 
@@ -122,3 +122,36 @@ def test_unproject_converges_at_strongly_distorted_corners():
     u, v = np.meshgrid(np.linspace(0, 640, 17), np.linspace(0, 480, 13))
     uv = np.stack([u, v], -1).reshape(-1, 2)
     np.testing.assert_allclose(cam.project(cam.unproject(uv))[0], uv, atol=1e-6)
+
+
+def test_field_of_view_and_record():
+    cam = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
+    fov_x, fov_y = cam.fov_deg
+    assert fov_x == pytest.approx(2 * np.degrees(np.arctan(320 / 525)))
+    assert fov_y == pytest.approx(2 * np.degrees(np.arctan(240 / 525)))
+    off = Camera.pinhole(640, 480, 525.0, 525.0, 300.0, 240.0)     # off-centre: both sides
+    assert off.fov_deg[0] == pytest.approx(np.degrees(np.arctan(300 / 525) +
+                                                      np.arctan(340 / 525)))
+    record = camera_record([cam, cam.scaled(320, 240), off])
+    assert record['count'] == 3 and record['sizes'] == [[320, 240], [640, 480]]
+    assert record['aspect'] == pytest.approx([4 / 3, 4 / 3])
+    assert record['fov_x_deg'][0] < record['fov_x_deg'][1]
+    with pytest.raises(ValueError):
+        camera_record([])
+
+
+def test_camera_mismatch():
+    cam = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
+    record = camera_record([cam])
+    assert camera_mismatch(cam, record, 0.1) == ''
+    assert camera_mismatch(cam.scaled(1280, 960), record, 0.1) == ''   # resolution alone: ok
+    assert camera_mismatch(cam, None, 0.1) == ''                       # nothing to compare
+    assert camera_mismatch(Camera.pinhole(640, 480, 500.0, 500.0, 320.0, 240.0), record,
+                           0.1) == ''                                  # 4 % wider: tolerated
+    wide = Camera.pinhole(640, 480, 300.0, 300.0, 320.0, 240.0)
+    message = camera_mismatch(wide, record, 0.1)
+    assert 'horizontal field of view' in message and 'vertical field of view' in message
+    assert 'aspect' not in message and '10 %' in message
+    cropped = Camera.pinhole(640, 360, 525.0, 525.0, 320.0, 180.0)     # 16:9 crop
+    message = camera_mismatch(cropped, record, 0.1)
+    assert 'aspect ratio 1.78' in message and 'horizontal' not in message

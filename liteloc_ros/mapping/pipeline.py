@@ -54,6 +54,7 @@ from .landmarks import LandmarkConf
 from .train import TrainConf
 from .train_detector import DetectorConf
 from .. import mapfile
+from ..camera import camera_record
 from ..datasets import load_dataset
 
 logger = logging.getLogger(__name__)
@@ -211,6 +212,7 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
         'conf': asdict(conf),
         'dataset': {'path': str(Path(dataset_path).resolve()), 'format': ds.format,
                     'train_frames': len(ds.split('train'))},
+        'cameras': camera_record(f.camera for f in ds.split('train')),
         'detector': {'upsample': conf.detector.upsample,
                      'stride': cache.backbone['stride'] / conf.detector.upsample},
         'training': dict(summary, num_gaussians=gfield.num,
