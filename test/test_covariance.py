@@ -16,7 +16,9 @@
 
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import camera_center, invert_pose, make_pose, so3_exp
-from liteloc_ros.localization.covariance import pose_covariance, pose_jacobian
+from liteloc_ros.localization.covariance import (attached_frame_covariance, consistency,
+                                                 pose_covariance, pose_error_vector,
+                                                 pose_jacobian)
 from liteloc_ros.localization.pnp import estimate_pose
 import numpy as np
 import pytest
@@ -130,3 +132,59 @@ def test_matches_monte_carlo_pnp():
     whitened = np.linalg.solve(L, np.linalg.solve(L, emp).T)
     eig = np.linalg.eigvalsh(whitened)
     assert eig.min() > 0.5 and eig.max() < 2.0, eig
+
+
+def test_attached_frame_covariance_matches_monte_carlo():
+    """Samples of the camera pose, moved to a rigidly attached frame, have the predicted spread."""
+    rng = np.random.default_rng(11)
+    T_cw = make_pose(so3_exp([0.3, -0.2, 0.5]), [0.2, -0.4, 1.0])
+    T_base_cam = make_pose(so3_exp([-1.2, 1.2, -1.2]), [0.3, -0.1, 0.8])
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T * 1e-5 + np.diag([4e-4, 1e-4, 9e-4, 2e-5, 1e-5, 5e-5])
+    T_wc = invert_pose(T_cw)
+    T_wb = T_wc @ invert_pose(T_base_cam)
+    deltas = rng.multivariate_normal(np.zeros(6), cov, size=40000)
+    samples = []
+    for d in deltas:
+        T_wb_s = invert_pose(_perturb(T_cw, d)) @ invert_pose(T_base_cam)
+        R = T_wb_s[:3, :3] @ T_wb[:3, :3].T
+        samples.append(np.concatenate([T_wb_s[:3, 3] - T_wb[:3, 3],
+                                       Rotation.from_matrix(R).as_rotvec()]))
+    emp = np.cov(np.array(samples).T)
+    pred = attached_frame_covariance(cov, T_wc[:3, 3], T_wb[:3, 3])
+    np.testing.assert_array_equal(pred, pred.T)
+    scale = np.sqrt(np.outer(np.diag(pred), np.diag(pred)))
+    assert np.abs(emp - pred).max() < 0.05 * scale.max()
+    L = np.linalg.cholesky(pred)
+    eig = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, emp).T))
+    assert eig.min() > 0.95 and eig.max() < 1.05, eig
+    # the identity mounting changes nothing; the rotation block never changes
+    np.testing.assert_allclose(attached_frame_covariance(cov, T_wc[:3, 3], T_wc[:3, 3]), cov)
+    np.testing.assert_allclose(pred[3:, 3:], cov[3:, 3:])
+
+
+def test_pose_error_vector_is_the_perturbation():
+    T_gt = make_pose(so3_exp([0.4, -0.1, 0.2]), [0.3, 0.2, -1.0])
+    delta = np.array([0.02, -0.01, 0.03, 0.004, -0.002, 0.01])
+    np.testing.assert_allclose(pose_error_vector(_perturb(T_gt, delta), T_gt), delta, atol=1e-12)
+    np.testing.assert_allclose(pose_error_vector(T_gt, T_gt), np.zeros(6), atol=1e-15)
+    flip = _perturb(T_gt, np.array([0, 0, 0, np.pi, 0, 0]))           # 180 degrees
+    assert np.linalg.norm(pose_error_vector(flip, T_gt)[3:]) == pytest.approx(np.pi)
+
+
+def test_consistency_of_gaussian_errors():
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T + np.eye(6)
+    errors = rng.multivariate_normal(np.zeros(6), cov, size=4000)
+    report = consistency(errors, [cov] * len(errors))
+    assert report['queries'] == 4000
+    for name in ('pose', 'position', 'rotation'):
+        assert report[name]['coverage_95'] == pytest.approx(0.95, abs=0.015)
+        assert report[name]['median_nees'] == pytest.approx(
+            report[name]['expected_median_nees'], rel=0.06)
+    over = consistency(errors, [cov / 100] * len(errors))          # 10x too confident
+    assert over['pose']['coverage_95'] < 0.01 and over['pose']['median_nees'] > 400
+    bad = consistency(errors[:2], [np.zeros((6, 6))] * 2)           # not positive definite
+    assert bad['pose']['coverage_95'] == 0.0
+    assert consistency(np.zeros((0, 6)), np.zeros((0, 6, 6)))['pose']['median_nees'] is None

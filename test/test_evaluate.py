@@ -99,5 +99,12 @@ def test_main_writes_json_and_plots(monkeypatch, tmp_path):
     q = doc['queries']
     assert len(q) == 3 and q[2]['t_err_cm'] is None and q[2]['reason'] == 'fake failure'
     assert q[0]['t_err_cm'] == pytest.approx(1.0, abs=1e-6)
+    assert np.linalg.norm(q[0]['error6'][:3]) == pytest.approx(0.01)
+    assert q[2]['error6'] is None and q[2]['covariance'] is None
+    # 1 cm errors against a unit covariance: far inside every ellipsoid
+    assert s['covariance']['queries'] == 2
+    assert s['covariance']['pose']['coverage_95'] == 1.0
+    assert s['covariance']['position']['median_nees'] == pytest.approx(1e-4)
+    assert 'inside the 95 % ellipsoid' in evaluate.format_covariance_report(s['covariance'])
     for name in ('error_cdf.png', 'trajectory.png'):
         assert (tmp_path / 'plots' / name).read_bytes()[:4] == b'\x89PNG'

@@ -109,3 +109,98 @@ def pose_covariance(T_cw: np.ndarray, points2d: np.ndarray, points3d: np.ndarray
     w = np.maximum(w, 1.0 / max_variance)
     cov = (V / w) @ V.T
     return 0.5 * (cov + cov.T)
+
+
+def attached_frame_covariance(cov: np.ndarray, camera_centre: np.ndarray,
+                              frame_origin: np.ndarray) -> np.ndarray:
+    """
+    Covariance of the pose of a frame rigidly attached to the camera (e.g. a robot base).
+
+    Both poses use this module's parameters (world-frame position, rotation about the fixed
+    world axes). A camera perturbation ``(dc, dtheta)`` rotates the attached frame by the
+    same ``dtheta`` and moves its origin ``p`` by ``dc + dtheta x (p - c)``, so the result
+    is ``A cov A^T`` with ``A = [[I, -[p - c]_x], [0, I]]``.
+
+    :param cov: ``[6, 6]`` covariance of the camera pose.
+    :param camera_centre: camera centre ``c`` in the world.
+    :param frame_origin: origin ``p`` of the attached frame in the world.
+    :return: ``[6, 6]`` covariance of the attached frame's pose (symmetric).
+    """
+    a = np.asarray(frame_origin, dtype=np.float64) - np.asarray(camera_centre, dtype=np.float64)
+    A = np.eye(6)
+    A[:3, 3:] = -skew(a)
+    out = A @ np.asarray(cov, dtype=np.float64) @ A.T
+    return 0.5 * (out + out.T)
+
+
+#: chi-square quantiles used by :func:`consistency`: dof -> (95 % quantile, median).
+CHI2 = {6: (12.5916, 5.3481), 3: (7.8147, 2.3660)}
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, radians) of a rotation matrix."""
+    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    w = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin = np.linalg.norm(w)
+    angle = np.arctan2(sin, cos)
+    if sin < 1e-12:
+        if cos > 0:
+            return w
+        M = 0.5 * (R + np.eye(3))                    # angle pi: axis from the symmetric part
+        axis = M[:, int(np.argmax(np.diag(M)))]
+        return np.pi * axis / np.linalg.norm(axis)
+    return w * (angle / sin)
+
+
+def pose_error_vector(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
+    """
+    6-D error of an estimated pose in this module's parameters (ROS ``PoseWithCovariance``).
+
+    ``e = [c_est - c_gt; log(R_est R_gt^T)]`` with ``c`` the frame's origin in the world and
+    ``R`` its orientation (frame -> world), so ``e`` is the perturbation ``(dc, dtheta)`` that
+    moves the true pose onto the estimate and ``e^T cov^-1 e`` is its NEES.
+
+    :param T_est: estimated 4x4 world-to-frame pose (``T_cw`` for a camera).
+    :param T_gt: true 4x4 world-to-frame pose.
+    :return: ``[6]`` (metres, radians).
+    """
+    R_est, R_gt = T_est[:3, :3].T, T_gt[:3, :3].T
+    c_est, c_gt = camera_center(T_est), camera_center(T_gt)
+    return np.concatenate([c_est - c_gt, _rotvec(R_est @ R_gt.T)])
+
+
+def _nees(e: np.ndarray, cov: np.ndarray) -> float:
+    try:
+        L = np.linalg.cholesky(0.5 * (cov + cov.T))
+    except np.linalg.LinAlgError:
+        return float('inf')                         # not positive definite: inconsistent
+    z = np.linalg.solve(L, e)
+    return float(z @ z)
+
+
+def consistency(errors, covariances) -> dict:
+    """
+    How well reported covariances describe actual errors (coverage and NEES).
+
+    For the 6-D error and for its position and rotation blocks on their own: the fraction of
+    errors inside the 95 % ellipsoid of their covariance (``NEES <= chi2_dof(0.95)``: 12.59
+    for 6 dof, 7.81 for 3) and the median NEES (5.35 and 2.37 expected). A covariance that is
+    not positive definite counts as outside.
+
+    :param errors: ``[N, 6]`` :func:`pose_error_vector` values.
+    :param covariances: ``[N, 6, 6]`` reported covariances, same order.
+    :return: ``{'queries': N, 'pose'|'position'|'rotation': {'coverage_95': fraction,
+        'median_nees': value, 'expected_median_nees': value}}``; values are None when N = 0.
+    """
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1, 6)
+    covs = np.asarray(covariances, dtype=np.float64).reshape(-1, 6, 6)
+    out = {'queries': int(len(errors))}
+    for name, sl in (('pose', slice(0, 6)), ('position', slice(0, 3)),
+                     ('rotation', slice(3, 6))):
+        dof = sl.stop - sl.start
+        q95, median = CHI2[dof]
+        nees = np.array([_nees(e[sl], c[sl, sl]) for e, c in zip(errors, covs)])
+        out[name] = {'coverage_95': float(np.mean(nees <= q95)) if len(nees) else None,
+                     'median_nees': float(np.median(nees)) if len(nees) else None,
+                     'expected_median_nees': median}
+    return out

@@ -16,10 +16,13 @@ r"""
 ``liteloc-eval``: localize a dataset split against a map and report errors and timings.
 
 Per query: camera-centre error (cm), rotation error (deg) (:func:`geometry.pose_error`), the
-localizer's counts and per-stage times. Summary: median errors and recalls at (5 cm, 5 deg),
-(2 cm, 2 deg) and (10 cm, 10 deg), where a failed query counts as a failure (infinite errors,
-never a missing row), and median per-stage times. In the JSON output infinite errors are
-written as ``null``.
+localizer's counts and per-stage times, the 6-D error and the reported covariance. Summary:
+median errors and recalls at (5 cm, 5 deg), (2 cm, 2 deg) and (10 cm, 10 deg), where a failed
+query counts as a failure (infinite errors, never a missing row), median per-stage times, and
+whether the covariance can be trusted (``covariance``: coverage of the 95 % ellipsoid and
+median NEES over the successful queries, for the 6-D pose and for position and rotation on
+their own, :func:`~liteloc_ros.localization.covariance.consistency`). In the JSON output
+infinite errors are written as ``null``.
 
 Example::
 
@@ -42,6 +45,7 @@ import torch
 from tqdm import tqdm
 
 from .config import LocalizerConfig, with_overrides
+from .covariance import consistency, pose_error_vector
 from .localizer import Localizer, TIME_KEYS
 from .plots import error_cdf, trajectory_top_view
 from ..datasets import load_dataset, read_image
@@ -69,8 +73,11 @@ def evaluate_frames(localizer, frames: Sequence, progress: bool = True) -> List[
     for fr in tqdm(frames, desc='liteloc-eval', disable=not progress, unit='query'):
         image = read_image(fr.image_path)
         res = localizer.localize(image, fr.camera)
+        error6, cov = None, None
         if res.success:
             t_err, r_err = pose_error(res.T_cw, fr.T_cw)
+            error6 = pose_error_vector(res.T_cw, fr.T_cw).tolist()
+            cov = None if res.covariance is None else np.asarray(res.covariance).tolist()
         else:
             t_err, r_err = math.inf, math.inf
         records.append({
@@ -81,6 +88,7 @@ def evaluate_frames(localizer, frames: Sequence, progress: bool = True) -> List[
             'times': dict(res.times),
             'T_cw': None if res.T_cw is None else np.asarray(res.T_cw).tolist(),
             'T_cw_gt': np.asarray(fr.T_cw).tolist(),
+            'error6': error6, 'covariance': cov,
         })
         logger.debug('%s: success=%s %.2f cm %.3f deg %.2f s', fr.name, res.success, t_err,
                      r_err, res.times['total'])
@@ -93,7 +101,7 @@ def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
 
     :param records: records of :func:`evaluate_frames`
     :return: counts, median errors (None when more than half failed), recalls (fractions),
-        median and mean per-stage times (s)
+        median and mean per-stage times (s), ``covariance``: :func:`covariance_report`
     """
     t = np.array([r['t_err_cm'] for r in records], dtype=np.float64)
     rd = np.array([r['r_err_deg'] for r in records], dtype=np.float64)
@@ -108,7 +116,31 @@ def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
     times = {k: [r['times'].get(k, 0.0) for r in records] for k in TIME_KEYS}
     out['median_times_s'] = {k: float(np.median(v)) if v else 0.0 for k, v in times.items()}
     out['mean_times_s'] = {k: float(np.mean(v)) if v else 0.0 for k, v in times.items()}
+    out['covariance'] = covariance_report(records)
     return out
+
+
+def covariance_report(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+    """
+    Coverage and NEES of the reported covariances over the records that have both.
+
+    :param records: records with ``error6`` ([6] list) and ``covariance`` ([6, 6] list), or
+        None in either for a failed query (left out)
+    :return: :func:`liteloc_ros.localization.covariance.consistency` of those records
+    """
+    used = [r for r in records if r.get('error6') is not None
+            and r.get('covariance') is not None]
+    return consistency([r['error6'] for r in used], [r['covariance'] for r in used])
+
+
+def format_covariance_report(report: Dict[str, Any]) -> str:
+    """One line of :func:`covariance_report`: coverage (%) and median NEES per block."""
+    if not report['queries']:
+        return 'no successful query with a covariance'
+    return f"{report['queries']} queries; " + '; '.join(
+        f"{name} {100 * report[name]['coverage_95']:.1f} % inside the 95 % ellipsoid, median "
+        f"NEES {report[name]['median_nees']:.2f} (expected {report[name]['expected_median_nees']})"
+        for name in ('pose', 'position', 'rotation'))
 
 
 def _json_record(r: Dict[str, Any]) -> Dict[str, Any]:
@@ -179,6 +211,7 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
                     'format': ds.format})
     logger.info('median %.2f cm / %.3f deg, recall %s', summary['median_t_cm'] or math.inf,
                 summary['median_r_deg'] or math.inf, summary['recall'])
+    logger.info('covariance: %s', format_covariance_report(summary['covariance']))
     if out is not None:
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
