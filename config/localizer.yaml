@@ -1,33 +1,64 @@
 # Parameters of the liteloc_ros `localizer` node, with their defaults
-# (the table PARAMETERS in liteloc_ros/ros/node.py is the source of truth; test_node checks this
+# (the table PARAMETERS in liteloc_ros/ros/params.py is the source of truth; test_node checks this
 # file against it). Use: localizer --ros-args --params-file config/localizer.yaml -p map:=M
+# When: [start] read once at start-up; [configure] read by the configure transition, writable
+# only while the node is unconfigured; [runtime] may change at any time.
 /**:
   ros__parameters:
-    # Path of the .liteloc map file (required; read-only).
+    # [configure] Path of the .liteloc map file (required; ~/load_map switches maps later).
     map: ''
-    # Input sensor_msgs/Image and sensor_msgs/CameraInfo topics.
+    # [start] Configure and activate at start-up. false: stay unconfigured for a lifecycle
+    # manager (Nav2's: bond_timeout 0.0, rclpy nodes make no bond).
+    autostart: true
+    # [configure] Input images: raw sensor_msgs/Image on image_topic, or compressed
+    # sensor_msgs/CompressedImage (JPEG / PNG) on <image_topic>/compressed.
     image_topic: /camera/image_raw
+    image_transport: raw
+    # [configure] Input sensor_msgs/CameraInfo of the images.
     camera_info_topic: /camera/camera_info
-    # Optional prior camera pose in the map frame (geometry_msgs/PoseWithCovarianceStamped).
+    # [configure] Optional prior camera pose in the map frame (PoseWithCovarianceStamped).
     prior_topic: /liteloc/prior_pose
-    # Outputs: the camera pose in the map frame, and one LocalizationStatus per frame.
+    # [configure] Outputs: the pose in map_frame (the camera, or base_frame when set), and one
+    # LocalizationStatus per frame.
     pose_topic: /liteloc/pose
     status_topic: /liteloc/status
-    # frame_id of published poses; priors must use it (or leave frame_id empty).
+    # [configure] frame_id of published poses; priors must use it (or leave frame_id empty).
     map_frame: map
-    # Dense refinement iterations (0: sparse stage only).
+    # [configure] Robot base frame (REP 105, e.g. base_link); empty: publish the camera pose.
+    base_frame: ''
+    # [configure] base_frame <- camera optical frame (REP 103 axes): [x, y, z, qx, qy, qz, qw],
+    # translation = the optical centre in base coordinates. A non-unit quaternion or a NaN is a
+    # configure error. Floats only: write 0.0, not 0.
+    base_from_camera: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    # [configure] Publish map_frame -> odom_frame on /tf (needs base_frame). Keep false when a
+    # map-frame EKF (robot_localization) publishes map -> odom.
+    publish_tf: false
+    odom_frame: odom
+    # [configure] nav_msgs/Odometry (odom_frame -> base_frame), used when /tf carries no direct
+    # odom_frame -> base_frame transform.
+    odom_topic: /odom
+    # [configure] Odometry must be within this many seconds of the image stamp.
+    odom_tolerance_s: 0.1
+    # [configure] Republish rate of the latest map -> odom (Hz), and its future-dating (s).
+    tf_rate: 20.0
+    transform_tolerance: 1.0
+    # [configure] Warn when CameraInfo's field of view / aspect ratio differs from the map's
+    # training cameras by more than this fraction.
+    camera_mismatch_tolerance: 0.1
+    # [runtime] Dense refinement iterations (0: sparse stage only).
     dense_iterations: 4
-    # K-means clusters for condensing dense matches (0 disables condensing).
+    # [runtime] K-means clusters for condensing dense matches (0 disables condensing).
     condense_k: 1024
-    # auto (prior used when the sparse stage fails) | always | never.
+    # [runtime] auto (prior used when the sparse stage fails) | always | never.
     prior_mode: auto
-    # A prior is used only if its stamp is within this many seconds of the image's (dynamic).
+    # [runtime] A prior is used only if its stamp is within this many seconds of the image's.
     prior_timeout_s: 1.0
-    # Torch device: cpu | cuda.
+    # [configure] Torch device: cpu | cuda.
     device: cpu
-    # QoS of the image and CameraInfo subscriptions: sensor_data (best effort) | reliable.
+    # [configure] QoS of the image and CameraInfo subscriptions: sensor_data (best effort) |
+    # reliable.
     image_qos: sensor_data
-    # Torch CPU threads (0: torch's default).
+    # [configure] Torch CPU threads (0: torch's default).
     num_threads: 0
-    # Period of /diagnostics messages, seconds.
+    # [start] Period of /diagnostics messages, seconds.
     diagnostics_period_s: 1.0

@@ -24,6 +24,7 @@ from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import invert_pose, quat_to_rotmat
 from liteloc_ros.localization.localizer import LocalizationResult
 from liteloc_ros.ros import bag as bagtool
+from liteloc_ros.ros.convert import compressed_to_rgb
 from liteloc_ros.ros.node import LocalizerNode
 import numpy as np
 import pytest
@@ -35,7 +36,7 @@ from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CompressedImage, Image
 import yaml
 
 START = 1_700_000_000_000_000_000
@@ -177,3 +178,65 @@ def test_replay_eval_attached_to_a_running_node(scene, tmp_path, monkeypatch):
     assert failed[0]['t_err_cm'] is None
     assert (tmp_path / 'plots' / 'error_cdf.png').is_file()
     assert 'median error 1.00 cm' in bagtool.format_summary(summary)
+
+
+@pytest.mark.parametrize('codec', ['jpeg', 'png'])
+def test_from_dataset_compressed_reads_back(scene, tmp_path, codec):
+    out = bagtool.from_dataset(scene, tmp_path / 'bag', rate=5.0, start_ns=START,
+                               compressed=codec)
+    frames = load_dataset(scene).split('test')
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(out) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        assert topics['/camera/image_raw/compressed'] == 'sensor_msgs/msg/CompressedImage'
+        assert '/camera/image_raw' not in topics
+        images = [typestore.deserialize_cdr(d, c.msgtype) for c, _, d in reader.messages()
+                  if c.topic == '/camera/image_raw/compressed']
+    assert len(images) == N_TEST and images[0].format == f'rgb8; {codec} compressed bgr8'
+    for frame, msg in zip(frames, images):
+        rgb = compressed_to_rgb(CompressedImage(format=msg.format, data=bytes(msg.data)))
+        diff = np.abs(rgb.astype(int) - read_image(frame.image_path)).mean()
+        assert diff == 0 if codec == 'png' else diff < 6
+    argv = ['from-dataset', str(scene), str(tmp_path / 'cli'), '--compressed', '--limit', '1']
+    assert bagtool.main(argv) == 0
+    with Reader(tmp_path / 'cli') as reader:
+        assert {c.topic for c in reader.connections} >= {'/camera/image_raw/compressed'}
+
+
+def test_replay_eval_compressed_base_frame_attached(scene, tmp_path, monkeypatch):
+    """A compressed bag, a node publishing base_link: scored against the moved ground truth."""
+    domain = 90 + (os.getpid() + 5) % 10
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    frames = load_dataset(scene).split('test')
+    bag = bagtool.from_dataset(scene, tmp_path / 'bag', rate=10.0, compressed='png')
+    base = [0.3, 0.0, 0.4, -0.5, 0.5, -0.5, 0.5]
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
+    node = LocalizerNode(localizer=GroundTruthLocalizer(frames), context=ctx,
+                         parameter_overrides=[Parameter('image_qos', value='reliable'),
+                                              Parameter('image_transport', value='compressed'),
+                                              Parameter('base_frame', value='base_link'),
+                                              Parameter('base_from_camera', value=base)])
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        summary = bagtool.replay_eval(bag, attach=True, startup_timeout=20.0,
+                                      node_params=['base_frame:=base_link',
+                                                   f'base_from_camera:={base}'])
+    finally:
+        executor.shutdown()
+        thread.join()
+        node.stop_worker()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert summary['conf']['image_topic'] == '/camera/image_raw/compressed'
+    assert summary['conf']['scored_frame'] == 'base'
+    assert summary['successes'] == N_TEST
+    # the camera centre moves by 1 cm with its rotation kept: the base moves by 1 cm too
+    assert summary['median_t_cm'] == pytest.approx(1.0, abs=1e-6)
+    cov = summary['covariance']
+    assert cov['queries'] == N_TEST and cov['position']['coverage_95'] == 1.0
+    assert 'covariance:' in bagtool.format_summary(summary)

@@ -21,196 +21,59 @@ synthetic scene, and send it good and bad frames.
 """
 
 import hashlib
-import itertools
 import os
 from pathlib import Path
 import signal
 import subprocess
 import sys
-import threading
 import time
-from typing import Callable, List, Optional
 
 import cv2
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from diagnostic_msgs.msg import DiagnosticStatus
+from lifecycle_msgs.srv import ChangeState, GetState
 from liteloc_msgs.msg import LocalizationStatus
+from liteloc_msgs.srv import LoadMap
 from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
-from liteloc_ros.geometry import make_pose, pose_error, so3_exp
-from liteloc_ros.localization import LocalizationResult, LocalizerConfig
+from liteloc_ros.geometry import invert_pose, make_pose, pose_error, pose_to_ros, so3_exp
+from liteloc_ros.localization import LocalizerConfig
 from liteloc_ros.localization.config import get_field
-from liteloc_ros.ros import node as node_module
+from liteloc_ros.ros import params as params_module
 from liteloc_ros.ros.convert import (camera_to_info, make_header, pose_from_msg, pose_to_msg,
-                                     rgb_to_image, stamp_to_ns)
+                                     rgb_to_compressed)
 from liteloc_ros.ros.demo import CONFS, prepare_map
-from liteloc_ros.ros.environment import config_path, ros_environment, use_shm_profile
-from liteloc_ros.ros.node import (CONFIG_PARAMETERS, LatestSlot, localizer_config, LocalizerNode,
-                                  PARAMETERS, StartupError)
+from liteloc_ros.ros.environment import config_path, ros_environment
+from liteloc_ros.ros.node import LatestSlot, LocalizerNode
+from liteloc_ros.ros.params import (CONFIG_PARAMETERS, localizer_config, PARAMETERS,
+                                    rigid_from_xyz_quat, StartupError)
+from liteloc_ros.ros.transforms import transform_to_matrix
+from nav_msgs.msg import Odometry
+from node_harness import CAM, DOMAINS, Harness, make_scripted, next_stamp, RGB, ScriptedLocalizer
 import numpy as np
 import pytest
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import CameraInfo, Image
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAINS = itertools.count(40 + os.getpid() % 20 * 3)
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-use_shm_profile()
+_stamp = next_stamp
 
 
-class Harness:
-    """A test-side rclpy node in its own context: publishes inputs, collects outputs."""
-
-    def __init__(self, domain_id: int) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node('liteloc_test', context=self.context)
-        self.statuses: List[LocalizationStatus] = []
-        self.poses: List[PoseWithCovarianceStamped] = []
-        self.cond = threading.Condition()
-        self.hosted: List[LocalizerNode] = []
-        n = self.node
-        self.image_pub = n.create_publisher(Image, '/camera/image_raw', 10)
-        self.info_pub = n.create_publisher(CameraInfo, '/camera/camera_info', 10)
-        self.prior_pub = n.create_publisher(PoseWithCovarianceStamped, '/liteloc/prior_pose', 10)
-        n.create_subscription(LocalizationStatus, '/liteloc/status', self._on(self.statuses), 100)
-        n.create_subscription(PoseWithCovarianceStamped, '/liteloc/pose', self._on(self.poses),
-                              QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(n)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
-
-    def host(self, node: LocalizerNode) -> LocalizerNode:
-        """Spin a node under test in this context (it is stopped and destroyed by close)."""
-        self.hosted.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def _on(self, sink: list) -> Callable:
-        def callback(msg) -> None:
-            with self.cond:
-                sink.append(msg)
-                self.cond.notify_all()
-        return callback
-
-    def wait_for(self, predicate: Callable[[], bool], timeout: float, what: str) -> None:
-        """Wait until ``predicate()`` holds (checked under the lock)."""
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while not predicate():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise AssertionError(f'timed out waiting for {what}')
-                self.cond.wait(min(left, 0.1))
-
-    def wait_matched(self, timeout: float, proc: Optional[subprocess.Popen] = None) -> None:
-        """Wait until the node subscribes to all inputs and publishes statuses and poses."""
-        deadline = time.monotonic() + timeout
-        while not (self.image_pub.get_subscription_count() and
-                   self.info_pub.get_subscription_count() and
-                   self.prior_pub.get_subscription_count() and
-                   self.node.count_publishers('/liteloc/status') and
-                   self.node.count_publishers('/liteloc/pose')):
-            assert proc is None or proc.poll() is None, f'node exited ({proc.returncode})'
-            assert time.monotonic() < deadline, 'node did not come up'
-            time.sleep(0.05)
-        time.sleep(0.2)    # let the reverse direction (status, pose) match as well
-
-    def status_for(self, stamp_ns: int, timeout: float) -> LocalizationStatus:
-        """Wait for the status whose header stamp is ``stamp_ns``."""
-        def find():
-            return next((s for s in self.statuses if stamp_to_ns(s.header.stamp) == stamp_ns),
-                        None)
-        self.wait_for(lambda: find() is not None, timeout, f'status of {stamp_ns}')
-        return find()
-
-    def pose_for(self, stamp_ns: int, timeout: float) -> PoseWithCovarianceStamped:
-        """Wait for the pose whose header stamp is ``stamp_ns``."""
-        def find():
-            return next((p for p in self.poses if stamp_to_ns(p.header.stamp) == stamp_ns),
-                        None)
-        self.wait_for(lambda: find() is not None, timeout, f'pose of {stamp_ns}')
-        return find()
-
-    def send(self, rgb: np.ndarray, camera: Optional[Camera], stamp: int,
-             tweak: Optional[Callable[[Image], None]] = None) -> None:
-        """Publish a CameraInfo (unless ``camera`` is None) and then an image, same stamp."""
-        if camera is not None:
-            self.info_pub.publish(camera_to_info(camera, make_header(stamp, 'cam')))
-            time.sleep(0.02)
-        msg = rgb_to_image(rgb, make_header(stamp, 'cam'))
-        if tweak is not None:
-            tweak(msg)
-        self.image_pub.publish(msg)
-
-    def close(self) -> None:
-        """Executor first, then the workers and nodes, then the context."""
-        self.executor.shutdown()
-        self.thread.join()
-        for node in self.hosted:
-            node.stop_worker()
-            node.destroy_node()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
-STAMPS = itertools.count(1_000_000_000_000_000_000, 1_000_000_000)
-
-
-def _stamp() -> int:
-    return next(STAMPS)
-
-
-def _info(camera: Camera, stamp: int) -> CameraInfo:
+def _info(camera: Camera, stamp: int):
     return camera_to_info(camera, make_header(stamp, 'cam'))
 
 
 # --- in-process: node logic with a scripted localizer -----------------------------------------
-class ScriptedLocalizer:
-    """Localizer stand-in: returns a fixed pose after ``delay`` s and records its inputs."""
-
-    def __init__(self, delay: float = 0.0) -> None:
-        self.delay = delay
-        self.calls = []
-        self.T_cw = make_pose(so3_exp([0.1, 0.2, -0.1]), [0.5, -0.2, 1.5])
-
-    def localize(self, image, camera, prior_T_cw=None) -> LocalizationResult:
-        self.calls.append((image.shape, camera, prior_T_cw))
-        time.sleep(self.delay)
-        return LocalizationResult(success=True, reason='', T_cw=self.T_cw,
-                                  covariance=np.eye(6) * 1e-4, source='sparse',
-                                  sparse_inliers=99, times={'total': self.delay})
-
-
-CAM = Camera(32, 24, np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]]),
-             np.array([0.05, -0.01, 0.001, 0.0, 0.0]))
-RGB = np.random.default_rng(1).integers(0, 256, (24, 32, 3), dtype=np.uint8)
-
-
 @pytest.fixture
 def scripted():
     """Make a :class:`LocalizerNode` around a :class:`ScriptedLocalizer`, with a harness."""
     harnesses = []
 
     def make(delay: float = 0.0, **overrides):
-        harness = Harness(next(DOMAINS))
-        harnesses.append(harness)
-        loc = ScriptedLocalizer(delay)
-        node = harness.host(LocalizerNode(
-            localizer=loc, context=harness.context,
-            parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()]))
-        harness.wait_matched(10.0)
-        return harness, loc, node
+        return make_scripted(harnesses, delay, **overrides)
     yield make
     for harness in harnesses:
         harness.close()
@@ -223,7 +86,10 @@ def test_parameter_table_matches_yaml():
     for spec in PARAMETERS:
         d = spec.descriptor()
         assert d.description and d.name == spec.name
-    assert next(s for s in PARAMETERS if s.name == 'map').read_only
+        assert d.read_only == (spec.when == 'start')
+    when = {spec.name: spec.when for spec in PARAMETERS}
+    assert when['map'] == 'configure' and when['autostart'] == 'start'
+    assert when['dense_iterations'] == 'runtime'
 
 
 def test_config_table_maps_node_parameters_onto_the_config():
@@ -245,8 +111,8 @@ def test_config_table_maps_node_parameters_onto_the_config():
 
 
 def test_config_table_is_documented():
-    """The node module's docstring shows exactly the rows of ``CONFIG_PARAMETERS``."""
-    lines = node_module.__doc__.split('\n')
+    """The params module's docstring shows exactly the rows of ``CONFIG_PARAMETERS``."""
+    lines = params_module.__doc__.split('\n')
     rules = [i for i, line in enumerate(lines) if line.startswith('====')]
     assert len(rules) == 3
     rows = [line.split(None, 2) for line in lines[rules[1] + 1:rules[2]]]
@@ -273,9 +139,9 @@ def test_scripted_pose_status_and_distortion(scripted):
     pose = harness.pose_for(stamp, 5.0)
     assert pose.header.frame_id == 'map'
     assert pose_error(pose_from_msg(pose), loc.T_cw)[0] < 1e-6
-    np.testing.assert_allclose(np.reshape(pose.pose.covariance, (6, 6)), np.eye(6) * 1e-4)
-    shape, camera, prior = loc.calls[-1]
-    assert shape == (24, 32, 3) and prior is None
+    np.testing.assert_allclose(np.reshape(pose.pose.covariance, (6, 6)), loc.covariance)
+    image, camera, prior = loc.calls[-1]
+    assert image.shape == (24, 32, 3) and prior is None
     np.testing.assert_allclose(camera.dist, CAM.dist)     # distortion reaches the localizer
     np.testing.assert_allclose(camera.K, CAM.K)
 
@@ -353,20 +219,11 @@ def test_scripted_drops_to_latest_frame(scripted):
 
 def test_scripted_diagnostics(scripted):
     harness, loc, node = scripted(diagnostics_period_s=0.1)
-    arrays = []
-    harness.node.create_subscription(DiagnosticArray, '/diagnostics', harness._on(arrays), 10)
     stamp = _stamp()
     harness.send(RGB, CAM, stamp)
     harness.status_for(stamp, 5.0)
-
-    def processed():
-        for array in arrays:
-            values = {kv.key: kv.value for kv in array.status[0].values}
-            if values.get('processed') == '1':
-                return array.status[0], values
-        return None
-    harness.wait_for(lambda: processed() is not None, 10.0, 'diagnostics')
-    status, values = processed()
+    status = harness.diagnostic(lambda s, v: v.get('processed') == '1', 10.0)
+    values = {kv.key: kv.value for kv in status.values}
     assert status.level == DiagnosticStatus.OK and status.name == 'localizer: localization'
     assert values['dropped'] == '0' and values['failed'] == '0' and values['received'] == '1'
     assert float(values['last_latency_s']) > 0
@@ -410,9 +267,9 @@ def real_map(request):
     """
     if os.environ.get('LITELOC_TEST_MAP_DIR'):
         return prepare_map(Path(os.environ['LITELOC_TEST_MAP_DIR']), CONFS['tiny'])
-    key = hashlib.sha1()
+    key = hashlib.sha1()           # what the map depends on: not the ROS layer or localization
     for src in sorted((REPO / 'liteloc_ros').rglob('*.py')):
-        if 'tools' not in src.parts and src.name != 'node.py':
+        if not {'ros', 'localization'} & set(src.relative_to(REPO).parts):
             key.update(src.read_bytes())
     root = request.config.cache.mkdir(f'liteloc_tiny_map_{key.hexdigest()[:12]}')
     return prepare_map(root, CONFS['tiny'])
@@ -574,10 +431,140 @@ def test_e2e_camera_info_distortion_is_honoured(node_proc):
     assert t_err < 20.0 and r_err < 3.0
 
 
+def test_e2e_load_map_service(node_proc, real_map, tmp_path):
+    """~/load_map: a missing path and a non-map fail and keep the map; the real one loads."""
+    proc, harness, frames = node_proc
+    garbage = tmp_path / 'garbage.liteloc'
+    garbage.write_bytes(b'not a map')
+    for path, why in ((tmp_path / 'missing.liteloc', 'does not exist'),
+                      (garbage, 'cannot load map')):
+        response = harness.call(LoadMap, '/localizer/load_map', LoadMap.Request(path=str(path)))
+        assert not response.success and why in response.message
+        assert str(real_map.map_file) in response.message          # the old map stays
+    stamp = _stamp()
+    _send_good(harness, frames[0], stamp)
+    assert harness.status_for(stamp, 120.0).status == LocalizationStatus.OK
+    response = harness.call(LoadMap, '/localizer/load_map',
+                            LoadMap.Request(path=str(real_map.map_file)), timeout=120.0)
+    assert response.success, response.message
+    stamp = _stamp()
+    _send_good(harness, frames[1], stamp)
+    assert harness.status_for(stamp, 120.0).status == LocalizationStatus.OK
+    assert proc.poll() is None
+
+
 def test_e2e_sigterm_exits_cleanly(node_proc):
     proc, harness, frames = node_proc
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(60.0) == 0
+
+
+# --- end to end: managed by lifecycle services, compressed images, base frame, map -> odom ---
+BASE_FROM_CAMERA = [0.2, 0.0, 0.5, -0.5, 0.5, -0.5, 0.5]    # optical frame -> base_link (REP 103)
+
+
+@pytest.fixture(scope='module')
+def managed_proc(real_map):
+    """Start a node process with autostart:=false, for a lifecycle manager to drive."""
+    domain = next(DOMAINS)
+    env = ros_environment()
+    env['ROS_DOMAIN_ID'] = str(domain)
+    cmd = [sys.executable, '-m', 'liteloc_ros.ros.node', '--ros-args',
+           '-p', 'autostart:=false', '-p', 'image_transport:=compressed',
+           '-p', 'base_frame:=base_link', '-p', f'base_from_camera:={BASE_FROM_CAMERA}',
+           '-p', 'publish_tf:=true', '-p', 'dense_iterations:=2', '-p', 'condense_k:=256',
+           '-p', 'diagnostics_period_s:=0.2']
+    proc = subprocess.Popen(cmd, env=env)
+    harness = Harness(domain)
+    try:
+        yield proc, harness, load_dataset(real_map.scene).split('test')
+    finally:
+        harness.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _transition(harness: Harness, label: str) -> bool:
+    request = ChangeState.Request()
+    request.transition.label = label
+    return harness.call(ChangeState, '/localizer/change_state', request, timeout=120.0).success
+
+
+def _state(harness: Harness, timeout: float = 30.0) -> str:
+    return harness.call(GetState, '/localizer/get_state', GetState.Request(),
+                        timeout=timeout).current_state.label
+
+
+def _odometry(stamp: int, T_odom_base: np.ndarray):
+    msg = Odometry(header=make_header(stamp, 'odom'), child_frame_id='base_link')
+    p, q = pose_to_ros(invert_pose(T_odom_base))
+    msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = p
+    o = msg.pose.pose.orientation
+    o.x, o.y, o.z, o.w = q
+    return msg
+
+
+def test_e2e_managed_compressed_base_frame_map_to_odom(managed_proc, real_map):
+    """
+    A lifecycle manager's sequence over real services, then a compressed frame localized.
+
+    configure fails on a bad map (the reason on /diagnostics, the node unconfigured and its map
+    writable), succeeds on the real one; activate; a JPEG frame gives the base_link pose and
+    map -> odom on /tf; deactivate drops the subscriptions; cleanup; shutdown.
+    """
+    proc, harness, frames = managed_proc
+    assert _state(harness, timeout=120.0) == 'unconfigured'        # waits for the process
+    client = AsyncParameterClient(harness.node, 'localizer')
+    assert client.wait_for_services(10.0)
+
+    def set_map(path) -> bool:
+        future = client.set_parameters([Parameter('map', value=str(path))])
+        harness.wait_for(future.done, 10.0, 'set map')
+        return future.result().results[0].successful
+    assert set_map('/nonexistent/scene.liteloc')
+    assert not _transition(harness, 'configure')
+    diag = harness.diagnostic(lambda s, v: 'configure failed' in s.message, 10.0)
+    assert diag.level == DiagnosticStatus.ERROR and 'does not exist' in diag.message
+    assert _state(harness) == 'unconfigured'
+    assert set_map(real_map.map_file)
+    assert _transition(harness, 'configure') and _state(harness) == 'inactive'
+    assert not set_map('/other.liteloc')                 # configured: map is read-only now
+    assert _transition(harness, 'activate') and _state(harness) == 'active'
+    harness.wait_matched(30.0, proc, image_pub=harness.compressed_pub)
+
+    frame = frames[0]
+    stamp = _stamp()
+    T_odom_base = make_pose(so3_exp([0.0, 0.0, 0.3]), [1.0, -0.5, 0.0])
+    for dt in (-50_000_000, 50_000_000):
+        harness.odom_pub.publish(_odometry(stamp + dt, T_odom_base))
+    harness.prior_pub.publish(pose_to_msg(PRIOR_OFFSET @ frame.T_cw, None,
+                                          make_header(stamp - 1_000_000, 'map')))
+    time.sleep(0.2)
+    harness.info_pub.publish(camera_to_info(frame.camera, make_header(stamp, 'cam')))
+    time.sleep(0.05)
+    harness.compressed_pub.publish(rgb_to_compressed(_frame_rgb(frame),
+                                                     make_header(stamp, 'cam')))
+    status = harness.status_for(stamp, 120.0)
+    assert status.status == LocalizationStatus.OK and not status.reason, status.reason
+    pose = harness.pose_for(stamp, 5.0)
+    T_base_cam = rigid_from_xyz_quat(BASE_FROM_CAMERA)
+    T_map_base_gt = invert_pose(frame.T_cw) @ invert_pose(T_base_cam)
+    T_map_base = invert_pose(pose_from_msg(pose))
+    t_err, r_err = pose_error(invert_pose(T_map_base), invert_pose(T_map_base_gt))
+    assert t_err < 25.0 and r_err < 3.0
+    assert np.linalg.eigvalsh(np.reshape(pose.pose.covariance, (6, 6))).min() > 0
+    _, tf = harness.wait_for(lambda: harness.tf and harness.tf[-1], 10.0, 'map -> odom')
+    assert tf.child_frame_id == 'odom'
+    T_map_odom = transform_to_matrix(tf.transform)
+    np.testing.assert_allclose(T_map_odom @ T_odom_base, T_map_base, atol=1e-6)
+
+    assert _transition(harness, 'deactivate') and _state(harness) == 'inactive'
+    harness.wait_for(lambda: harness.compressed_pub.get_subscription_count() == 0, 10.0,
+                     'the image subscription to go')
+    assert _transition(harness, 'cleanup') and _state(harness) == 'unconfigured'
+    assert _transition(harness, 'shutdown') and _state(harness) == 'finalized'
+    assert proc.poll() is None
 
 
 @pytest.mark.parametrize('args, message', [
@@ -585,6 +572,11 @@ def test_e2e_sigterm_exits_cleanly(node_proc):
     ([], "'map' is required"),
     (['-p', 'map:={garbage}'], 'cannot load map'),
     (['-p', 'map:={garbage}', '-p', 'dense_iterations:=99'], 'dense_iterations'),
+    (['-p', 'map:={garbage}', '-p', 'base_frame:=base_link', '-p',
+      'base_from_camera:=[0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 0.5]'], 'not a rigid transform'),
+    (['-p', 'map:={garbage}', '-p', 'base_frame:=base_link', '-p',
+      'base_from_camera:=[0.0, .nan, 0.0, 0.0, 0.0, 0.0, 1.0]'], 'NaN'),
+    (['-p', 'map:={garbage}', '-p', 'publish_tf:=true'], 'publish_tf needs base_frame'),
 ])
 def test_missing_map_exits_nonzero(tmp_path, args, message):
     garbage = tmp_path / 'garbage.liteloc'

@@ -14,17 +14,19 @@
 
 """Message conversions of ``liteloc_ros.ros.convert``: no rclpy, no ROS context."""
 
+import cv2
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
 from liteloc_ros.localization.localizer import LocalizationResult
-from liteloc_ros.ros.convert import (camera_from_info, camera_to_info, error_status, image_to_rgb,
-                                     make_header, ns_to_stamp, pose_from_msg, pose_stamped,
-                                     pose_to_msg, result_to_status, rgb_to_image, stamp_to_ns)
+from liteloc_ros.ros.convert import (camera_from_info, camera_to_info, compressed_to_rgb,
+                                     error_status, image_to_rgb, make_header, ns_to_stamp,
+                                     pose_from_msg, pose_stamped, pose_to_msg, result_to_status,
+                                     rgb_to_compressed, rgb_to_image, stamp_to_ns)
 import numpy as np
 import pytest
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 RNG = np.random.default_rng(0)
 RGB = RNG.integers(0, 256, size=(5, 7, 3), dtype=np.uint8)
@@ -204,6 +206,12 @@ def test_pose_round_trip_and_covariance():
     np.testing.assert_allclose(np.reshape(unknown.pose.covariance, (6, 6)), -np.eye(6))
     with pytest.raises(ValueError):
         pose_to_msg(T_cw, np.eye(3), make_header(0, 'map'))
+    # an EKF cannot fuse these: never published
+    singular = np.diag([1e-4, 1e-4, 0.0, 1e-5, 1e-5, 1e-5])
+    for bad, why in ((np.zeros((6, 6)), 'positive definite'), (singular, 'positive definite'),
+                     (np.full((6, 6), np.nan), 'finite'), (np.triu(np.ones((6, 6))), 'symmetric')):
+        with pytest.raises(ValueError, match=why):
+            pose_to_msg(T_cw, bad, make_header(0, 'map'))
     ps = pose_stamped(T_cw, make_header(7, 'map'))
     assert isinstance(ps, PoseStamped)
     assert pose_error(pose_from_msg(ps), T_cw)[0] < 1e-9
@@ -250,3 +258,44 @@ def test_result_to_status():
     msg = result_to_status(lost, make_header(9, 'cam'), 0.2, 0)
     assert msg.status == LocalizationStatus.LOST and msg.reason == 'too few inliers'
     assert msg.pose_source == LocalizationStatus.SOURCE_NONE and msg.time_render == 0.0
+
+
+SMOOTH = np.clip(np.add.outer(np.arange(24) * 9, np.arange(32) * 7)[:, :, None]
+                 + np.array([0, 40, 90]), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize('codec', ['jpeg', 'png'])
+def test_compressed_round_trip(codec):
+    msg = rgb_to_compressed(SMOOTH, make_header(5, 'cam'), codec)
+    assert isinstance(msg, CompressedImage) and msg.format == f'rgb8; {codec} compressed bgr8'
+    assert stamp_to_ns(msg.header.stamp) == 5 and msg.header.frame_id == 'cam'
+    rgb = compressed_to_rgb(msg)
+    assert rgb.shape == SMOOTH.shape and rgb.dtype == np.uint8 and rgb.flags['C_CONTIGUOUS']
+    if codec == 'png':
+        np.testing.assert_array_equal(rgb, SMOOTH)
+    else:
+        assert np.abs(rgb.astype(int) - SMOOTH).mean() < 3      # colours are not swapped
+    msg.format = ''                                             # the payload decides
+    assert compressed_to_rgb(msg).shape == SMOOTH.shape
+
+
+def test_compressed_grey_alpha_and_bad_payloads():
+    grey = SMOOTH[:, :, 1]
+    ok, buf = cv2.imencode('.png', grey)
+    rgb = compressed_to_rgb(CompressedImage(format='png', data=buf.tobytes()))
+    np.testing.assert_array_equal(rgb, np.repeat(grey[:, :, None], 3, axis=2))
+    ok, buf = cv2.imencode('.png', np.dstack([SMOOTH[:, :, ::-1], np.full((24, 32), 7, np.uint8)]))
+    np.testing.assert_array_equal(compressed_to_rgb(CompressedImage(format='png',
+                                                                    data=buf.tobytes())), SMOOTH)
+    ok, buf = cv2.imencode('.png', grey.astype(np.uint16) * 100)
+    with pytest.raises(ValueError, match='8-bit'):
+        compressed_to_rgb(CompressedImage(format='png', data=buf.tobytes()))
+    good = bytes(rgb_to_compressed(SMOOTH, make_header(0, 'c')).data)
+    for fmt, data, why in (('jpeg', good[:40], 'corrupt'), ('jpeg', b'', 'no data'),
+                           ('jpeg', b'\x00' * 100, 'corrupt'),
+                           ('16UC1; compressedDepth png', good, 'unsupported'),
+                           ('theora', good, 'unsupported')):
+        with pytest.raises(ValueError, match=why):
+            compressed_to_rgb(CompressedImage(format=fmt, data=data))
+    with pytest.raises(ValueError, match='codec'):
+        rgb_to_compressed(SMOOTH, make_header(0, 'c'), 'webp')

@@ -15,8 +15,10 @@
 """
 ``liteloc-bag``: write datasets as rosbag2 bags, and replay bags through the localizer node.
 
-``from-dataset DATASET OUT`` writes ``/camera/image_raw`` (``rgb8``), ``/camera/camera_info``
-and ``/liteloc/ground_truth`` (``PoseStamped``, camera in map) at a fixed rate, as rosbag2
+``from-dataset DATASET OUT`` writes ``/camera/image_raw`` (``rgb8``; with ``--compressed``
+``/camera/image_raw/compressed``, ``sensor_msgs/CompressedImage`` JPEG or PNG as
+image_transport's ``compressed`` plugin writes it), ``/camera/camera_info`` and
+``/liteloc/ground_truth`` (``PoseStamped``, camera in map) at a fixed rate, as rosbag2
 metadata version 9 (Jazzy) in MCAP or sqlite3. The frame names travel in the bag's
 ``custom_data`` (key ``liteloc.frames``) so results can name frames as ``liteloc-eval`` does.
 
@@ -25,7 +27,10 @@ a running one), waits until it subscribes, plays the bag through real topics wit
 timing, records ``/liteloc/pose`` and ``/liteloc/status`` and scores them against the ground
 truth. The player publishes the serialized bytes read from the bag, with the header stamp
 rewritten to the wall-clock send time: latency is receipt time minus stamp, and loops of one
-bag get distinct stamps.
+bag get distinct stamps. A bag with compressed images starts the node with
+``image_transport:=compressed``. With ``-p base_frame:=...`` (and ``base_from_camera``) the
+node publishes the base pose and the ground truth is moved to the base the same way. The
+summary adds ``liteloc-eval``'s covariance report (coverage of the 95 % ellipsoid, NEES).
 """
 
 import argparse
@@ -56,16 +61,21 @@ from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterEr
 from rosbags.typesys import get_typestore, Stores
 import yaml
 
-from .convert import (camera_to_info, make_header, pose_from_msg, pose_stamped, rgb_to_image,
-                      stamp_to_ns, TIME_FIELDS)
+from .convert import (camera_to_info, COMPRESSED_CODECS, make_header, pose_from_msg,
+                      pose_stamped, rgb_to_compressed, rgb_to_image, stamp_to_ns, TIME_FIELDS)
 from .environment import ros_environment, use_shm_profile
+from .params import IDENTITY_POSE, rigid_from_xyz_quat, StartupError
+from .transforms import base_pose
 from ..datasets import load_dataset, read_image
-from ..geometry import pose_error
-from ..localization.evaluate import summarize as eval_summarize, write_plots
+from ..geometry import invert_pose, pose_error
+from ..localization.covariance import pose_error_vector
+from ..localization.evaluate import (format_covariance_report, summarize as eval_summarize,
+                                     write_plots)
 
 logger = logging.getLogger(__name__)
 
 IMAGE_TOPIC = '/camera/image_raw'
+COMPRESSED_TOPIC = IMAGE_TOPIC + '/compressed'
 CAMERA_INFO_TOPIC = '/camera/camera_info'
 GROUND_TRUTH_TOPIC = '/liteloc/ground_truth'
 POSE_TOPIC = '/liteloc/pose'
@@ -88,7 +98,8 @@ SOURCE_NAMES = {LocalizationStatus.SOURCE_NONE: 'none', LocalizationStatus.SOURC
 def from_dataset(dataset: Path, out: Path, storage: str = 'mcap', split: str = 'test',
                  rate: float = 1.0, fmt: str = 'auto', start_ns: Optional[int] = None,
                  camera_frame: str = 'camera_optical_frame', map_frame: str = 'map',
-                 limit: Optional[int] = None) -> Path:
+                 limit: Optional[int] = None, compressed: Optional[str] = None,
+                 jpeg_quality: int = 95) -> Path:
     """
     Write the frames of a dataset split as a rosbag2 bag.
 
@@ -102,12 +113,18 @@ def from_dataset(dataset: Path, out: Path, storage: str = 'mcap', split: str = '
     :param camera_frame: ``frame_id`` of images and ``CameraInfo``.
     :param map_frame: ``frame_id`` of the ground truth.
     :param limit: write at most this many frames.
+    :param compressed: ``'jpeg'`` or ``'png'``: write ``sensor_msgs/CompressedImage`` on
+        ``/camera/image_raw/compressed`` instead of raw images.
+    :param jpeg_quality: JPEG quality (1-100).
     :return: the bag directory.
     """
     if storage not in STORAGES:
         raise ValueError(f"unknown storage '{storage}', expected one of {', '.join(STORAGES)}")
     if not rate > 0:
         raise ValueError(f'rate must be positive, got {rate}')
+    if compressed is not None and compressed not in COMPRESSED_CODECS:
+        raise ValueError(f"unknown codec '{compressed}', expected one of "
+                         f"{', '.join(COMPRESSED_CODECS)}")
     if Path(out).exists():
         raise FileExistsError(f'{out} exists already; not overwriting it')
     frames = load_dataset(dataset, fmt).split(split)[:limit]
@@ -119,8 +136,13 @@ def from_dataset(dataset: Path, out: Path, storage: str = 'mcap', split: str = '
     with Writer(Path(out), version=9, storage_plugin=STORAGES[storage]) as writer:
         info_conn = writer.add_connection(CAMERA_INFO_TOPIC, 'sensor_msgs/msg/CameraInfo',
                                           typestore=typestore)
-        image_conn = writer.add_connection(IMAGE_TOPIC, 'sensor_msgs/msg/Image',
-                                           typestore=typestore)
+        if compressed:
+            image_conn = writer.add_connection(COMPRESSED_TOPIC,
+                                               'sensor_msgs/msg/CompressedImage',
+                                               typestore=typestore)
+        else:
+            image_conn = writer.add_connection(IMAGE_TOPIC, 'sensor_msgs/msg/Image',
+                                               typestore=typestore)
         gt_conn = writer.add_connection(GROUND_TRUTH_TOPIC, 'geometry_msgs/msg/PoseStamped',
                                         typestore=typestore)
         for i, frame in enumerate(frames):
@@ -132,7 +154,9 @@ def from_dataset(dataset: Path, out: Path, storage: str = 'mcap', split: str = '
             header = make_header(stamp, camera_frame)
             writer.write(info_conn, stamp, serialize_message(camera_to_info(frame.camera,
                                                                             header)))
-            writer.write(image_conn, stamp, serialize_message(rgb_to_image(rgb, header)))
+            image = (rgb_to_compressed(rgb, header, compressed, jpeg_quality) if compressed
+                     else rgb_to_image(rgb, header))
+            writer.write(image_conn, stamp, serialize_message(image))
             writer.write(gt_conn, stamp, serialize_message(
                 pose_stamped(frame.T_cw, make_header(stamp, map_frame))))
         writer.set_custom_data(FRAMES_KEY, json.dumps([f.name for f in frames]))
@@ -167,8 +191,11 @@ class FrameRecord:
     :param time_total_s: the localizer's own total time.
     :param success: a pose came back (``liteloc-eval``'s record field).
     :param times: the localizer's per-stage times from the status (``liteloc-eval``'s keys).
-    :param T_cw: the estimated pose, as a nested list (``None`` without one).
-    :param T_cw_gt: the ground-truth pose, as a nested list.
+    :param T_cw: the estimated pose (world -> published frame: the camera, or the base with
+        ``base_frame``), as a nested list (``None`` without one).
+    :param T_cw_gt: the ground-truth pose of the same frame, as a nested list.
+    :param error6: 6-D error (``covariance.pose_error_vector``), ``None`` without a pose.
+    :param covariance: the published 6x6 covariance, ``None`` without a pose.
     """
 
     name: str
@@ -186,6 +213,8 @@ class FrameRecord:
     times: Dict[str, float] = field(default_factory=dict)
     T_cw: Optional[List[List[float]]] = None
     T_cw_gt: Optional[List[List[float]]] = None
+    error6: Optional[List[float]] = None
+    covariance: Optional[List[List[float]]] = None
 
 
 @dataclass
@@ -291,7 +320,8 @@ def stop_node(proc: subprocess.Popen, timeout: float = 60.0) -> int:
 
 
 def _score(sent: List[FrameRecord], gt: Dict[int, np.ndarray],
-           orig_stamp: Dict[int, int], recorder: _Recorder) -> None:
+           orig_stamp: Dict[int, int], recorder: _Recorder,
+           T_base_cam: Optional[np.ndarray] = None) -> None:
     with recorder.lock:
         statuses, poses = dict(recorder.status), dict(recorder.pose)
     for rec in sent:
@@ -303,6 +333,8 @@ def _score(sent: List[FrameRecord], gt: Dict[int, np.ndarray],
             rec.latency_s = (t_status - rec.stamp_ns) * 1e-9
             rec.times = {key: float(getattr(msg, f)) for key, f in TIME_FIELDS.items()}
         T_gt = gt.get(orig_stamp[rec.stamp_ns])
+        if T_gt is not None and T_base_cam is not None:      # ground truth of the base
+            T_gt = invert_pose(base_pose(invert_pose(T_gt), T_base_cam))
         rec.T_cw_gt = None if T_gt is None else T_gt.tolist()
         if rec.stamp_ns in poses and T_gt is not None:
             msg, t_pose = poses[rec.stamp_ns]
@@ -310,6 +342,8 @@ def _score(sent: List[FrameRecord], gt: Dict[int, np.ndarray],
             rec.latency_s = (t_pose - rec.stamp_ns) * 1e-9
             rec.success, rec.T_cw = True, T_cw.tolist()
             rec.t_err_cm, rec.r_err_deg = pose_error(T_cw, T_gt)
+            rec.error6 = pose_error_vector(T_cw, T_gt).tolist()
+            rec.covariance = np.reshape(msg.pose.covariance, (6, 6)).tolist()
 
 
 def summarize(records: List[FrameRecord]) -> Dict[str, Any]:
@@ -344,6 +378,27 @@ def _json_frame(rec: FrameRecord) -> Dict[str, Any]:
     return out
 
 
+def _param_values(params: Sequence[str]) -> Dict[str, Any]:
+    """``name:=value`` strings -> values, YAML-typed as ``--ros-args -p`` types them."""
+    out = {}
+    for p in params:
+        name, sep, value = p.partition(':=')
+        if not sep:
+            raise ValueError(f"node parameter '{p}' is not name:=value")
+        out[name.strip()] = yaml.safe_load(value)
+    return out
+
+
+def _scoring_frame(params: Dict[str, Any]) -> Optional[np.ndarray]:
+    """``base_from_camera`` when ``base_frame`` is set (the frame the node publishes)."""
+    if not str(params.get('base_frame', '') or '').strip():
+        return None
+    try:
+        return rigid_from_xyz_quat(params.get('base_from_camera', IDENTITY_POSE))
+    except StartupError as e:
+        raise ValueError(str(e)) from e
+
+
 def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
                 out: Optional[Path] = None, plots: Optional[Path] = None, attach: bool = False,
                 loop: int = 1, timeout: Optional[float] = None,
@@ -362,7 +417,9 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
     :param attach: use an already running node instead of starting one.
     :param loop: play the bag this many times.
     :param timeout: stop playing after this many seconds (``None``: play everything).
-    :param node_params: extra ``name:=value`` parameters for the started node.
+    :param node_params: extra ``name:=value`` parameters for the started node; with
+        ``attach``, ``base_frame`` / ``base_from_camera`` here tell how the running node
+        publishes (for scoring).
     :param startup_timeout: seconds to wait for the node to load its map and subscribe.
     :param drain_timeout: seconds to wait for results after the last message.
     :param pose_topic: the node's pose topic.
@@ -374,6 +431,8 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
     if not rate > 0 or loop < 1:
         raise ValueError(f'rate must be positive and loop >= 1 (got {rate}, {loop})')
     use_shm_profile()
+    params = _param_values(node_params)
+    T_base_cam = _scoring_frame(params)
     names = bag_frame_names(bag)
     with Reader(bag) as reader:
         connections = [c for c in reader.connections if c.topic != GROUND_TRUTH_TOPIC]
@@ -382,8 +441,12 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
               (deserialize_message(d, PoseStamped) for _, _, d in reader.messages(gt_conns))}
         bag_start, bag_duration = reader.start_time, reader.duration
     topics = [c.topic for c in connections]
-    if IMAGE_TOPIC not in topics:
-        raise ValueError(f'{bag} has no {IMAGE_TOPIC} topic')
+    image_topic = next((t for t in (IMAGE_TOPIC, COMPRESSED_TOPIC) if t in topics), None)
+    if image_topic is None:
+        raise ValueError(f'{bag} has no {IMAGE_TOPIC} or {COMPRESSED_TOPIC} topic')
+    node_params = list(node_params)
+    if image_topic == COMPRESSED_TOPIC and 'image_transport' not in params:
+        node_params.append('image_transport:=compressed')
     player = _Player(connections, pose_topic, status_topic)
     proc = None
     sent: List[FrameRecord] = []
@@ -396,7 +459,7 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
             logger.info('starting the node: %s', ' '.join(cmd))
             proc = subprocess.Popen(cmd, env=ros_environment())
         t0 = time.monotonic()
-        wait_topics = [t for t in (IMAGE_TOPIC, CAMERA_INFO_TOPIC) if t in topics]
+        wait_topics = [t for t in (image_topic, CAMERA_INFO_TOPIC) if t in topics]
         _wait(lambda: player.matched(wait_topics), startup_timeout,
               'the localizer node to subscribe', proc)
         # discovery is per direction: give the node's side (its readers of our images, our
@@ -405,7 +468,7 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
         logger.info('node ready after %.1f s; playing %s (%d loop(s) at %gx)',
                     time.monotonic() - t0, bag, loop, rate)
         deadline = math.inf if timeout is None else time.monotonic() + timeout
-        n_images = next(c.msgcount for c in connections if c.topic == IMAGE_TOPIC)
+        n_images = next(c.msgcount for c in connections if c.topic == image_topic)
         period_ns = bag_duration / max(n_images - 1, 1)     # gap between two loops
         play_start = time.monotonic()
         for k in range(loop):
@@ -426,7 +489,7 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
                         orig_ns = orig[0] * 1_000_000_000 + orig[1]
                         stamp = new_stamps.setdefault(orig_ns, time.time_ns())
                         data = _restamp(bytes(data), stamp)
-                        if conn.topic == IMAGE_TOPIC:
+                        if conn.topic == image_topic:
                             name = names[n_image] if n_image < len(names) else f'frame-{n_image}'
                             sent.append(FrameRecord(name, k, stamp))
                             orig_stamp[stamp] = orig_ns
@@ -445,7 +508,7 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
         if proc is not None:
             node_rc = stop_node(proc)
         player.close()
-    _score(sent, gt, orig_stamp, player.recorder)
+    _score(sent, gt, orig_stamp, player.recorder, T_base_cam)
     summary = summarize(sent)
     counts = [m.frames_dropped for m, _ in player.recorder.status.values()]
     # the node's own count (its latest-only slot) vs images that never reached it; a node we
@@ -456,7 +519,8 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
     summary['timed_out'] = timed_out
     summary['conf'] = {'bag': str(bag), 'map': None if map_path is None else str(map_path),
                        'rate': rate, 'loop': loop, 'attach': attach,
-                       'node_params': list(node_params)}
+                       'node_params': list(node_params), 'image_topic': image_topic,
+                       'scored_frame': 'base' if T_base_cam is not None else 'camera'}
     summary['frames'] = [_json_frame(r) for r in sent]
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
@@ -473,13 +537,15 @@ def format_summary(summary: Dict[str, Any]) -> str:
     def num(value: Optional[float], scale: float = 1.0, fmt: str = '.2f') -> str:
         return 'n/a' if value is None else format(value * scale, fmt)
     recalls = ', '.join(f'{k} {100 * v:.1f} %' for k, v in summary['recall'].items())
+    cov = summary.get('covariance')
     return (f"frames sent {summary['frames_sent']}, localized {summary['successes']}, "
             f"dropped {summary['frames_dropped']} (by the node's latest-only slot: "
             f"{summary['frames_dropped_by_node']}), failed {summary['frames_failed']}\n"
             f"median error {num(summary['median_t_cm'])} cm / "
             f"{num(summary['median_r_deg'])} deg; recall {recalls}\n"
             f"latency (image stamp to pose) median {num(summary['latency_median_s'], 1e3, '.0f')}"
-            f" ms, p95 {num(summary['latency_p95_s'], 1e3, '.0f')} ms")
+            f" ms, p95 {num(summary['latency_p95_s'], 1e3, '.0f')} ms"
+            + (f'\ncovariance: {format_covariance_report(cov)}' if cov else ''))
 
 
 # --- CLI -------------------------------------------------------------------------------------
@@ -495,6 +561,11 @@ def build_parser() -> argparse.ArgumentParser:
     fd.add_argument('--rate', type=float, default=1.0, help='frames per second (default 1)')
     fd.add_argument('--format', default='auto', help='dataset format (default: detect)')
     fd.add_argument('--limit', type=int, default=None, help='write at most N frames')
+    fd.add_argument('--compressed', nargs='?', const='jpeg', default=None,
+                    choices=COMPRESSED_CODECS,
+                    help='write sensor_msgs/CompressedImage (jpeg unless png is given) on '
+                    f'{COMPRESSED_TOPIC}')
+    fd.add_argument('--jpeg-quality', type=int, default=95, help='JPEG quality (default 95)')
     re = sub.add_parser('replay-eval', help='replay a bag through the localizer and score it')
     re.add_argument('bag', type=Path)
     re.add_argument('--map', type=Path, default=None, help='map for the started node')
@@ -523,7 +594,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         if args.command == 'from-dataset':
             from_dataset(args.dataset, args.out, args.storage, args.split, args.rate,
-                         args.format, limit=args.limit)
+                         args.format, limit=args.limit, compressed=args.compressed,
+                         jpeg_quality=args.jpeg_quality)
             return 0
         summary = replay_eval(args.bag, args.map, args.rate, args.out, args.plots, args.attach,
                               args.loop, args.timeout, args.param, args.startup_timeout)

@@ -28,10 +28,11 @@ point moves by half a pixel across this boundary: ``cx_core = cx_ros + 0.5``.
 from typing import Optional, TYPE_CHECKING
 
 from builtin_interfaces.msg import Time
+import cv2
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
 import numpy as np
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 from ..camera import Camera
@@ -148,6 +149,70 @@ def rgb_to_image(rgb: np.ndarray, header: Header) -> Image:
                  step=w * 3, data=np.ascontiguousarray(rgb).tobytes())
 
 
+#: ``CompressedImage.format`` codecs this node decodes, as image_transport's ``compressed``
+#: plugin names them (``'jpeg'``, ``'png'``, or e.g. ``'rgb8; jpeg compressed bgr8'``).
+COMPRESSED_CODECS = ('jpeg', 'png')
+
+
+def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
+    """
+    RGB ``uint8 [H, W, 3]`` array of a JPEG or PNG ``CompressedImage``, decoded with OpenCV.
+
+    :param msg: ``sensor_msgs/CompressedImage`` of image_transport's ``compressed``
+        transport; an empty ``format`` is accepted (the payload's magic bytes decide).
+    :return: the image; grey images are replicated into three channels, alpha is dropped,
+        16-bit PNGs are rejected.
+    :raises ValueError: another codec (e.g. ``compressedDepth``), an empty or corrupt
+        payload, or a decoded image that is not 8-bit.
+    """
+    fmt = msg.format.strip().lower()
+    if 'compresseddepth' in fmt or (fmt and not any(c in fmt for c in COMPRESSED_CODECS)
+                                    and 'jpg' not in fmt):
+        raise ValueError(f"unsupported compressed image format '{msg.format}' "
+                         f"(supported: {', '.join(COMPRESSED_CODECS)})")
+    data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+    if data.size == 0:
+        raise ValueError('compressed image has no data')
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if image is None or image.size == 0:
+        raise ValueError(f'corrupt compressed image: {data.size} bytes that OpenCV cannot '
+                         f"decode (format '{msg.format}')")
+    if image.dtype != np.uint8:
+        raise ValueError(f'compressed image decodes to {image.dtype}, expected 8-bit')
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    if image.shape[2] == 4:
+        image = image[:, :, :3]
+    return np.ascontiguousarray(image[:, :, ::-1])      # OpenCV decodes to BGR
+
+
+def rgb_to_compressed(rgb: np.ndarray, header: Header, codec: str = 'jpeg',
+                      jpeg_quality: int = 95) -> CompressedImage:
+    """
+    ``CompressedImage`` of an RGB ``uint8 [H, W, 3]`` array, as image_transport writes it.
+
+    :param rgb: the image, RGB order.
+    :param header: stamp and frame of the message.
+    :param codec: ``'jpeg'`` or ``'png'``.
+    :param jpeg_quality: JPEG quality, 1-100 (image_transport's default is 95).
+    :return: the message, ``format`` ``'rgb8; <codec> compressed bgr8'``.
+    :raises ValueError: an unknown codec or an array that is not RGB uint8.
+    """
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f'expected an RGB uint8 [H, W, 3] array, got {rgb.dtype} {rgb.shape}')
+    if codec not in COMPRESSED_CODECS:
+        raise ValueError(f"unknown codec '{codec}', expected one of "
+                         f"{', '.join(COMPRESSED_CODECS)}")
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if codec == 'jpeg' else []
+    ok, buf = cv2.imencode('.jpg' if codec == 'jpeg' else '.png',
+                           np.ascontiguousarray(rgb[:, :, ::-1]), params)
+    if not ok:
+        raise ValueError(f'OpenCV could not encode the image as {codec}')
+    return CompressedImage(header=header, format=f'rgb8; {codec} compressed bgr8',
+                           data=buf.tobytes())
+
+
 def camera_from_info(msg: CameraInfo) -> Camera:
     """
     :class:`Camera` (core pixel convention) of the images described by a ``CameraInfo``.
@@ -252,6 +317,8 @@ def pose_to_msg(T_cw: np.ndarray, covariance: Optional[np.ndarray],
         the covariance as unknown.
     :param header: image stamp and map frame.
     :return: the message.
+    :raises ValueError: a covariance that is not 6x6, not finite, or not symmetric positive
+        definite (an EKF cannot fuse it; a pose is never published with one).
     """
     msg = PoseWithCovarianceStamped(header=header)
     _fill_pose(msg.pose.pose, T_cw)
@@ -261,6 +328,11 @@ def pose_to_msg(T_cw: np.ndarray, covariance: Optional[np.ndarray],
         cov = np.asarray(covariance, dtype=np.float64)
         if cov.shape != (6, 6):
             raise ValueError(f'covariance must be 6x6, got {cov.shape}')
+        if not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T, rtol=1e-6,
+                                                           atol=1e-15):
+            raise ValueError('covariance is not finite and symmetric')
+        if np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0:
+            raise ValueError('covariance is not positive definite')
     msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
     return msg
 

@@ -13,32 +13,43 @@
 # limitations under the License.
 
 """
-The ``localizer`` node: camera images in, camera poses in the map frame out.
+The ``localizer`` node: a managed (lifecycle) node, camera images in, poses in the map out.
 
-Topics (names are parameters): images and ``CameraInfo`` in (sensor-data QoS unless
+Lifecycle (``rclpy.lifecycle``): ``configure`` validates the parameters, loads and validates
+the map and creates the (lifecycle) publishers and the services; ``activate`` creates the
+subscriptions and starts localizing; ``deactivate`` destroys the subscriptions and stops
+localizing; ``cleanup`` frees the map. A configure that fails (missing or invalid map, an
+invalid parameter) returns FAILURE with the reason logged and on ``/diagnostics``; the node
+stays unconfigured and its configure-time parameters (``map`` among them) stay writable, so
+another configure can try again. With ``autostart`` (default) the constructor configures and
+activates, raising :class:`StartupError` when that fails (``main`` exits with status 1).
+
+Topics (names are parameters, :data:`~liteloc_ros.ros.params.PARAMETERS`): images
+(``sensor_msgs/Image``, or ``sensor_msgs/CompressedImage`` on ``<image_topic>/compressed``
+with ``image_transport: compressed``) and ``CameraInfo`` in (sensor-data QoS unless
 ``image_qos`` is ``reliable``), an optional prior pose in; ``PoseWithCovarianceStamped`` out
-(RELIABLE + TRANSIENT_LOCAL, depth 1, so late joiners get the last pose),
-``liteloc_msgs/LocalizationStatus`` for every frame that is processed or rejected, and a
-periodic ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics``.
+(RELIABLE + TRANSIENT_LOCAL, depth 1): the camera's optical frame in ``map_frame``, or with
+``base_frame`` set the base's pose (``base_from_camera`` gives the mounting) with the
+covariance carried over to it; ``liteloc_msgs/LocalizationStatus`` for every frame that is
+processed or rejected; ``/diagnostics``. With ``publish_tf``, ``map_frame -> odom_frame`` on
+``/tf``: from ``odom -> base`` at the image stamp, taken from a direct ``odom_frame ->
+base_frame`` transform on ``/tf`` when one is published, else from ``nav_msgs/Odometry`` on
+``odom_topic``; the latest one is republished at ``tf_rate``, stamped now +
+``transform_tolerance``.
+
+Services (node-relative): ``~/relocalize`` (``std_srvs/Trigger``: forget the tracking state and
+the prior, the next frame runs the sparse stage) and ``~/load_map``
+(``liteloc_msgs/LoadMap``: load and validate another map, then swap it in between two
+frames; the old map stays on any failure). ``~/load_map`` runs in its own callback group,
+so with the multi-threaded executor of :func:`main` loading never blocks image handling.
 
 Localization runs on a worker thread fed by a latest-only slot of length 1: a frame that
 arrives while another waits replaces it and is counted as dropped, so nothing queues up.
-Malformed input is answered at once with a ``BAD_INPUT`` / ``NO_CAMERA_INFO`` status and the
-node keeps serving.
-
-Parameters: :data:`PARAMETERS`. Those that set the localizer's
-:class:`~liteloc_ros.localization.config.LocalizerConfig` do so through
-:data:`CONFIG_PARAMETERS` (a test keeps this table equal to it):
-
-================  ======================  =========================================
-node parameter    config path             conversion
-================  ======================  =========================================
-dense_iterations  dense.iters             int
-condense_k        dense.condense.enabled  condense_k > 0
-condense_k        dense.condense.k        condense_k if > 0, else the base value
-prior_mode        prior.mode              str
-device            device                  str
-================  ======================  =========================================
+Malformed input (images, compressed payloads, priors, odometry) is answered at once with a
+``BAD_INPUT`` / ``NO_CAMERA_INFO`` status and the node keeps serving. When the CameraInfo's
+field of view or aspect ratio differs from the map's training cameras by more than
+``camera_mismatch_tolerance``, the node says so once in the log, in ``/diagnostics``, and in
+the status reason of every frame it affects.
 """
 
 import argparse
@@ -52,107 +63,46 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
+from liteloc_msgs.srv import LoadMap
+from nav_msgs.msg import Odometry
 import numpy as np
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+from tf2_msgs.msg import TFMessage
 import torch
 
-from .convert import (camera_from_info, error_status, image_to_rgb, pose_from_msg, pose_to_msg,
-                      result_to_status, stamp_to_ns)
-from ..camera import Camera
-from ..localization.config import LocalizerConfig, PRIOR_MODES, with_overrides
+from .convert import (camera_from_info, compressed_to_rgb, error_status, image_to_rgb,
+                      pose_from_msg, pose_to_msg, result_to_status, stamp_to_ns)
+from .params import (check_choices, CONFIG_PARAMETERS, localizer_config, PARAMETERS, Settings,
+                     settings_from, SPECS, StartupError)
+from .transforms import (base_pose, map_to_odom, odometry_sample, PoseBuffer, strip_frame,
+                         transform_stamped, transform_to_matrix)
+from ..camera import Camera, camera_mismatch
+from ..geometry import camera_center, invert_pose
+from ..localization.config import LocalizerConfig
+from ..localization.covariance import attached_frame_covariance
 from ..localization.localizer import Localizer
 
+__all__ = ['CONFIG_PARAMETERS', 'LatestSlot', 'load_localizer', 'localizer_config',
+           'LocalizerNode', 'main', 'PARAMETERS', 'StartupError']
+
 NODE_NAME = 'localizer'
-IMAGE_QOS = ('sensor_data', 'reliable')
-DEVICES = ('cpu', 'cuda')
-
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """
-    One node parameter: its name, default (which fixes its type) and descriptor contents.
-
-    :param name: parameter name.
-    :param default: default value; its type is the parameter's type.
-    :param description: what it does, shown by ``ros2 param describe``.
-    :param read_only: whether it can only be set at start-up.
-    :param value_range: inclusive ``(min, max)`` enforced by rclpy, for numbers.
-    :param choices: allowed values of a string parameter (checked by the node).
-    """
-
-    name: str
-    default: Any
-    description: str
-    read_only: bool = True
-    value_range: Optional[Tuple[float, float]] = None
-    choices: Tuple[str, ...] = ()
-
-    def descriptor(self) -> ParameterDescriptor:
-        """Build the ``ParameterDescriptor`` to declare this parameter with."""
-        d = ParameterDescriptor(name=self.name, description=self.description,
-                                read_only=self.read_only)
-        if self.choices:
-            d.additional_constraints = 'one of: ' + ', '.join(self.choices)
-        if self.value_range is not None:
-            lo, hi = self.value_range
-            if isinstance(self.default, int):
-                d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
-            else:
-                d.floating_point_range = [FloatingPointRange(from_value=float(lo),
-                                                             to_value=float(hi), step=0.0)]
-        return d
-
-
-#: Every parameter of the node, in one place (mirrored in ``config/localizer.yaml``).
-PARAMETERS: Tuple[ParamSpec, ...] = (
-    ParamSpec('map', '', 'Path of the .liteloc map file to localize against (required).'),
-    ParamSpec('image_topic', '/camera/image_raw', 'Input sensor_msgs/Image topic.'),
-    ParamSpec('camera_info_topic', '/camera/camera_info',
-              'Input sensor_msgs/CameraInfo topic (intrinsics and distortion of the images).'),
-    ParamSpec('prior_topic', '/liteloc/prior_pose',
-              'Input geometry_msgs/PoseWithCovarianceStamped prior camera pose in the map '
-              'frame (optional).'),
-    ParamSpec('pose_topic', '/liteloc/pose',
-              'Output geometry_msgs/PoseWithCovarianceStamped: the camera in the map frame.'),
-    ParamSpec('status_topic', '/liteloc/status',
-              'Output liteloc_msgs/LocalizationStatus, one per frame, failures included.'),
-    ParamSpec('map_frame', 'map', 'frame_id of published poses; priors must use it too.'),
-    ParamSpec('dense_iterations', 4, 'Dense refinement iterations (0: sparse stage only).',
-              read_only=False, value_range=(0, 50)),
-    ParamSpec('condense_k', 1024,
-              'K-means clusters for condensing dense matches (0 disables condensing; else '
-              '>= 4).', read_only=False, value_range=(0, 1 << 20)),
-    ParamSpec('prior_mode', 'auto',
-              'Use of the prior pose: auto (dense start when the sparse pose fails or is far '
-              'from the prior), always (skip the sparse stage when a prior is present), '
-              'never.', read_only=False, choices=PRIOR_MODES),
-    ParamSpec('prior_timeout_s', 1.0,
-              'A prior is used only if its stamp is within this many seconds of the image.',
-              read_only=False, value_range=(0.0, 1e6)),
-    ParamSpec('device', 'cpu', 'Torch device of the localizer.', choices=DEVICES),
-    ParamSpec('image_qos', 'sensor_data',
-              'QoS of the image and CameraInfo subscriptions: sensor_data (best effort) or '
-              'reliable.', choices=IMAGE_QOS),
-    ParamSpec('num_threads', 0, 'Torch CPU threads (0: keep the torch default).',
-              value_range=(0, 1024)),
-    ParamSpec('diagnostics_period_s', 1.0, 'Period of /diagnostics messages, seconds.',
-              value_range=(0.05, 3600.0)),
-)
-
-
-class StartupError(RuntimeError):
-    """The node cannot start (missing or invalid map, invalid parameter value)."""
+#: Time span of odometry kept for lookups at image stamps (poses arrive seconds late on CPU).
+ODOM_BUFFER_S = 30.0
+#: A bad-input status about odometry or /tf is sent at most this often per distinct reason.
+BAD_ODOM_REPORT_S = 1.0
 
 
 class LatestSlot:
@@ -193,6 +143,12 @@ class LatestSlot:
             item, self._item = self._item, None
             return item
 
+    def clear(self) -> None:
+        """Drop the waiting item (not counted as dropped) and reopen the slot."""
+        with self._cond:
+            self._item = None
+            self._closed = False
+
     def close(self) -> None:
         """Wake the consumer; later :meth:`get` calls return at once."""
         with self._cond:
@@ -206,194 +162,344 @@ class _Job:
     image: np.ndarray
     camera: Camera
     prior_T_cw: Optional[np.ndarray]
+    note: str = ''
 
 
-#: A :attr:`ConfigParam.convert` result that leaves the config field as the base has it.
-KEEP = object()
-
-
-@dataclass(frozen=True)
-class ConfigParam:
+def load_localizer(path: str, config: LocalizerConfig) -> Localizer:
     """
-    How one node parameter sets one field of the localizer configuration.
+    Load a map file and build the :class:`Localizer` on it.
 
-    :param param: node parameter name (in :data:`PARAMETERS`).
-    :param path: dotted field path in :class:`LocalizerConfig`, e.g. ``'dense.iters'``.
-    :param convert: parameter value -> field value, or :data:`KEEP`.
-    :param doc: the conversion in words (the module docstring's table shows it).
-    """
-
-    param: str
-    path: str
-    convert: Callable[[Any], Any]
-    doc: str
-
-
-def _condense_enabled(k: Any) -> bool:
-    return int(k) > 0
-
-
-def _condense_k(k: Any) -> Any:
-    return int(k) if int(k) > 0 else KEEP
-
-
-#: Node parameter -> localizer configuration field, one row per field (``localizer_config``).
-CONFIG_PARAMETERS: Tuple[ConfigParam, ...] = (
-    ConfigParam('dense_iterations', 'dense.iters', int, 'int'),
-    ConfigParam('condense_k', 'dense.condense.enabled', _condense_enabled, 'condense_k > 0'),
-    ConfigParam('condense_k', 'dense.condense.k', _condense_k,
-                'condense_k if > 0, else the base value'),
-    ConfigParam('prior_mode', 'prior.mode', str, 'str'),
-    ConfigParam('device', 'device', str, 'str'),
-)
-
-
-def localizer_config(params: Dict[str, Any],
-                     base: Optional[LocalizerConfig] = None) -> LocalizerConfig:
-    """
-    ``LocalizerConfig`` of the node's parameter values, by :data:`CONFIG_PARAMETERS`.
-
-    :param params: parameter name -> value (the localizer-related ones are read).
-    :param base: configuration to start from (default: ``LocalizerConfig()``).
-    :return: the core configuration.
-    :raises ValueError: when the core rejects a value (its ``__post_init__`` validates).
-    """
-    changes = {}
-    for row in CONFIG_PARAMETERS:
-        value = row.convert(params[row.param])
-        if value is not KEEP:
-            changes[row.path] = value
-    return with_overrides(base if base is not None else LocalizerConfig(), changes)
-
-
-def load_localizer(params: Dict[str, Any]) -> Localizer:
-    """
-    Load the map named by the parameters and build the :class:`Localizer`.
-
-    :param params: parameter name -> value.
+    :param path: the ``.liteloc`` file.
+    :param config: localizer configuration.
     :return: the localizer.
-    :raises StartupError: no map given, the file is missing or not a valid map, or the
-        localizer parameters are invalid.
+    :raises StartupError: no path given, the file is missing, or it is not a valid map.
     """
-    path = str(params['map']).strip()
+    path = str(path).strip()
     if not path:
         raise StartupError("parameter 'map' is required (the path of a .liteloc map file), "
                            'e.g. --ros-args -p map:=/path/scene.liteloc')
     if not Path(path).is_file():
         raise StartupError(f"map file '{path}' does not exist or is not a file")
     try:
-        config = localizer_config(params)
-    except ValueError as e:
-        raise StartupError(f'invalid localizer parameters: {e}') from e
-    if int(params['num_threads']) > 0:
-        torch.set_num_threads(int(params['num_threads']))
-    try:
         return Localizer(path, config)
     except (OSError, ValueError) as e:  # MapFormatError is a ValueError
         raise StartupError(f"cannot load map '{path}': {e}") from e
 
 
-class LocalizerNode(Node):
-    """
-    ROS wrapper of one :class:`liteloc_ros.localization.localizer.Localizer`.
+def _map_camera_record(localizer: Any) -> Optional[Dict[str, Any]]:
+    meta = getattr(getattr(localizer, 'map', None), 'meta', None)
+    return meta.get('cameras') if isinstance(meta, dict) else None
 
-    :param localizer: an object with the ``Localizer.localize`` signature to use instead of
-        loading the ``map`` parameter (dependency injection for tests and embedding).
-    :param kwargs: passed to :class:`rclpy.node.Node` (``context``, ``cli_args``, ...).
-    :raises StartupError: invalid parameters or no usable map.
+
+class LocalizerNode(LifecycleNode):
+    """
+    ROS 2 managed node around one :class:`liteloc_ros.localization.localizer.Localizer`.
+
+    :param localizer: an object with the ``Localizer.localize`` signature used by every
+        configure instead of loading the ``map`` parameter (tests, embedding).
+    :param localizer_factory: ``(path, config) -> localizer`` used to load maps (configure
+        without ``localizer``, and ``~/load_map``); raises :class:`StartupError` (or
+        ``ValueError`` / ``OSError``) for a path it cannot load. Default
+        :func:`load_localizer`.
+    :param kwargs: passed to :class:`rclpy.lifecycle.LifecycleNode` (``context``,
+        ``parameter_overrides``, ...).
+    :raises StartupError: with ``autostart``, when configure or activate fails.
     """
 
-    def __init__(self, localizer: Optional[Any] = None, **kwargs: Any) -> None:
+    def __init__(self, localizer: Optional[Any] = None,
+                 localizer_factory: Optional[Callable[[str, LocalizerConfig], Any]] = None,
+                 **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         for spec in PARAMETERS:
             self.declare_parameter(spec.name, spec.default, spec.descriptor())
         self._params = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
-        for spec in PARAMETERS:
-            if spec.choices and self._params[spec.name] not in spec.choices:
-                raise StartupError(f"parameter '{spec.name}' is '{self._params[spec.name]}', "
-                                   f"expected one of {', '.join(spec.choices)}")
-        self._prior_timeout_ns = int(self._params['prior_timeout_s'] * 1e9)
-
-        if localizer is None:
-            t0 = time.monotonic()
-            localizer = load_localizer(self._params)
-            self.get_logger().info(
-                f"map '{self._params['map']}' ready in {time.monotonic() - t0:.2f} s")
-        self._localizer = localizer
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
-
+        self._injected = localizer
+        self._factory = localizer_factory or load_localizer
+        self._configured = False
+        self._internal_set = False
+        self._configure_error = ''
+        self._settings: Optional[Settings] = None
+        self._localizer: Optional[Any] = None
+        self._map_record: Optional[Dict[str, Any]] = None
+        # held by the worker around each localize call and by the map swap
+        self._localizer_lock = threading.Lock()
+        self._relocalize = threading.Event()
         self._stats_lock = threading.Lock()
         self._stats = {'received': 0, 'processed': 0, 'failed': 0, 'bad_input': 0}
         self._last_latency = float('nan')
         self._last_total = float('nan')
         self._last_ok: Optional[bool] = None
         self._camera: Optional[Camera] = None
+        self._camera_msg_key: Optional[Tuple] = None
         self._camera_error = ''
+        self._mismatch = ''
+        self._mismatch_logged: set = set()
         self._prior: Optional[Tuple[int, np.ndarray]] = None
+        self._prior_timeout_ns = int(self._params['prior_timeout_s'] * 1e9)
         self._slot = LatestSlot()
         self._stop = threading.Event()
+        self._worker: Optional[threading.Thread] = None
+        self._odom_tf = PoseBuffer(int(ODOM_BUFFER_S * 1e9))
+        self._odom_msgs = PoseBuffer(int(ODOM_BUFFER_S * 1e9))
+        self._tf_lock = threading.Lock()
+        self._map_odom: Optional[np.ndarray] = None
+        self._map_odom_note = ''
+        self._odom_source = 'none'
+        self._bad_reported: Dict[str, float] = {}
+        self._entities: Dict[str, Any] = {}
+        self._subscriptions_made: List[Any] = []
+        self._load_group = MutuallyExclusiveCallbackGroup()
 
-        p = self._params
+        # not managed: /diagnostics reports an unconfigured node and why configure failed
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_timer(self._params['diagnostics_period_s'], self._publish_diagnostics)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        if self._params['autostart']:
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise StartupError(self._configure_error or 'configure failed')
+            if self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                raise StartupError('activate failed')
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Validate the parameters, load the map, create publishers and services."""
+        t0 = time.monotonic()
+        try:
+            settings = settings_from(self._params)
+            if int(settings['num_threads']) > 0:
+                torch.set_num_threads(int(settings['num_threads']))
+            if self._injected is not None:
+                localizer = self._injected
+            else:
+                localizer = self._load(settings['map'], settings.config)
+        except Exception as e:  # noqa: B902 - a raise here would become an unlogged error state
+            self._configure_error = str(e) if isinstance(e, StartupError) else \
+                f'{type(e).__name__}: {e}'
+            self.get_logger().error(f'configure failed: {self._configure_error}')
+            self._publish_diagnostics()
+            return TransitionCallbackReturn.FAILURE
+        self._configure_error = ''
+        self._settings, self._localizer = settings, localizer
+        self._map_record = _map_camera_record(localizer)
+        self._prior_timeout_ns = int(settings['prior_timeout_s'] * 1e9)
         pose_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, p['pose_topic'],
-                                               pose_qos)
-        self._status_pub = self.create_publisher(LocalizationStatus, p['status_topic'], 10)
-        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        image_qos = (qos_profile_sensor_data if p['image_qos'] == 'sensor_data'
+        e = self._entities
+        e['pose_pub'] = self.create_lifecycle_publisher(PoseWithCovarianceStamped,
+                                                        settings['pose_topic'], pose_qos)
+        e['status_pub'] = self.create_lifecycle_publisher(LocalizationStatus,
+                                                          settings['status_topic'], 10)
+        if settings['publish_tf']:
+            e['tf_pub'] = self.create_lifecycle_publisher(TFMessage, '/tf',
+                                                          QoSProfile(depth=100))
+        e['relocalize_srv'] = self.create_service(Trigger, '~/relocalize', self._on_relocalize)
+        e['load_map_srv'] = self.create_service(LoadMap, '~/load_map', self._on_load_map,
+                                                callback_group=self._load_group)
+        self._configured = True
+        what = f"map '{settings['map']}'" if self._injected is None else 'the given localizer'
+        self.get_logger().info(f'configured with {what} in {time.monotonic() - t0:.2f} s')
+        if self._map_record is None:
+            self.get_logger().info('the map records no training cameras: CameraInfo is not '
+                                   'checked against them')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Create the subscriptions (and the /tf timer), start the worker."""
+        s = self._settings
+        image_qos = (qos_profile_sensor_data if s['image_qos'] == 'sensor_data'
                      else QoSProfile(depth=10))
-        self.create_subscription(CameraInfo, p['camera_info_topic'], self._on_camera_info,
-                                 image_qos)
-        self.create_subscription(Image, p['image_topic'], self._on_image, image_qos)
-        self.create_subscription(PoseWithCovarianceStamped, p['prior_topic'], self._on_prior,
-                                 10)
-        self.create_timer(p['diagnostics_period_s'], self._publish_diagnostics)
+        subs = [self.create_subscription(CameraInfo, s['camera_info_topic'],
+                                         self._on_camera_info, image_qos)]
+        if s['image_transport'] == 'compressed':
+            topic = s['image_topic'].rstrip('/') + '/compressed'
+            subs.append(self.create_subscription(CompressedImage, topic, self._on_compressed,
+                                                 image_qos))
+        else:
+            topic = s['image_topic']
+            subs.append(self.create_subscription(Image, topic, self._on_image, image_qos))
+        subs.append(self.create_subscription(PoseWithCovarianceStamped, s['prior_topic'],
+                                             self._on_prior, 10))
+        if s['publish_tf']:
+            subs.append(self.create_subscription(Odometry, s['odom_topic'], self._on_odometry,
+                                                 qos_profile_sensor_data))
+            subs.append(self.create_subscription(TFMessage, '/tf', self._on_tf,
+                                                 QoSProfile(depth=100)))
+            self._entities['tf_timer'] = self.create_timer(1.0 / s['tf_rate'],
+                                                           self._publish_tf)
+        self._subscriptions_made = subs
+        self._stop.clear()
+        self._slot.clear()
         self._worker = threading.Thread(target=self._work, name='liteloc-worker', daemon=True)
         self._worker.start()
-        self.get_logger().info(f"localizing images from '{p['image_topic']}' "
-                               f"({p['image_qos']} QoS) into '{p['pose_topic']}'")
+        self.get_logger().info(f"localizing images from '{topic}' ({s['image_qos']} QoS) into "
+                               f"'{s['pose_topic']}'" +
+                               (f" as '{s['base_frame']}'" if s['base_frame'] else ''))
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy the subscriptions and the /tf timer, stop the worker."""
+        self._deactivate()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy publishers and services, free the map."""
+        self._cleanup()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release everything, whatever the state."""
+        self._deactivate()
+        self._cleanup()
+        return super().on_shutdown(state)
+
+    def _deactivate(self) -> None:
+        for sub in self._subscriptions_made:
+            self.destroy_subscription(sub)
+        self._subscriptions_made = []
+        timer = self._entities.pop('tf_timer', None)
+        if timer is not None:
+            self.destroy_timer(timer)
+        self.stop_worker()
+
+    def _cleanup(self) -> None:
+        for key in ('pose_pub', 'status_pub', 'tf_pub'):
+            pub = self._entities.pop(key, None)
+            if pub is not None:
+                self.destroy_lifecycle_publisher(pub)
+        for key in ('relocalize_srv', 'load_map_srv'):
+            srv = self._entities.pop(key, None)
+            if srv is not None:
+                self.destroy_service(srv)
+        with self._localizer_lock:
+            self._localizer = None
+        self._settings, self._map_record, self._configured = None, None, False
+        self._camera, self._camera_msg_key, self._prior, self._mismatch = None, None, None, ''
+        self._odom_tf.clear()
+        self._odom_msgs.clear()
+        with self._tf_lock:
+            self._map_odom, self._map_odom_note, self._odom_source = None, '', 'none'
+
+    @property
+    def configured(self) -> bool:
+        """Return True while the node is inactive or active."""
+        return self._configured
 
     # --- parameters ----------------------------------------------------------------------------
     def _on_set_parameters(self, params: List[rclpy.Parameter]) -> SetParametersResult:
-        """Validate run-time changes (ranges and read_only are checked by rclpy)."""
-        values = dict(self._params, **{p.name: p.value for p in params})
-        for spec in PARAMETERS:
-            if spec.choices and values[spec.name] not in spec.choices:
+        """Validate changes: configure-time ones only while unconfigured; choices; config."""
+        for p in params:
+            spec = SPECS.get(p.name)
+            if (spec is not None and spec.when == 'configure' and self._configured
+                    and not self._internal_set):
                 return SetParametersResult(successful=False, reason=(
-                    f"{spec.name} must be one of {', '.join(spec.choices)}"))
-        if hasattr(self._localizer, 'config'):
-            try:
-                localizer_config(values, self._localizer.config)
-            except ValueError as e:
-                return SetParametersResult(successful=False, reason=str(e))
+                    f"'{p.name}' can change only while the node is unconfigured (deactivate and "
+                    'clean up first; ~/load_map switches maps)'))
+        values = dict(self._params, **{p.name: p.value for p in params if p.name in SPECS})
+        reason = check_choices(values)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+        config = getattr(self._localizer, 'config', None)
+        try:
+            localizer_config(values, config)
+        except ValueError as e:
+            return SetParametersResult(successful=False, reason=str(e))
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, params: List[rclpy.Parameter]) -> None:
         """Apply accepted changes; the worker picks the new config up at its next frame."""
-        self._params.update({p.name: p.value for p in params})
+        self._params.update({p.name: p.value for p in params if p.name in SPECS})
         self._prior_timeout_ns = int(self._params['prior_timeout_s'] * 1e9)
-        if hasattr(self._localizer, 'config'):
-            self._localizer.config = localizer_config(self._params, self._localizer.config)
-        self.get_logger().info('parameters changed: ' + ', '.join(
-            f'{p.name}={p.value}' for p in params))
+        runtime = [p for p in params if p.name in SPECS and SPECS[p.name].when == 'runtime']
+        localizer = self._localizer
+        if runtime and hasattr(localizer, 'config'):
+            localizer.config = localizer_config(self._params, localizer.config)
+        if not self._internal_set:
+            self.get_logger().info('parameters changed: ' + ', '.join(
+                f'{p.name}={p.value}' for p in params))
 
-    # --- inputs (executor thread) --------------------------------------------------------------
+    # --- services ------------------------------------------------------------------------------
+    def _load(self, path: str, config: LocalizerConfig) -> Any:
+        try:
+            return self._factory(path, config)
+        except StartupError:
+            raise
+        except (OSError, ValueError) as e:
+            raise StartupError(f"cannot load map '{path}': {e}") from e
+
+    def _on_relocalize(self, request: Trigger.Request,
+                       response: Trigger.Response) -> Trigger.Response:
+        """Forget the prior and the tracking state: the next frame runs the sparse stage."""
+        self._prior = None
+        self._relocalize.set()
+        response.success = True
+        response.message = 'tracking state cleared; the next frame runs the sparse stage'
+        self.get_logger().info('relocalize requested')
+        return response
+
+    def _on_load_map(self, request: LoadMap.Request,
+                     response: LoadMap.Response) -> LoadMap.Response:
+        """Load and validate a map off the worker, then swap it in between two frames."""
+        path = str(request.path).strip()
+        old = self._params['map']
+        t0 = time.monotonic()
+        try:
+            if not path:
+                raise StartupError('the request names no map file (path is empty)')
+            config = getattr(self._localizer, 'config', None) or self._settings.config
+            new = self._load(path, config)
+        except Exception as e:  # noqa: B902 - a bad request must not stop the node
+            reason = str(e) if isinstance(e, StartupError) else f'{type(e).__name__}: {e}'
+            response.success = False
+            response.message = f"{reason}; keeping map '{old}'"
+            self.get_logger().warning(f'load_map failed: {response.message}')
+            return response
+        with self._localizer_lock:
+            if not self._configured:      # cleaned up while the map was loading
+                response.success = False
+                response.message = 'the node was cleaned up while the map loaded'
+                return response
+            self._localizer = new
+            self._map_record = _map_camera_record(new)
+            self._relocalize.set()
+        self._camera_msg_key = None           # check the camera against the new map
+        self._internal_set = True
+        try:
+            self.set_parameters([rclpy.Parameter('map', value=path)])
+        finally:
+            self._internal_set = False
+        response.success = True
+        response.message = (f"loaded map '{path}' in {time.monotonic() - t0:.2f} s (was "
+                            f"'{old}'); tracking reset")
+        self.get_logger().info(response.message)
+        return response
+
+    # --- inputs (executor threads) -------------------------------------------------------------
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            self._camera = camera_from_info(msg)
-            self._camera_error = ''
+            camera = camera_from_info(msg)
         except ValueError as e:
             if not self._camera_error:
                 self.get_logger().warning(f'CameraInfo rejected: {e}')
             self._camera, self._camera_error = None, str(e)
+            return
+        self._camera, self._camera_error = camera, ''
+        key = (camera.size, camera.K.tobytes())
+        if key != self._camera_msg_key:
+            self._camera_msg_key = key
+            self._mismatch = camera_mismatch(camera, self._map_record,
+                                             float(self._settings['camera_mismatch_tolerance']))
+            if self._mismatch and self._mismatch not in self._mismatch_logged:
+                self._mismatch_logged.add(self._mismatch)
+                self.get_logger().warning(self._mismatch)
+                self._publish_diagnostics()
 
     def _on_prior(self, msg: PoseWithCovarianceStamped) -> None:
         frame = msg.header.frame_id
         try:
-            if frame and frame != self._params['map_frame']:
+            if frame and frame != self._settings['map_frame']:
                 raise ValueError(f"frame_id '{frame}' is not the map frame "
-                                 f"'{self._params['map_frame']}'")
+                                 f"'{self._settings['map_frame']}'")
             T_cw = pose_from_msg(msg)
         except ValueError as e:
             self._prior = None
@@ -403,31 +509,70 @@ class LocalizerNode(Node):
             return
         self._prior = (stamp_to_ns(msg.header.stamp), T_cw)
 
+    def _on_odometry(self, msg: Odometry) -> None:
+        s = self._settings
+        try:
+            stamp, T = odometry_sample(msg, s['odom_frame'], s['base_frame'])
+        except ValueError as e:
+            self._report_bad_odometry(msg.header, str(e))
+            return
+        self._odom_msgs.add(stamp, T)
+
+    def _on_tf(self, msg: TFMessage) -> None:
+        s = self._settings
+        for t in msg.transforms:
+            if (strip_frame(t.header.frame_id) != s['odom_frame']
+                    or strip_frame(t.child_frame_id) != s['base_frame']):
+                continue
+            try:
+                T = transform_to_matrix(t.transform)
+            except ValueError as e:
+                self._report_bad_odometry(t.header, f'{s["odom_frame"]} -> {s["base_frame"]} '
+                                          f'on /tf rejected: {e}')
+                continue
+            self._odom_tf.add(stamp_to_ns(t.header.stamp), T)
+
+    def _report_bad_odometry(self, header: Header, reason: str) -> None:
+        now = time.monotonic()
+        if now - self._bad_reported.get(reason, -1e9) < BAD_ODOM_REPORT_S:
+            return
+        self._bad_reported[reason] = now
+        self.get_logger().warning(reason, throttle_duration_sec=5.0)
+        self._publish_error(header, LocalizationStatus.BAD_INPUT, reason)
+
     def _on_image(self, msg: Image) -> None:
+        self._accept_frame(msg.header, lambda: image_to_rgb(msg))
+
+    def _on_compressed(self, msg: CompressedImage) -> None:
+        self._accept_frame(msg.header, lambda: compressed_to_rgb(msg))
+
+    def _accept_frame(self, in_header: Header, decode: Callable[[], np.ndarray]) -> None:
         with self._stats_lock:
             self._stats['received'] += 1
-        header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id)
+        header = Header(stamp=in_header.stamp, frame_id=in_header.frame_id)
         camera = self._camera
         if camera is None:
             if self._camera_error:
                 self._reject(header, LocalizationStatus.BAD_INPUT,
                              f'CameraInfo rejected: {self._camera_error}')
             else:
-                topic = self._params['camera_info_topic']
+                topic = self._settings['camera_info_topic']
                 self._reject(header, LocalizationStatus.NO_CAMERA_INFO,
                              f"no CameraInfo received yet on '{topic}'")
             return
+        note = self._mismatch
         try:
-            image = image_to_rgb(msg)
+            image = decode()
         except ValueError as e:
-            self._reject(header, LocalizationStatus.BAD_INPUT, str(e))
+            self._reject(header, LocalizationStatus.BAD_INPUT, _join(str(e), note))
             return
         if (image.shape[1], image.shape[0]) != camera.size:
-            self._reject(header, LocalizationStatus.BAD_INPUT,
-                         f'image is {image.shape[1]}x{image.shape[0]} but CameraInfo says '
-                         f'{camera.width}x{camera.height}')
+            self._reject(header, LocalizationStatus.BAD_INPUT, _join(
+                f'image is {image.shape[1]}x{image.shape[0]} but CameraInfo says '
+                f'{camera.width}x{camera.height}', note))
             return
-        self._slot.put(_Job(header, image, camera, self._prior_for(stamp_to_ns(header.stamp))))
+        self._slot.put(_Job(header, image, camera, self._prior_for(stamp_to_ns(header.stamp)),
+                            note))
 
     def _prior_for(self, stamp_ns: int) -> Optional[np.ndarray]:
         prior = self._prior
@@ -443,45 +588,87 @@ class LocalizerNode(Node):
         self._publish_error(header, status, reason)
 
     def _publish_error(self, header: Header, status: int, reason: str) -> None:
-        latency = self._latency(header)
-        self._status_pub.publish(error_status(header, status, reason, latency,
-                                              self._slot.dropped))
+        pub = self._entities.get('status_pub')
+        if pub is not None:
+            pub.publish(error_status(header, status, reason, self._latency(header),
+                                     self._slot.dropped))
 
     def _latency(self, header: Header) -> float:
         return (self.get_clock().now().nanoseconds - stamp_to_ns(header.stamp)) * 1e-9
 
     # --- worker thread -------------------------------------------------------------------------
+    def _run_localizer(self, job: _Job) -> Any:
+        """
+        Localize one frame: the worker's only call into the localizer (tracking plugs in here).
+
+        Called with the map lock held, so a map swap happens between two frames. A pending
+        relocalize request drops the prior, so this frame runs the sparse stage.
+
+        :return: the ``LocalizationResult``.
+        """
+        prior = job.prior_T_cw
+        if self._relocalize.is_set():
+            self._relocalize.clear()
+            prior = None
+        return self._localizer.localize(job.image, job.camera, prior_T_cw=prior)
+
     def _work(self) -> None:
         while not self._stop.is_set():
             job = self._slot.get(timeout=0.1)
             if job is None:
                 continue
             try:
-                result = self._localizer.localize(job.image, job.camera, prior_T_cw=job.prior_T_cw)
+                with self._localizer_lock:
+                    if self._localizer is None:
+                        continue
+                    result = self._run_localizer(job)
             except ValueError as e:  # the core rejects an input it cannot use
-                self._finish(job.header, None, LocalizationStatus.BAD_INPUT, str(e))
+                self._finish(job, None, LocalizationStatus.BAD_INPUT, str(e))
                 continue
             except Exception as e:  # noqa: B902 - one bad frame must not stop the node
                 self.get_logger().error(f'localizer raised on a frame: {type(e).__name__}: {e}')
-                self._finish(job.header, None, LocalizationStatus.LOST,
+                self._finish(job, None, LocalizationStatus.LOST,
                              f'localizer error: {type(e).__name__}: {e}')
                 continue
-            self._finish(job.header, result)
+            self._finish(job, result)
 
-    def _finish(self, header: Header, result: Optional[Any],
+    def _output_pose(self, result: Any) -> Tuple[np.ndarray, np.ndarray]:
+        """Pose (frame -> map) and covariance to publish: the camera's or the base's."""
+        T_map_cam = invert_pose(np.asarray(result.T_cw, dtype=np.float64))
+        cov = np.asarray(result.covariance, dtype=np.float64)
+        T_base_cam = self._settings.T_base_cam
+        if T_base_cam is None:
+            return T_map_cam, cov
+        T_map_base = base_pose(T_map_cam, T_base_cam)
+        return T_map_base, attached_frame_covariance(cov, camera_center(result.T_cw),
+                                                     T_map_base[:3, 3])
+
+    def _finish(self, job: _Job, result: Optional[Any],
                 error_code: int = LocalizationStatus.LOST, error: str = '') -> None:
-        if self._stop.is_set() or not self.context.ok():
+        if self._stop.is_set() or not self.context.ok() or self._settings is None:
             return
+        header, s = job.header, self._settings
         ok = result is not None and result.success
-        pose_header = Header(stamp=header.stamp, frame_id=self._params['map_frame'])
+        notes = [job.note]
+        pose_header = Header(stamp=header.stamp, frame_id=s['map_frame'])
         if ok:
-            self._pose_pub.publish(pose_to_msg(result.T_cw, result.covariance, pose_header))
+            try:
+                T_out, cov = self._output_pose(result)
+                pose_msg = pose_to_msg(invert_pose(T_out), cov, pose_header)
+            except ValueError as e:     # never publish a covariance an EKF cannot use
+                ok, error_code, error = False, LocalizationStatus.LOST, f'pose withheld: {e}'
+                result = None
+            else:
+                self._entities['pose_pub'].publish(pose_msg)
+                if s['publish_tf']:
+                    notes.append(self._update_map_to_odom(stamp_to_ns(header.stamp), T_out))
         latency = self._latency(header)
         if result is None:
             status = error_status(header, error_code, error, latency, self._slot.dropped)
         else:
             status = result_to_status(result, header, latency, self._slot.dropped)
-        self._status_pub.publish(status)
+        status.reason = _join(status.reason, *notes)
+        self._entities['status_pub'].publish(status)
         with self._stats_lock:
             self._stats['processed'] += 1
             self._stats['failed'] += int(not ok)
@@ -493,7 +680,51 @@ class LocalizerNode(Node):
         """Stop the worker thread and wait for it (finishing the frame in progress)."""
         self._stop.set()
         self._slot.close()
-        self._worker.join(timeout)
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join(timeout)
+        self._worker = None
+
+    # --- map -> odom ---------------------------------------------------------------------------
+    def _odom_base_at(self, stamp_ns: int) -> Tuple[Optional[np.ndarray], str, str]:
+        """``(T_odom_base, source, reason)`` at a stamp: a /tf transform, else odometry."""
+        tol = int(self._settings['odom_tolerance_s'] * 1e9)
+        reasons = []
+        for source, buf in (('tf', self._odom_tf), ('odometry', self._odom_msgs)):
+            if not len(buf):
+                continue
+            T, why = buf.lookup(stamp_ns, tol)
+            if T is not None:
+                return T, source, ''
+            reasons.append(f'{source}: {why}')
+        s = self._settings
+        return None, 'none', '; '.join(reasons) or (
+            f"no {s['odom_frame']} -> {s['base_frame']} received on /tf or "
+            f"'{s['odom_topic']}'")
+
+    def _update_map_to_odom(self, stamp_ns: int, T_map_base: np.ndarray) -> str:
+        """Compute and publish map -> odom for one pose; the reason when it cannot."""
+        T_odom_base, source, why = self._odom_base_at(stamp_ns)
+        if T_odom_base is None:
+            note = f'no map -> odom update ({why})'
+            with self._tf_lock:
+                self._map_odom_note = note
+            return note
+        with self._tf_lock:
+            self._map_odom = map_to_odom(T_map_base, T_odom_base)
+            self._map_odom_note, self._odom_source = '', source
+        self._publish_tf()
+        return ''
+
+    def _publish_tf(self) -> None:
+        pub = self._entities.get('tf_pub')
+        with self._tf_lock:
+            T = self._map_odom
+        if pub is None or T is None:
+            return
+        s = self._settings
+        stamp = self.get_clock().now() + Duration(seconds=float(s['transform_tolerance']))
+        header = Header(stamp=stamp.to_msg(), frame_id=s['map_frame'])
+        pub.publish(TFMessage(transforms=[transform_stamped(T, header, s['odom_frame'])]))
 
     # --- diagnostics ---------------------------------------------------------------------------
     def stats(self) -> Dict[str, Any]:
@@ -505,21 +736,47 @@ class LocalizerNode(Node):
             return out
 
     def _publish_diagnostics(self) -> None:
-        stats = self.stats()
-        if self._last_ok is None:
+        if not self._configured:
+            if self._configure_error:
+                level, message = DiagnosticStatus.ERROR, \
+                    f'unconfigured: configure failed: {self._configure_error}'
+            else:
+                level, message = DiagnosticStatus.WARN, 'unconfigured'
+        elif self._worker is None:
+            level, message = DiagnosticStatus.WARN, 'inactive'
+        elif self._last_ok is None:
             level, message = DiagnosticStatus.WARN, 'no frame localized yet'
         elif self._last_ok:
             level, message = DiagnosticStatus.OK, 'localized'
         else:
             level, message = DiagnosticStatus.WARN, 'last frame not localized'
+        values: Dict[str, Any] = dict(self.stats())
+        if self._configure_error:
+            values['configure_error'] = self._configure_error
+        if self._mismatch:
+            level = max(level, DiagnosticStatus.WARN)
+            message += '; ' + self._mismatch
+            values['camera_mismatch'] = self._mismatch
+        if self._configured and self._map_record is None:
+            values['camera_check'] = 'the map records no training cameras'
+        if self._settings is not None and self._settings['publish_tf']:
+            with self._tf_lock:
+                values['map_to_odom'] = 'published' if self._map_odom is not None else 'none'
+                values['odom_source'] = self._odom_source
+                if self._map_odom_note:
+                    values['map_to_odom_note'] = self._map_odom_note
         status = DiagnosticStatus(
             level=level, name=f'{self.get_name()}: localization', message=message,
             hardware_id=str(self._params['map']),
             values=[KeyValue(key=k, value=f'{v:.4f}' if isinstance(v, float) else str(v))
-                    for k, v in stats.items()])
+                    for k, v in values.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(array)
+
+
+def _join(*parts: str) -> str:
+    return '; '.join(p for p in parts if p)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -528,18 +785,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     :param argv: command-line arguments after the program name (default ``sys.argv[1:]``),
         ROS arguments (``--ros-args -p map:=... --params-file ...``) included.
-    :return: exit status: 0 after a clean shutdown, 1 when the node cannot start.
+    :return: exit status: 0 after a clean shutdown, 1 when the node cannot start (with
+        ``autostart``: configure failed).
     """
     args = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(
-        prog=NODE_NAME, description='LiteLoc visual localization node. Parameters: '
+        prog=NODE_NAME, description='LiteLoc visual localization node (managed). Parameters: '
         + ', '.join(spec.name for spec in PARAMETERS) + ' (see config/localizer.yaml).')
     parser.parse_args(remove_ros_args([NODE_NAME] + args)[1:])
     # rclpy's handlers turn both SIGINT and SIGTERM into a context shutdown, so spin() ends
     # with ExternalShutdownException and the finally block below still runs.
     rclpy.init(args=[NODE_NAME] + args, signal_handler_options=SignalHandlerOptions.ALL)
     node = None
-    executor = SingleThreadedExecutor()
+    # several threads: ~/load_map blocks one of them while a map loads
+    executor = MultiThreadedExecutor(num_threads=3)
     try:
         node = LocalizerNode()
         executor.add_node(node)
