@@ -12,7 +12,11 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""Tests of the Gauss-Newton pose covariance, against finite differences and Monte Carlo."""
+"""
+Tests of the pose covariance model against finite differences and Monte Carlo.
+
+``PIXELS`` turns the map-error term off where a test is about pixel noise alone.
+"""
 
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import camera_center, invert_pose, make_pose, so3_exp
@@ -25,6 +29,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 CAMERA = Camera.pinhole(640, 480, 500.0, 500.0, 320.0, 240.0)
+PIXELS = {'map_sigma_px': 0.0, 'decoupling': 0.0}
 
 
 def _scene(seed: int, n: int, noise_px: float = 1.0, region: float = 1.0):
@@ -71,7 +76,10 @@ def test_symmetric_psd_and_order():
     np.testing.assert_array_equal(cov, cov.T)
     assert np.linalg.eigvalsh(cov).min() > 0
     # depth 2-4 m, 1 px noise, f = 500: position sigmas of millimetres to centimetres
-    assert 1e-4 < np.sqrt(np.diag(cov)[:3]).max() < 0.05
+    assert 1e-4 < np.sqrt(np.diag(pose_covariance(T_cw, obs, X_w, CAMERA, **PIXELS))[:3]).max() \
+        < 0.05
+    # the map's own error dominates: a few centimetres, whatever the number of points
+    assert 0.005 < np.sqrt(np.diag(cov)[:3]).max() < 0.2
 
 
 def _trace_pos(cov: np.ndarray) -> float:
@@ -80,11 +88,26 @@ def _trace_pos(cov: np.ndarray) -> float:
 
 def test_shrinks_with_more_points_and_grows_with_noise():
     T_cw, obs, X_w, _ = _scene(2, 400)
-    few = pose_covariance(T_cw, obs[:25], X_w[:25], CAMERA)
-    many = pose_covariance(T_cw, obs, X_w, CAMERA)
+    few = pose_covariance(T_cw, obs[:25], X_w[:25], CAMERA, **PIXELS)
+    many = pose_covariance(T_cw, obs, X_w, CAMERA, **PIXELS)
     assert _trace_pos(many) < 0.2 * _trace_pos(few)      # ~1/16 expected
     _, noisy, _, _ = _scene(2, 400, noise_px=4.0)
-    assert _trace_pos(pose_covariance(T_cw, noisy, X_w, CAMERA)) > 8 * _trace_pos(many)
+    assert _trace_pos(pose_covariance(T_cw, noisy, X_w, CAMERA, **PIXELS)) > \
+        8 * _trace_pos(many)
+
+
+def test_map_error_does_not_average_out():
+    """More matches in the same cells do not shrink the map term; more cells do."""
+    T_cw, obs, X_w, _ = _scene(2, 400, noise_px=0.0)
+    kw = {'min_sigma_px': 1e-6, 'decoupling': 0.0}
+    dense = pose_covariance(T_cw, obs, X_w, CAMERA, **kw)
+    sparse = pose_covariance(T_cw, obs[:100], X_w[:100], CAMERA, **kw)
+    assert _trace_pos(dense) > 0.4 * _trace_pos(sparse)          # not ~1/4 as for noise
+    coarse = pose_covariance(T_cw, obs, X_w, CAMERA, cell_px=320.0, **kw)
+    assert _trace_pos(coarse) > 3 * _trace_pos(dense)            # fewer independent cells
+    assert _trace_pos(pose_covariance(T_cw, obs, X_w, CAMERA, map_sigma_px=10.0, **kw)) == \
+        pytest.approx(_trace_pos(pose_covariance(T_cw, obs, X_w, CAMERA, map_sigma_px=5.0,
+                                                 **kw)) * 4, rel=1e-6)
 
 
 def test_grows_when_points_are_clustered():
@@ -101,8 +124,9 @@ def test_degenerate_inputs():
     np.testing.assert_array_equal(pose_covariance(T_cw, obs[:3], X_w[:3], CAMERA),
                                   np.eye(6) * 1e4)
     # noise-free points: the residual floor keeps the covariance away from zero
-    exact = pose_covariance(T_cw, uv, X_w, CAMERA)
-    assert np.linalg.eigvalsh(exact).min() > 0
+    for kw in ({}, PIXELS):
+        exact = pose_covariance(T_cw, uv, X_w, CAMERA, **kw)
+        assert np.linalg.eigvalsh(exact).min() > 0
     # collinear points leave directions unconstrained, capped at max_variance
     line = np.outer(np.linspace(-1, 1, 30), [1.0, 0.2, 0.1]) + camera_center(T_cw) + \
         3 * T_cw[2, :3]
@@ -111,6 +135,8 @@ def test_degenerate_inputs():
     assert np.linalg.eigvalsh(cov).max() == pytest.approx(100.0, rel=1e-6)
     with pytest.raises(ValueError):
         pose_covariance(T_cw, obs, X_w[:-1], CAMERA)
+    with pytest.raises(ValueError, match='decoupling'):
+        pose_covariance(T_cw, obs, X_w, CAMERA, decoupling=1.5)
 
 
 def test_matches_monte_carlo_pnp():
@@ -122,7 +148,8 @@ def test_matches_monte_carlo_pnp():
         res = estimate_pose(obs, X_w, CAMERA, threshold_px=6.0, min_inliers=4)
         assert res.success
         deltas.append(_delta(res.T_cw, T_gt))
-        predicted.append(pose_covariance(res.T_cw, obs[res.inliers], X_w[res.inliers], CAMERA))
+        predicted.append(pose_covariance(res.T_cw, obs[res.inliers], X_w[res.inliers], CAMERA,
+                                         **PIXELS))
     emp = np.cov(np.array(deltas).T)
     pred = np.mean(predicted, axis=0)
     ratio = np.diag(emp) / np.diag(pred)
@@ -188,3 +215,47 @@ def test_consistency_of_gaussian_errors():
     bad = consistency(errors[:2], [np.zeros((6, 6))] * 2)           # not positive definite
     assert bad['pose']['coverage_95'] == 0.0
     assert consistency(np.zeros((0, 6)), np.zeros((0, 6, 6)))['pose']['median_nees'] is None
+
+
+def _cell_offsets(uv: np.ndarray, rng, sigma_px: float, cell: float = 80.0) -> np.ndarray:
+    """Offsets of ``sigma_px`` shared by all pixels of a ``cell`` x ``cell`` cell."""
+    cells = np.floor(uv / cell).astype(int)
+    keys, labels = np.unique(cells[:, 0] * 1000 + cells[:, 1], return_inverse=True)
+    return rng.normal(scale=sigma_px, size=(len(keys), 2))[labels.reshape(-1)]
+
+
+def test_map_term_matches_monte_carlo_of_cell_offsets():
+    """Matches displaced per cell, then PnP: the map term predicts the spread of the poses."""
+    T_gt, _, X_w, uv = _scene(7, 300)
+    rng = np.random.default_rng(8)
+    s = 3.0
+    kw = {'min_sigma_px': 1e-6, 'decoupling': 0.0, 'max_variance': 1e6}
+    deltas = []
+    for _ in range(300):
+        obs = uv + _cell_offsets(uv, rng, s)
+        res = estimate_pose(obs, X_w, CAMERA, threshold_px=50.0, min_inliers=4)
+        assert res.success and res.num_inliers == len(uv)
+        deltas.append(_delta(res.T_cw, T_gt))
+    emp = np.cov(np.array(deltas).T)
+    # the map term alone: the same inputs with and without it (the residual part cancels)
+    pred = pose_covariance(T_gt, uv, X_w, CAMERA, map_sigma_px=s, **kw) - \
+        pose_covariance(T_gt, uv, X_w, CAMERA, map_sigma_px=0.0, **kw)
+    L = np.linalg.cholesky(pred)
+    eig = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, emp).T))
+    assert eig.min() > 0.6 and eig.max() < 1.6, eig
+    # the residuals of one draw see part of it too: the cluster sandwich alone is consistent
+    obs = uv + _cell_offsets(uv, rng, s)
+    res = estimate_pose(obs, X_w, CAMERA, threshold_px=50.0, min_inliers=4)
+    seen = pose_covariance(res.T_cw, obs, X_w, CAMERA, map_sigma_px=0.0, **kw)
+    assert 0.1 < np.trace(seen[:3, :3]) / np.trace(emp[:3, :3]) < 3.0
+
+
+def test_decoupling_shrinks_only_the_cross_blocks():
+    T_cw, obs, X_w, _ = _scene(9, 200)
+    full = pose_covariance(T_cw, obs, X_w, CAMERA, decoupling=0.0)
+    half = pose_covariance(T_cw, obs, X_w, CAMERA, decoupling=0.5)
+    np.testing.assert_allclose(half[:3, :3], full[:3, :3], rtol=1e-9)
+    np.testing.assert_allclose(half[3:, 3:], full[3:, 3:], rtol=1e-9)
+    np.testing.assert_allclose(half[:3, 3:], 0.5 * full[:3, 3:], rtol=1e-9, atol=1e-18)
+    block = pose_covariance(T_cw, obs, X_w, CAMERA, decoupling=1.0)
+    assert np.all(block[:3, 3:] == 0) and np.linalg.eigvalsh(block).min() > 0

@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-6x6 covariance of a PnP pose from its inlier reprojection residuals (Gauss-Newton).
+6x6 covariance of a PnP pose: pixel noise, plus the map's own error that no residual shows.
 
 Parameters, in ROS ``PoseWithCovariance`` order: ``(x, y, z, rot_x, rot_y, rot_z)``, the
 camera centre in the world frame (metres) and a rotation of the camera about the fixed world
@@ -21,14 +21,42 @@ axes (radians). A perturbation ``delta = (dc, dtheta)`` moves the camera pose ``
 to ``(exp([dtheta]_x) R, c + dc)``, so this is the covariance of ``geometry.pose_to_ros``'s
 camera-in-map pose expressed in the map frame.
 
-With ``J`` the ``[2N, 6]`` Jacobian of the pixel residuals at ``delta = 0`` and
-``sigma^2 = sum r^2 / (2N - 6)``, the covariance is ``sigma^2 (J^T J)^-1``. The inverse is taken
-on the eigenvalues of ``J^T J / sigma^2`` clamped from below at ``1 / max_variance``, so the
-result is symmetric positive semi-definite and directions the points do not constrain get
-(up to) ``max_variance`` instead of a blow-up. Few or clustered inliers give a large result.
+The model (:func:`pose_covariance`). The pose is the least-squares fit of the inliers, so
+``delta = H^-1 J^T eps`` with ``J`` the ``[2N, 6]`` Jacobian, ``H = J^T J`` and ``eps`` the
+pixel errors of the matches, and ``cov = H^-1 Var(J^T eps) H^-1`` (a sandwich). Two parts of
+``eps`` are modelled:
+
+1. What the residuals show, spatially correlated: the image is cut into square cells of
+   :data:`CELL_PX` pixels (for a 640 px long side), the length beyond which residuals of the
+   dense stage stop being correlated (measured on redkitchen training views: correlation
+   0.49 within 10 px, 0.11 at 40-80 px, 0.03 at 80-160 px). ``Var(J^T eps)`` is estimated
+   cluster-robustly, ``sum_c g_c g_c^T`` with ``g_c = J_c^T r_c`` over the cells (the
+   cluster sandwich; it reduces to ``sigma^2 H`` for independent noise), plus the pixel floor
+   ``min_sigma_px^2 H`` so that a perfect fit does not claim a perfect pose.
+2. What they cannot show: the map itself is off (its geometry and features against the true
+   scene and the ground-truth frame), an error that the pose absorbs and the residuals
+   therefore hide. It is modelled as an independent offset of ``map_sigma_px`` pixels (for
+   a 640 px long side) shared by all matches of a cell: ``sum_c s^2 (sum_i J_i)^T
+   (sum_i J_i)``. Unlike pixel noise it does not shrink with more matches, only with more
+   cells covered. Its size is not observable in one image: :data:`MAP_SIGMA_PX` was fitted,
+   with :data:`DECOUPLING`, on the 40 redkitchen training views seq-01 frames 0, 16, ... 624
+   (localized against the default redkitchen map; no query of any reported split), by
+   asking the 95 % ellipsoids of the 6-D pose and of position and rotation to cover 95 % of
+   those views' errors. On those views the map error is 3 to 4 times the pixel noise's
+   effect; the Gauss-Newton sigma alone was 16 times too small.
+
+The pixel structure ties position and rotation errors tightly (the ``x`` translation /
+``y`` rotation ambiguity of a camera); the map's errors are not tied that strongly (a part of
+them is a 6-DoF misregistration of the map against the ground-truth frame), so the
+position-rotation blocks of the result are scaled by ``1 - DECOUPLING`` (a convex blend with
+the block diagonal: it stays positive definite). Finally the eigenvalues are clamped to
+``[MIN_VARIANCE, max_variance]``: the result is always symmetric positive definite, and
+directions the points do not constrain get (up to) ``max_variance`` instead of a blow-up.
+Few or clustered inliers give a large result.
 """
 
 import logging
+from typing import Any, Dict, Sequence
 
 import numpy as np
 
@@ -36,6 +64,19 @@ from ..camera import Camera
 from ..geometry import camera_center, skew
 
 logger = logging.getLogger(__name__)
+
+#: Long side (pixels) that :data:`CELL_PX` and :data:`MAP_SIGMA_PX` refer to.
+REFERENCE_LONG_SIDE = 640.0
+#: Cell size of the correlated-error model, pixels for a 640 px long side.
+CELL_PX = 80.0
+#: Map error: pixel offset shared by the matches of a cell (640 px long side); fitted (see
+#: the module docstring).
+MAP_SIGMA_PX = 5.3
+#: Fraction by which the position-rotation cross-covariance is shrunk; fitted with
+#: :data:`MAP_SIGMA_PX`.
+DECOUPLING = 0.9
+#: Smallest eigenvalue of a returned covariance (m^2 or rad^2).
+MIN_VARIANCE = 1e-14
 
 
 def pose_jacobian(T_cw: np.ndarray, points3d: np.ndarray,
@@ -67,28 +108,48 @@ def pose_jacobian(T_cw: np.ndarray, points3d: np.ndarray,
     return d_proj @ d_cam
 
 
+def _cells(uv: np.ndarray, size: float) -> np.ndarray:
+    """Cell index of every pixel for square cells of ``size`` pixels."""
+    cells = np.floor(uv / size).astype(np.int64)
+    _, labels = np.unique(cells[:, 0] * (1 << 20) + cells[:, 1], return_inverse=True)
+    return labels.reshape(-1)
+
+
 def pose_covariance(T_cw: np.ndarray, points2d: np.ndarray, points3d: np.ndarray,
-                    camera: Camera, *, min_sigma_px: float = 0.3,
-                    max_variance: float = 1e4) -> np.ndarray:
+                    camera: Camera, *, min_sigma_px: float = 0.3, max_variance: float = 1e4,
+                    map_sigma_px: float = MAP_SIGMA_PX, cell_px: float = CELL_PX,
+                    decoupling: float = DECOUPLING) -> np.ndarray:
     """
     Covariance of the camera pose in the world frame from the final PnP inliers.
+
+    The model and where its constants come from: the module docstring.
 
     :param T_cw: 4x4 world-to-camera pose (the PnP estimate).
     :param points2d: ``[N, 2]`` inlier pixels (+0.5 convention); undistorted first when
         ``camera`` has distortion.
     :param points3d: ``[N, 3]`` inlier world points.
-    :param camera: intrinsics of the query image.
-    :param min_sigma_px: floor of the residual standard deviation (pixels), so that a
-        perfect fit does not claim a perfect pose; the default is the standard deviation of
-        integer-pixel quantisation.
-    :param max_variance: variance (m^2 or rad^2) given to unconstrained directions; also the
-        result when fewer than 4 usable points remain.
-    :return: ``[6, 6]`` float64 covariance, ``(x, y, z, rot_x, rot_y, rot_z)`` order.
+    :param camera: intrinsics of the image the pixels are in.
+    :param min_sigma_px: pixel-noise floor (standard deviation, pixels), so that a perfect
+        fit does not claim a perfect pose; the default is integer-pixel quantisation.
+    :param max_variance: largest variance (m^2 or rad^2) of any direction, the one given
+        to directions the points do not constrain; also the result (times identity) when
+        fewer than 4 usable points remain.
+    :param map_sigma_px: the map's own error, pixels shared by the matches of a cell, for a
+        640 px long side (0: pixel noise only).
+    :param cell_px: cell size, pixels for a 640 px long side.
+    :param decoupling: fraction in ``[0, 1]`` by which position-rotation covariances are
+        shrunk.
+    :return: ``[6, 6]`` float64 symmetric positive definite covariance, ``(x, y, z, rot_x,
+        rot_y, rot_z)`` order.
+    :raises ValueError: different numbers of 2D and 3D points, or a ``decoupling`` outside
+        ``[0, 1]``.
     """
     p2d = np.asarray(points2d, dtype=np.float64).reshape(-1, 2)
     p3d = np.asarray(points3d, dtype=np.float64).reshape(-1, 3)
     if len(p2d) != len(p3d):
         raise ValueError(f'{len(p2d)} 2D points but {len(p3d)} 3D points')
+    if not 0.0 <= decoupling <= 1.0:
+        raise ValueError(f'decoupling must be in [0, 1], got {decoupling}')
     if camera.has_distortion and len(p2d):
         p2d = camera.unproject(p2d)[:, :2] @ camera.K[:2, :2].T + camera.K[:2, 2]
     K = camera.K
@@ -102,12 +163,27 @@ def pose_covariance(T_cw: np.ndarray, points2d: np.ndarray, points3d: np.ndarray
     uv = np.stack([(K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) / X[:, 2] + K[0, 2],
                    K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]], axis=1)
     r = uv - p2d
-    sigma2 = max(float(np.sum(r ** 2)) / (2 * n - 6), min_sigma_px ** 2)
-    J = pose_jacobian(T_cw, p3d, K).reshape(-1, 6)
-    info = J.T @ J / sigma2
-    w, V = np.linalg.eigh(0.5 * (info + info.T))
-    w = np.maximum(w, 1.0 / max_variance)
-    cov = (V / w) @ V.T
+    J = pose_jacobian(T_cw, p3d, K)                       # [n, 2, 6]
+    A = J.reshape(-1, 6)
+    H = A.T @ A
+    scale = max(camera.width, camera.height) / REFERENCE_LONG_SIDE
+    labels = _cells(p2d, cell_px * scale)
+    G = int(labels.max()) + 1
+    g = np.zeros((G, 6))                                   # J_c^T r_c per cell
+    np.add.at(g, labels, np.einsum('nki,nk->ni', J, r))
+    Jc = np.zeros((G, 2, 6))                               # sum of J_i per cell
+    np.add.at(Jc, labels, J)
+    meat = g.T @ g * (G / (G - 1) * (n - 1) / max(n - 6, 1) if G > 1 else 1.0)
+    meat += min_sigma_px ** 2 * H
+    meat += (map_sigma_px * scale) ** 2 * np.einsum('cki,ckj->ij', Jc, Jc)
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    w = np.maximum(w, w.max() * 1e-15 if w.max() > 0 else 1.0)
+    H_inv = (V / w) @ V.T
+    cov = H_inv @ meat @ H_inv
+    cov[:3, 3:] *= 1.0 - decoupling
+    cov[3:, :3] *= 1.0 - decoupling
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    cov = (V * np.clip(w, MIN_VARIANCE, max_variance)) @ V.T
     return 0.5 * (cov + cov.T)
 
 
@@ -178,7 +254,8 @@ def _nees(e: np.ndarray, cov: np.ndarray) -> float:
     return float(z @ z)
 
 
-def consistency(errors, covariances) -> dict:
+def consistency(errors: Sequence[Sequence[float]],
+                covariances: Sequence[Any]) -> Dict[str, Any]:
     """
     How well reported covariances describe actual errors (coverage and NEES).
 
