@@ -75,7 +75,15 @@ def test_package_xml_parses_and_matches_setup_py():
     assert list(pkg.licenses) == ['Apache-2.0'] == [kwargs['license']]
     depends = {d.name for d in pkg.build_depends} & {d.name for d in pkg.exec_depends}
     assert {'rclpy', 'sensor_msgs', 'geometry_msgs', 'std_msgs', 'diagnostic_msgs',
-            'liteloc_msgs'} <= depends
+            'lifecycle_msgs', 'nav_msgs', 'std_srvs', 'tf2_msgs', 'liteloc_msgs'} <= depends
+
+
+def test_tf2_msgs_stand_in_package_xml_parses():
+    pkg = parse_package(str(REPO / 'interfaces' / 'tf2_msgs' / 'package.xml'))
+    assert pkg.name == 'tf2_msgs' and pkg.get_build_type() == 'ament_cmake'
+    assert 'rosidl_interface_packages' in [g.name for g in pkg.member_of_groups]
+    assert (REPO / 'interfaces' / 'tf2_msgs' / 'msg' / 'TFMessage.msg').read_text() == \
+        'geometry_msgs/TransformStamped[] transforms\n'          # Jazzy's, verbatim
 
 
 def test_interface_package_xml_parses():
