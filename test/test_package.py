@@ -151,7 +151,8 @@ def test_every_source_folder_is_a_package():
     # find_packages and colcon silently leave out a folder without __init__.py
     folders = {p.parent for p in (REPO / 'liteloc_ros').rglob('*.py')
                if '__pycache__' not in p.parts}
-    missing = sorted(str(f.relative_to(REPO)) for f in folders if not (f / '__init__.py').is_file())
+    missing = sorted(str(f.relative_to(REPO)) for f in folders
+                     if not (f / '__init__.py').is_file())
     assert not missing, f'folders without __init__.py: {missing}'
 
 

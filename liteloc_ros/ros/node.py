@@ -256,10 +256,14 @@ class LocalizerNode(LifecycleNode):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         if self._params['autostart']:
+            error = ''
             if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                raise StartupError(self._configure_error or 'configure failed')
-            if self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-                raise StartupError('activate failed')
+                error = self._configure_error or 'configure failed'
+            elif self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                error = 'activate failed'
+            if error:                 # leave no half-built node behind (its handles, timers)
+                self.destroy_node()
+                raise StartupError(error)
 
     # --- lifecycle -----------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -379,6 +383,18 @@ class LocalizerNode(LifecycleNode):
         self._odom_msgs.clear()
         with self._tf_lock:
             self._map_odom, self._map_odom_note, self._odom_source = None, '', 'none'
+
+    def destroy_node(self) -> None:
+        """
+        Stop the worker, destroy the node and its lifecycle state machine.
+
+        rclpy's ``destroy_node`` leaves the state machine to the garbage collector; collected
+        later in a forked child process (a multiprocessing pool) it crashes, so it is
+        released here.
+        """
+        self.stop_worker()
+        super().destroy_node()
+        self._state_machine.destroy_when_not_in_use()
 
     @property
     def configured(self) -> bool:
