@@ -53,6 +53,7 @@ from .landmarks import LandmarkConf
 from .train import TrainConf
 from .train_detector import DetectorConf
 from .. import mapfile
+from ..camera import camera_record
 from ..datasets import detect_format, FORMATS, load_dataset
 from ..gaussians.gaussian_field import load_field
 
@@ -216,6 +217,7 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
         'conf': dataclasses.asdict(conf),
         'dataset': {'path': str(Path(dataset_path).resolve()), 'format': ds.format,
                     'train_frames': len(ds.split('train'))},
+        'cameras': camera_record(f.camera for f in ds.split('train')),
         'detector': {'upsample': conf.detector.upsample,
                      'stride': cache.backbone['stride'] / conf.detector.upsample},
         'training': dict(summary, num_gaussians=field.num,
