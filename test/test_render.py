@@ -360,3 +360,28 @@ def test_bad_inputs():
         render(field, make_camera(8, 8), np.eye(4), 8, 8, backend='opengl')
     with pytest.raises(ValueError):
         render(field, make_camera(8, 8), np.eye(4), 8, 8, eps2d=float('nan'))
+
+
+@pytest.mark.skipif(not has_numba(), reason='numba not installed')
+@pytest.mark.parametrize('dtype', [torch.float64, torch.float32])
+@pytest.mark.parametrize('tile_size', [8, 16])
+def test_numba_inference_compositing_equals_the_backward_kernel(dtype, tile_size):
+    # the inference path composites Gaussian by Gaussian over their exact row spans; every
+    # pixel must see the same contributions as in the pixel-major kernel behind the gradients,
+    # saturated (early-terminated) pixels included
+    from liteloc_ros.gaussians import _backend_numba as nb
+    field = make_field(400, 6, seed=13, dtype=dtype, log_scale=(-2.5, -1.2))
+    field.opacity_logits += 3.0
+    K, T = make_camera(45, 37), look_pose(2.0)
+    with torch.no_grad():
+        Kt, Tt = (torch.as_tensor(x, dtype=dtype) for x in (K, T))
+        proj = nb.project(field, Kt, Tt, 45, 37, 0.01, 1000.0, 0.3)
+        ids, off = nb.bin_tiles(proj['means2d'], proj['ext'], 45, 37, tile_size)
+        colors = nb.blend_colors(field.features, proj['ids'], proj['depths'])
+        args = (proj['means2d'], proj['conics'], proj['opac'], colors, ids, off, 45, 37,
+                tile_size)
+        a = nb.rasterize(*args)
+        b = nb.rasterize_inference(*args)
+    assert float(a[..., -1].max()) > 0.999          # some pixels saturate
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(a, b, atol=tol, rtol=tol)

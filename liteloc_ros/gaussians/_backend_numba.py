@@ -105,6 +105,89 @@ def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, he
                 last[i, j] = end
 
 
+@numba.njit(parallel=True, cache=True, fastmath={'contract'})
+def _forward_splat_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
+                          order, out):  # pragma: no cover - compiled
+    """
+    Composite like :func:`_forward_kernel` (no backward state), Gaussian by Gaussian.
+
+    Each tile walks its depth-sorted run once and visits, row by row, only the pixels inside a
+    Gaussian's alpha >= 1/255 ellipse (its exact span plus a little slack; the per-pixel test
+    is the pixel-major kernel's), instead of testing every Gaussian of the run at every pixel
+    of the tile. A pixel sees the same Gaussians in the same order; the arithmetic is done in
+    the channels' dtype (float64 in the pixel-major kernel) with fused multiply-adds, so the
+    results agree to that dtype's round-off. A tile stops once all its pixels are saturated.
+    Tiles are processed in the given ``order`` (interleaved, so that the threads' static
+    shares of the image cost about the same).
+    """
+    tiles_x = (width + ts - 1) // ts
+    n_ch = colors.shape[1]
+    ft = colors.dtype.type
+    a_min, a_max, t_min = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(T_MIN)
+    half, one, two = ft(0.5), ft(1.0), ft(2.0)
+    for q in numba.prange(order.shape[0]):
+        t = order[q]
+        s, e = offsets[t], offsets[t + 1]
+        if s == e:
+            continue
+        i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
+        th, tw = min(ts, height - i0), min(ts, width - j0)
+        acc = np.zeros((th * tw, n_ch), dtype=colors.dtype)
+        trans = np.ones(th * tw, dtype=colors.dtype)
+        alive = np.ones(th * tw, dtype=np.bool_)
+        n_alive = th * tw
+        for k in range(s, e):
+            g = isect_ids[k]
+            u, v = means2d[g, 0], means2d[g, 1]
+            ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
+            o = opac[g]
+            pmax = ft(np.log(max(o / a_min, ft(1e-30))) + ft(1e-6))
+            det = ca * cc - cb * cb
+            if not (pmax > 0 and det > 0 and ca > 0):
+                continue
+            # rows of d^T conic d <= 2 pmax (half height sqrt(2 pmax cov_yy)), with slack
+            ey = np.sqrt(two * pmax * ca / det) * ft(1 + 1e-4) + ft(1e-3)
+            ia = max(int(np.ceil(v - ey - half)), i0)
+            ib = min(int(np.floor(v + ey - half)), i0 + th - 1)
+            col = colors[g]
+            for i in range(ia, ib + 1):
+                dy = ft(i) + half - v
+                # span of this row: a dx^2 + 2 b dy dx + c dy^2 - 2 pmax <= 0
+                disc = dy * dy * (cb * cb - det) + two * ca * pmax
+                if disc < 0:
+                    continue
+                root = np.sqrt(disc) * ft(1 + 1e-4) + ft(1e-3) * ca
+                ja = max(int(np.ceil(u - half + (-cb * dy - root) / ca)), j0)
+                jb = min(int(np.floor(u - half + (-cb * dy + root) / ca)), j0 + tw - 1)
+                for j in range(ja, jb + 1):
+                    p = (i - i0) * tw + (j - j0)
+                    if not alive[p]:
+                        continue
+                    dx = ft(j) + half - u
+                    power = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if power < 0 or power > pmax:
+                        continue
+                    a = o * np.exp(-power)
+                    if a < a_min:
+                        continue
+                    a = min(a, a_max)
+                    test_t = trans[p] * (one - a)
+                    if test_t < t_min:
+                        alive[p] = False
+                        n_alive -= 1
+                        continue
+                    w = a * trans[p]
+                    row = acc[p]
+                    for c in range(n_ch):
+                        row[c] += w * col[c]
+                    trans[p] = test_t
+            if n_alive == 0:
+                break
+        for p in range(th * tw):
+            for c in range(n_ch):
+                out[i0 + p // tw, j0 + p % tw, c] = acc[p, c]
+
+
 @numba.njit(parallel=True, cache=True)
 def _backward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
                      t_final, last, grad_out, tile0, tile1, base,
@@ -434,14 +517,36 @@ def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
                                 width, height, tile_size)
 
 
+def rasterize_inference(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
+                        isect_ids: Tensor, offsets: Tensor, width: int, height: int,
+                        tile_size: int) -> Tensor:
+    """
+    :func:`rasterize` without autograd, Gaussian by Gaussian (:func:`_forward_splat_kernel`).
+
+    Same contract as :func:`rasterize` and the same values up to round-off, 1.5-2x faster on
+    a 160x120 render of a 70k-Gaussian map; for the inference path.
+    """
+    dtype = colors.dtype
+    out = np.zeros((height, width, colors.shape[1]), dtype=_np(colors).dtype)
+    args = tuple(_np(x.to(dtype)) for x in (means2d, conics, opac)) + \
+        (_np(colors), _np(isect_ids), _np(offsets))
+    n_tiles = offsets.shape[0] - 1
+    # tile q of thread k's static share is tile k + q * threads: neighbouring tiles, which
+    # cost about the same, go to different threads
+    order = np.argsort(np.arange(n_tiles) % numba.get_num_threads(), kind='stable')
+    _forward_splat_kernel(*args, width, height, tile_size, order, out)
+    return torch.from_numpy(out)
+
+
 def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
                 near: float, far: float, eps2d: float, tile_size: int) -> RenderOutput:
     """
     Render one view; same contract as :func:`._backend_torch.render_view` (CPU tensors).
 
     With autograd the projection, colours and normalisation are torch's (differentiable);
-    binning and compositing are compiled either way.
+    binning and compositing are compiled either way (without autograd, compositing walks
+    each tile Gaussian by Gaussian).
     """
     return render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'numba',
                         bin_tiles=bin_tiles, rasterize=rasterize,
-                        inference=Steps(project, blend_colors, finish))
+                        inference=Steps(project, blend_colors, finish, rasterize_inference))

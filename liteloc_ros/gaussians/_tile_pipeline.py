@@ -40,11 +40,17 @@ Rasterize = Callable[..., Tensor]
 
 
 class Steps(NamedTuple):
-    """The per-Gaussian steps around binning and compositing (see :data:`AUTOGRAD_STEPS`)."""
+    """
+    The per-Gaussian steps around binning and compositing (see :data:`AUTOGRAD_STEPS`).
+
+    ``rasterize``, when given, replaces the backend's autograd compositing on the inference
+    path (same contract, no backward state).
+    """
 
     project: Callable[..., Dict[str, Tensor]]
     blend_colors: Callable[[Tensor, Tensor, Tensor], Tensor]
     finish: Callable[[Tensor, int], Tuple[Tensor, Tensor, Tensor]]
+    rasterize: Optional[Rasterize] = None
 
 
 def _precull(p_cam: Tensor, log_scales: Tensor, intr: Tuple[float, float, float, float],
@@ -207,6 +213,8 @@ def render_tiles(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, heig
         means2d.retain_grad()
     isect_ids, offsets = bin_tiles(means2d, proj['ext'], width, height, tile_size)
     colors = steps.blend_colors(field.features, proj['ids'], proj['depths'])
+    if fast and steps.rasterize is not None:
+        rasterize = steps.rasterize
     out = rasterize(means2d, proj['conics'], proj['opac'], colors, isect_ids, offsets,
                     width, height, tile_size)
     feats, depth, alpha = steps.finish(out, field.dim)
