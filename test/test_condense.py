@@ -14,9 +14,12 @@
 
 """Tests of the K-means dense match condensing."""
 
+from liteloc_ros.localization import condense as condense_module
 from liteloc_ros.localization.condense import condense
 import numpy as np
 import pytest
+
+needs_numba = pytest.mark.skipif(condense_module._kernels is None, reason='numba not installed')
 
 
 def _matches(n, seed=0):
@@ -30,7 +33,7 @@ def _occupancy(uv, cell=40):
     return set(map(tuple, np.floor(uv / cell).astype(int)))
 
 
-@pytest.mark.parametrize('backend', ['kdtree', 'faiss'])
+@pytest.mark.parametrize('backend', ['grid', 'kdtree', 'faiss'])
 def test_k_representatives_nearest_their_centroid(backend):
     q, r = _matches(6000)
     res = condense(q, r, k=256, iters=5, backend=backend)
@@ -53,6 +56,27 @@ def test_backends_agree():
     b = condense(q, r, k=128, backend='faiss')
     assert np.allclose(a.centroids, b.centroids, atol=1e-2)
     assert len(np.intersect1d(a.indices, b.indices)) >= 0.95 * len(a)
+
+
+@needs_numba
+@pytest.mark.parametrize('seed', range(4))
+def test_grid_search_is_exact(seed):
+    # the grid kernel's nearest-centroid search is exact: same clusters as the k-d tree, on
+    # uniform, clustered and degenerate (collinear, repeated) inputs, warm-started or not
+    q, r = _matches(5000, seed=seed)
+    if seed == 1:
+        q[:2500] = q[:2500] * 0.05 + 300.0         # a dense clump
+    if seed == 2:
+        q[:, 1] = 240.0                            # all on one image row
+    if seed == 3:
+        q[1000:2000] = q[0]                        # repeated matches
+    a = condense(q, r, k=300, iters=5, backend='kdtree', seed=seed)
+    b = condense(q, r, k=300, iters=5, backend='grid', seed=seed)
+    assert np.array_equal(a.indices, b.indices)
+    assert np.allclose(a.centroids, b.centroids)
+    a2 = condense(q, r, k=300, iters=2, init_centroids=a.centroids, backend='kdtree')
+    b2 = condense(q, r, k=300, iters=2, init_centroids=a.centroids, backend='grid')
+    assert np.array_equal(a2.indices, b2.indices)
 
 
 def test_fewer_points_than_k():

@@ -16,6 +16,7 @@
 
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import invert_pose, make_pose, so3_exp
+from liteloc_ros.localization import matching
 from liteloc_ros.localization.matching import (coarse_match, coarse_match_local,
                                                downsample_map, fine_match, lift_to_world,
                                                sample_descriptors, sparse_match, upsample_map)
@@ -213,3 +214,60 @@ def test_fine_match_subpixel_no_shift_at_map_edges():
     assert err.max() < 0.2 and err.mean() < 0.03
     edge = (dense.query_uv < 1) | (dense.query_uv > 8 * s - 1)
     assert edge.any() and err[edge].max() < 0.2
+
+
+needs_numba = pytest.mark.skipif(matching._kernels is None, reason='numba not installed')
+
+
+def test_sparse_match_blocks_do_not_change_the_matches():
+    q = _random_map(40, 50, seed=20).reshape(-1, 32)
+    lm = _random_map(30, 30, seed=21).reshape(-1, 32)
+    for ratio in (1.0, 0.9):
+        a = sparse_match(q, lm, 0.1, ratio, chunk=7)
+        b = sparse_match(q, lm, 0.1, ratio, chunk=100000)
+        assert torch.equal(a.query_idx, b.query_idx) and torch.equal(a.landmark_idx,
+                                                                     b.landmark_idx)
+
+
+def test_coarse_match_blocks_do_not_change_the_matches():
+    q = _random_map(12, 15, seed=22, smooth=1)
+    r = _shift(q, 2, 1)
+    valid = r.norm(dim=-1) > 0
+    a = coarse_match(q, r, valid, chunk=5)
+    b = coarse_match(q, r, valid, chunk=1000)
+    assert torch.equal(a.query_idx, b.query_idx) and torch.equal(a.rendered_idx, b.rendered_idx)
+    assert torch.allclose(a.confidence, b.confidence)
+
+
+@needs_numba
+@pytest.mark.parametrize('seed', range(6))
+def test_local_coarse_kernel_matches_torch(seed):
+    g = torch.Generator().manual_seed(seed)
+    h, w = 7 + 3 * seed, 20 - 2 * seed
+    q = _random_map(h, w, d=16, seed=seed, smooth=1)
+    r = F.normalize(q + 0.4 * _random_map(h, w, d=16, seed=seed + 50), dim=-1)
+    valid = torch.rand(h, w, generator=g) > 0.3
+    radius = seed % 4
+    temperature = (0.1, 0.01, 0.5)[seed % 3]     # 0.01: scores span > 80, the exact path
+    min_conf = 0.05 if seed in (1, 3) else 0.0
+    a = matching._coarse_match_local_torch(q, r, valid, radius, temperature, min_conf)
+    b = matching._coarse_match_local_numba(q, r, valid, radius, temperature, min_conf)
+    assert len(a) > 0
+    assert torch.equal(a.query_idx, b.query_idx) and torch.equal(a.rendered_idx, b.rendered_idx)
+    assert torch.allclose(a.confidence, b.confidence, atol=1e-5)
+
+
+@needs_numba
+@pytest.mark.parametrize('window,subpixel', [(2, True), (2, False), (4, True)])
+def test_fine_kernel_matches_torch(window, subpixel):
+    s = window
+    qf = _random_map(9 * s, 11 * s, d=16, seed=30, smooth=1)
+    rf = F.normalize(_shift(qf, 1, 2) + 0.3 * _random_map(9 * s, 11 * s, d=16, seed=31), dim=-1)
+    valid = torch.rand(9 * s, 11 * s, generator=torch.Generator().manual_seed(3)) > 0.2
+    coarse = coarse_match(downsample_map(qf, 9, 11), downsample_map(rf, 9, 11))
+    a = matching._fine_match_torch(qf, rf, coarse, s, 0.1, 0.0, valid, subpixel, 1024)
+    b = matching._fine_match_numba(qf, rf, coarse, s, 0.1, 0.0, valid, subpixel)
+    assert len(a) > 100
+    assert torch.equal(a.query_uv, b.query_uv)
+    assert torch.allclose(a.rendered_uv, b.rendered_uv, atol=1e-4)
+    assert torch.allclose(a.confidence, b.confidence, atol=1e-5)

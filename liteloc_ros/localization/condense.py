@@ -25,8 +25,12 @@ Stock K-means over every match costs more than the PnP it saves, so (measurement
 - the centroids are trained on a uniform random subsample of ``points_per_centroid * K`` matches
   (the same idea as faiss' ``max_points_per_centroid``), and the representatives are drawn from
   that subsample, so the full set is never assigned;
-- the nearest-centroid search uses a k-d tree (``backend='kdtree'``, scipy), faster in 4D than
-  faiss' exhaustive ``IndexFlatL2`` (``backend='faiss'``, kept as an option);
+- the nearest-centroid search is exact but avoids comparing every point with every centroid:
+  ``backend='grid'`` (the default; compiled with numba) runs the whole K-means in one kernel
+  whose search visits rings of a grid of the centroids' query-side positions, stopping when the
+  ring is further away in that plane than the best 4D distance; ``'kdtree'`` uses scipy's
+  k-d tree (the fallback without numba); faiss' exhaustive ``IndexFlatL2`` (``'faiss'``) is
+  kept as an option;
 - the previous dense iteration's centroids can warm-start the next one (``init_centroids``).
 
 The subsample is uniform, so the representatives cover the image as the full set does (tested by
@@ -39,7 +43,12 @@ from typing import Optional
 import numpy as np
 from scipy.spatial import cKDTree
 
-BACKENDS = ('kdtree', 'faiss')
+try:
+    from . import _kernels
+except ImportError:  # numba is optional: 'grid' then falls back to 'kdtree'
+    _kernels = None
+
+BACKENDS = ('grid', 'kdtree', 'faiss')
 
 
 @dataclass
@@ -73,7 +82,7 @@ def _nearest(points: np.ndarray, centroids: np.ndarray, backend: str) -> np.ndar
 
 def condense(query_uv: np.ndarray, rendered_uv: np.ndarray, k: int = 1024, iters: int = 5,
              init_centroids: Optional[np.ndarray] = None, points_per_centroid: int = 4,
-             backend: str = 'kdtree', seed: int = 0) -> CondenseResult:
+             backend: str = 'grid', seed: int = 0) -> CondenseResult:
     """
     Pick at most ``k`` representative matches by K-means on ``(query uv, rendered uv)``.
 
@@ -85,7 +94,9 @@ def condense(query_uv: np.ndarray, rendered_uv: np.ndarray, k: int = 1024, iters
         random training matches when None or of another shape
     :param points_per_centroid: training subsample size per cluster (all matches when the set
         is smaller than ``points_per_centroid * k``)
-    :param backend: nearest-centroid search, ``'kdtree'`` (scipy) or ``'faiss'`` (IndexFlatL2)
+    :param backend: nearest-centroid search, ``'grid'`` (compiled; ``'kdtree'`` without
+        numba), ``'kdtree'`` (scipy) or ``'faiss'`` (IndexFlatL2); all exact, so they differ
+        only where a point is equally far from two centroids
     :param seed: seed of the subsample and of the random initialisation
     :return: sorted unique indices of the representatives and the centroids; with ``N <= k``
         every match is its own representative
@@ -112,13 +123,19 @@ def condense(query_uv: np.ndarray, rendered_uv: np.ndarray, k: int = 1024, iters
         c = np.array(init_centroids, dtype=np.float64)
     else:
         c = xt[rng.choice(n_train, k, replace=False)].copy()
-    for _ in range(iters):
+    if backend == 'grid' and _kernels is None:
+        backend = 'kdtree'
+    if backend == 'grid':
+        a = np.empty(n_train, dtype=np.int64)
+        _kernels.kmeans_grid(np.ascontiguousarray(xt), c, int(iters), a)
+    else:
+        for _ in range(iters):
+            a = _nearest(xt, c, backend)
+            cnt = np.bincount(a, minlength=k)
+            sums = np.stack([np.bincount(a, xt[:, j], minlength=k) for j in range(4)], axis=1)
+            filled = cnt > 0
+            c[filled] = sums[filled] / cnt[filled, None]
         a = _nearest(xt, c, backend)
-        cnt = np.bincount(a, minlength=k)
-        sums = np.stack([np.bincount(a, xt[:, j], minlength=k) for j in range(4)], axis=1)
-        filled = cnt > 0
-        c[filled] = sums[filled] / cnt[filled, None]
-    a = _nearest(xt, c, backend)
     d2 = ((xt - c[a]) ** 2).sum(axis=1)   # exact (faiss' float32 expansion is not)
     # Per cluster, the training match nearest to the centroid: sort by (cluster, distance).
     order = np.lexsort((d2, a))

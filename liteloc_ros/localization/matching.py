@@ -40,6 +40,11 @@ import torch.nn.functional as F
 from ..camera import Camera
 from ..geometry import invert_pose
 
+try:
+    from . import _kernels
+except ImportError:  # numba is optional: the torch implementations below serve without it
+    _kernels = None
+
 
 @dataclass
 class SparseMatches:
@@ -101,7 +106,7 @@ def _check_map(name: str, x: Tensor) -> None:
 
 
 def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: float = 0.0,
-                 ratio: float = 1.0) -> SparseMatches:
+                 ratio: float = 1.0, chunk: int = 256) -> SparseMatches:
     """
     Cosine top-1 landmark for every query descriptor.
 
@@ -110,6 +115,8 @@ def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: floa
     :param min_similarity: matches below this cosine similarity are dropped
     :param ratio: keep a match only when ``d1 < ratio * d2`` for the L2 distances of the best
         and the second best landmark (1.0 disables the test)
+    :param chunk: query rows per block of the similarity matrix (blocks that stay in cache
+        were 2.5x faster on CPU than one ``K x L`` product)
     :return: the matches, in query order
     """
     if query_desc.dim() != 2 or landmark_desc.dim() != 2 or \
@@ -119,13 +126,20 @@ def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: floa
     empty = torch.zeros(0, dtype=torch.long, device=query_desc.device)
     if query_desc.shape[0] == 0 or landmark_desc.shape[0] == 0:
         return SparseMatches(empty, empty, torch.zeros(0, device=query_desc.device))
-    sim = query_desc @ landmark_desc.T
     k = 2 if (ratio < 1.0 and landmark_desc.shape[0] > 1) else 1
-    if k == 1:
-        best, arg = sim.max(dim=1)
-        top, idx = best[:, None], arg[:, None]
-    else:
-        top, idx = torch.topk(sim, k, dim=1)
+    lt = landmark_desc.T.contiguous()
+    tops, idxs = [], []
+    for a in range(0, query_desc.shape[0], chunk):
+        sim = query_desc[a:a + chunk] @ lt
+        if k == 1:
+            best, arg = sim.max(dim=1)
+            tops.append(best[:, None])
+            idxs.append(arg[:, None])
+        else:
+            t, i = torch.topk(sim, k, dim=1)
+            tops.append(t)
+            idxs.append(i)
+    top, idx = torch.cat(tops), torch.cat(idxs)
     keep = top[:, 0] >= min_similarity
     if k == 2:
         d = torch.sqrt(torch.clamp(2.0 - 2.0 * top, min=0.0))
@@ -156,7 +170,7 @@ def sample_descriptors(desc: Tensor, uv: Tensor, stride: float) -> Tensor:
 
 def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tensor] = None,
                  temperature: float = 0.1, min_confidence: float = 0.0,
-                 chunk: int = 512) -> CoarseMatches:
+                 chunk: int = 128) -> CoarseMatches:
     """
     Dual-softmax mutual-nearest-neighbour matching of two coarse feature grids.
 
@@ -164,8 +178,11 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     correlation ``S`` of every query cell with every valid rendered cell. P is never formed:
     with ``Z_r, Z_c`` the row and column sums of ``exp(S / T)``, the best column of row i
     maximises ``S_ij / T - log(Z_c,j) / 2`` and the best row of column j maximises
-    ``S_ij / T - log(Z_r,i) / 2``. Rows are processed in chunks that stay in cache, and the
-    column maximum is checked by value, which avoids slow column-wise ``argmax`` on CPU.
+    ``S_ij / T - log(Z_r,i) / 2``; the column maximum is checked by value, which avoids slow
+    column-wise ``argmax`` on CPU. The correlation is computed in blocks of ``chunk`` rows,
+    twice (once for the sums, once for the maxima): a block stays in cache while it is used,
+    whereas the whole ``(h w)^2`` matrix is memory-bound (its writing and reading cost more
+    than the second product; measurements in ``docs/decisions/localization.md``).
 
     :param query: query feature grid [h, w, D]
     :param rendered: rendered feature grid of the same size [h, w, D]
@@ -193,22 +210,32 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     if cols.numel() == 0:
         return CoarseMatches(empty, empty, torch.zeros(0, device=q.device))
     r = r_all[cols].T.contiguous()                             # [D, Nr]
-    blocks = [q[a:a + chunk] @ r for a in range(0, q.shape[0], chunk)]
-    z_col = torch.zeros(r.shape[1], dtype=q.dtype, device=q.device)
-    z_row = []
-    for s in blocks:
-        e = torch.exp(s)
-        z_row.append(e.sum(1))
-        z_col += e.sum(0)
-    half_lr = 0.5 * torch.log(torch.cat(z_row))                # [Nq]
+    nq, nr = q.shape[0], r.shape[1]
+    blk_buf = q.new_empty(min(chunk, nq), nr)
+    tmp_buf = q.new_empty(min(chunk, nq), nr)
+    z_row = q.new_empty(nq)
+    z_col = q.new_zeros(nr)
+    for a in range(0, nq, chunk):
+        blk = blk_buf[:min(chunk, nq - a)]
+        torch.mm(q[a:a + chunk], r, out=blk)                   # S / T
+        blk.exp_()
+        z_row[a:a + chunk] = blk.sum(1)
+        z_col += blk.sum(0)
+    half_lr = 0.5 * torch.log(z_row)                           # [Nq]
     half_lc = 0.5 * torch.log(z_col)                           # [Nr]
     col_max = torch.full_like(half_lc, -float('inf'))
     best_col, best_val = [], []
-    for a, s in zip(range(0, q.shape[0], chunk), blocks):
-        val, idx = torch.max(s - half_lc[None], dim=1)         # best column of each row
+    for a in range(0, nq, chunk):
+        blk = blk_buf[:min(chunk, nq - a)]
+        torch.mm(q[a:a + chunk], r, out=blk)
+        t = tmp_buf[:blk.shape[0]]
+        torch.sub(blk, half_lc, out=t)
+        idx = torch.argmax(t, dim=1)                           # best column of each row
         best_col.append(idx)
-        best_val.append(val + half_lc[idx] - half_lr[a:a + chunk])
-        col_max = torch.maximum(col_max, torch.amax(s - half_lr[a:a + chunk, None], dim=0))
+        # S/T - lr/2 there, the same subtraction as the column pass below does
+        best_val.append(blk.gather(1, idx[:, None])[:, 0] - half_lr[a:a + chunk])
+        blk.sub_(half_lr[a:a + chunk, None])
+        torch.maximum(col_max, torch.amax(blk, dim=0), out=col_max)
     best_col = torch.cat(best_col)
     best_val = torch.cat(best_val)                             # S/T - lr/2 at the best column
     mutual = best_val >= col_max[best_col]
@@ -234,11 +261,13 @@ def coarse_match_local(query: Tensor, rendered: Tensor, rendered_valid: Optional
     """
     Dual-softmax MNN restricted to rendered cells within ``radius`` cells of the query cell.
 
-    For a rendered view already close to the query pose (a later dense iteration) the true
-    match lies within a few cells, and the all-vs-all correlation of :func:`coarse_match`
-    (``(h w)^2`` entries) shrinks to ``h w (2 r + 1)^2``. Both softmaxes run over the local
-    neighbourhoods (a query cell's candidates, and the query cells that see a rendered cell),
-    so the probabilities are larger than the all-vs-all ones for the same features.
+    For a rendered view already close to the query pose (a later dense iteration, or tracking
+    from a predicted pose) the true match lies within a few cells, and the all-vs-all
+    correlation of :func:`coarse_match` (``(h w)^2`` entries) shrinks to ``h w (2 r + 1)^2``.
+    Both softmaxes run over the local neighbourhoods (a query cell's candidates, and the query
+    cells that see a rendered cell), so the probabilities are larger than the all-vs-all ones
+    for the same features. On CPU a compiled kernel computes it (numba, when installed), else
+    torch; both give the same matches up to float round-off at near-ties.
 
     :param query: query feature grid [h, w, D]
     :param rendered: rendered feature grid of the same size [h, w, D]
@@ -254,6 +283,43 @@ def coarse_match_local(query: Tensor, rendered: Tensor, rendered_valid: Optional
         raise ValueError(f'grids differ: {tuple(query.shape)} vs {tuple(rendered.shape)}')
     if temperature <= 0 or radius < 0:
         raise ValueError(f'invalid temperature {temperature} or radius {radius}')
+    if _kernels is not None and query.device.type == 'cpu':
+        return _coarse_match_local_numba(query, rendered, rendered_valid, int(radius),
+                                         temperature, min_confidence)
+    return _coarse_match_local_torch(query, rendered, rendered_valid, int(radius),
+                                     temperature, min_confidence)
+
+
+def _np32(x: Tensor) -> np.ndarray:
+    """Contiguous float32 numpy view (or copy) of a CPU tensor."""
+    return x.detach().to(torch.float32).contiguous().numpy()
+
+
+def _coarse_match_local_numba(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tensor],
+                              radius: int, temperature: float,
+                              min_confidence: float) -> CoarseMatches:
+    """:func:`coarse_match_local` with the compiled kernels of :mod:`._kernels`."""
+    h, w, D = query.shape
+    n = 2 * radius + 1
+    valid = np.ones(h * w, dtype=np.bool_) if rendered_valid is None else \
+        rendered_valid.reshape(-1).bool().contiguous().numpy()
+    s = np.empty((n * n, h * w), dtype=np.float32)
+    _kernels.local_scores(_np32(query).reshape(-1, D), _np32(rendered).reshape(-1, D), valid,
+                          h, w, radius, np.float32(temperature), s)
+    out_r = np.zeros(h * w, dtype=np.int64)
+    out_conf = np.zeros(h * w, dtype=np.float64)
+    keep = np.zeros(h * w, dtype=np.bool_)
+    _kernels.local_mnn(s, h, w, radius, float(min_confidence), out_r, out_conf, keep)
+    qi = np.flatnonzero(keep)
+    dev = query.device
+    return CoarseMatches(torch.from_numpy(qi).to(dev), torch.from_numpy(out_r[qi]).to(dev),
+                         torch.from_numpy(out_conf[qi].astype(np.float32)).to(dev))
+
+
+def _coarse_match_local_torch(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tensor],
+                              radius: int, temperature: float,
+                              min_confidence: float) -> CoarseMatches:
+    """:func:`coarse_match_local` in torch (any device; the reference of the kernels)."""
     h, w, _ = query.shape
     ninf = -float('inf')
     valid = torch.ones(h, w, dtype=torch.bool, device=query.device) \
@@ -329,7 +395,10 @@ def downsample_map(fine: Tensor, height: int, width: int) -> Tensor:
     if (H, W) == (height, width):
         return fine
     if H % height == 0 and W % width == 0:
-        x = fine.reshape(height, H // height, width, W // width, D).mean(dim=(1, 3))
+        # block sums, rows then columns (the normalisation makes sums and means the same);
+        # 10x faster on CPU than one mean over the two block axes
+        x = fine.reshape(height, H // height, W, D).sum(1)
+        x = x.reshape(height, width, W // width, D).sum(2)
     else:
         x = F.adaptive_avg_pool2d(fine.permute(2, 0, 1)[None].contiguous(),
                                   (height, width))[0].permute(1, 2, 0)
@@ -389,6 +458,52 @@ def fine_match(query_fine: Tensor, rendered_fine: Tensor, coarse: CoarseMatches,
     s = int(window)
     if s <= 0 or H % s or W % s:
         raise ValueError(f'window {window} does not divide the fine map {H}x{W}')
+    if _kernels is not None and query_fine.device.type == 'cpu':
+        return _fine_match_numba(query_fine, rendered_fine, coarse, s, temperature,
+                                 min_confidence, rendered_valid, subpixel)
+    return _fine_match_torch(query_fine, rendered_fine, coarse, s, temperature, min_confidence,
+                             rendered_valid, subpixel, chunk)
+
+
+def _pixels_to_uv(pix: Tensor, W: int) -> Tensor:
+    """Pixel-centre coordinates ``[M, 2]`` of flat pixel indices of a map ``W`` wide."""
+    r = torch.div(pix, W, rounding_mode='floor')
+    return torch.stack([(pix - r * W).float() + 0.5, r.float() + 0.5], dim=1)
+
+
+def _fine_match_numba(query_fine: Tensor, rendered_fine: Tensor, coarse: CoarseMatches, s: int,
+                      temperature: float, min_confidence: float,
+                      rendered_valid: Optional[Tensor], subpixel: bool) -> DenseMatches:
+    """:func:`fine_match` with the compiled kernel of :mod:`._kernels`."""
+    H, W, D = query_fine.shape
+    m = len(coarse)
+    rv = np.ones(H * W, dtype=np.bool_) if rendered_valid is None else \
+        rendered_valid.reshape(-1).bool().contiguous().numpy()
+    keep = np.zeros((m, s * s), dtype=np.bool_)
+    rpix = np.zeros((m, s * s), dtype=np.int64)
+    conf = np.zeros((m, s * s), dtype=np.float64)
+    off = np.zeros((m, s * s, 2), dtype=np.float32)
+    _kernels.fine_windows(_np32(query_fine).reshape(-1, D), _np32(rendered_fine).reshape(-1, D),
+                          rv, coarse.query_idx.cpu().numpy().astype(np.int64),
+                          coarse.rendered_idx.cpu().numpy().astype(np.int64), W // s, s,
+                          1 if subpixel else 0, np.float32(1.0 / temperature),
+                          float(min_confidence), bool(subpixel), keep, rpix, conf, off)
+    mi, a = np.nonzero(keep)
+    w = W // s
+    qc = coarse.query_idx.cpu().numpy()[mi]
+    qpix = ((qc // w) * s + a // s) * W + (qc % w) * s + a % s
+    dev = query_fine.device
+    r_uv = _pixels_to_uv(torch.from_numpy(rpix[mi, a]), W) + torch.from_numpy(off[mi, a])
+    return DenseMatches(_pixels_to_uv(torch.from_numpy(qpix), W).to(dev), r_uv.to(dev),
+                        torch.from_numpy(conf[mi, a].astype(np.float32)).to(dev))
+
+
+def _fine_match_torch(query_fine: Tensor, rendered_fine: Tensor, coarse: CoarseMatches, s: int,
+                      temperature: float, min_confidence: float,
+                      rendered_valid: Optional[Tensor], subpixel: bool,
+                      chunk: int) -> DenseMatches:
+    """:func:`fine_match` in torch (any device; the reference of the kernel)."""
+    H, W, D = query_fine.shape
     w = W // s
     qf = query_fine.reshape(-1, D)
     rf = rendered_fine.reshape(-1, D)
@@ -427,15 +542,10 @@ def fine_match(query_fine: Tensor, rendered_fine: Tensor, coarse: CoarseMatches,
         z = query_fine.new_zeros(0, 2)
         return DenseMatches(z, z.clone(), query_fine.new_zeros(0))
     qpix, rpix = torch.cat(out_q), torch.cat(out_r)
-
-    def to_uv(pix: Tensor) -> Tensor:
-        r = torch.div(pix, W, rounding_mode='floor')
-        return torch.stack([(pix - r * W).float() + 0.5, r.float() + 0.5], dim=1)
-
-    r_uv = to_uv(rpix)
+    r_uv = _pixels_to_uv(rpix, W)
     if subpixel:
         r_uv = r_uv + torch.cat(out_off)
-    return DenseMatches(to_uv(qpix), r_uv, torch.cat(out_c))
+    return DenseMatches(_pixels_to_uv(qpix, W), r_uv, torch.cat(out_c))
 
 
 def _subpixel_offsets(sim: Tensor, pix: Tensor, e: Tensor, n: int) -> Tensor:
