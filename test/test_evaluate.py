@@ -16,6 +16,7 @@
 
 import json
 import math
+from types import SimpleNamespace
 
 from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
@@ -44,15 +45,18 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
     rc = evaluate.cli(['--map', 'm.liteloc', '--dataset', 'd', '--format', 'colmap',
                        '--split', 'train', '--out', str(tmp_path / 'r.json'),
                        '--dense-iters', '2', '--no-condense', '--plots', str(tmp_path / 'p'),
-                       '--limit', '3', '--device', 'cpu', '--threads', '1'])
+                       '--limit', '3', '--device', 'cpu', '--threads', '1', '--tracking',
+                       '--fps', '15'])
     assert rc == 0
     assert str(seen['map_path']) == 'm.liteloc' and str(seen['dataset']) == 'd'
     assert seen['dataset_format'] == 'colmap' and seen['split'] == 'train'
     assert seen['out'] == tmp_path / 'r.json' and seen['plots'] == tmp_path / 'p'
     assert seen['dense_iters'] == 2 and seen['condense'] is False and seen['limit'] == 3
     assert seen['config'].device == 'cpu'
+    assert seen['tracking'] is True and seen['fps'] == 15.0
     evaluate.cli(['--map', 'm', '--dataset', 'd'])
     assert seen['condense'] is True and seen['dense_iters'] is None and seen['limit'] is None
+    assert seen['tracking'] is False and seen['fps'] == 30.0
     assert seen['dataset_format'] == 'auto' and seen['split'] == 'test' and seen['out'] is None
 
 
@@ -101,3 +105,12 @@ def test_main_writes_json_and_plots(monkeypatch, tmp_path):
     assert q[0]['t_err_cm'] == pytest.approx(1.0, abs=1e-6)
     for name in ('error_cdf.png', 'trajectory.png'):
         assert (tmp_path / 'plots' / name).read_bytes()[:4] == b'\x89PNG'
+
+
+def test_frame_stamps_for_tracking():
+    frames = [SimpleNamespace(name=n) for n in ('seq-03/frame-000000', 'seq-03/frame-000010',
+                                                'seq-04/frame-000000', 'img_7.png', 'x')]
+    stamps = evaluate.frame_stamps(frames, fps=10.0)
+    assert stamps == [('seq-03', 0.0), ('seq-03', 1.0), ('seq-04', 0.0), ('', 0.7), ('', 0.4)]
+    with pytest.raises(ValueError):
+        evaluate.frame_stamps(frames, fps=0.0)

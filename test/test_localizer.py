@@ -25,7 +25,7 @@ from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
 from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, Localizer,
-                                      LocalizerConfig, PriorConf, with_overrides)
+                                      LocalizerConfig, PriorConf, Tracker, with_overrides)
 from liteloc_ros.localization.localizer import TIME_KEYS, validate_pose
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.networks.detector import SceneDetector
@@ -67,7 +67,9 @@ def test_config_validation():
                         ('dense.condense.k', 0), ('dense.render_downsample', 3),
                         ('sparse.threshold_px', 0.0), ('dense.min_alpha', 1.5),
                         ('dense.condense.backend', 'sklearn'), ('sparse.top_k', 2.5),
-                        ('sparse.ratio', 0.0), ('dense.coarse.temperature', -0.1)):
+                        ('sparse.ratio', 0.0), ('dense.coarse.temperature', -0.1),
+                        ('dense.stop_step_m', -0.001), ('dense.coarse.first_radius', -1),
+                        ('dense.min_inlier_ratio_local', 1.0)):
         with pytest.raises(ValueError, match=re.escape(path)):
             with_overrides(LocalizerConfig(), {path: value})
     # sub-configs validate themselves, also when built directly
@@ -83,6 +85,14 @@ def test_config_validation():
         get_conf('fastest')
     with pytest.raises(FrozenInstanceError):
         LocalizerConfig().dense.iters = 2
+
+
+def test_fixed4_preset_runs_every_iteration_all_vs_all():
+    d = get_conf('fixed4').dense
+    assert d.iters == 4 and d.stop_step_m == 0 and d.stop_step_deg == 0
+    assert not d.stop_no_gain and d.coarse.first_radius == 0
+    d = LocalizerConfig().dense
+    assert d.iters == 4 and d.stop_step_m > 0 and d.stop_no_gain and d.coarse.first_radius > 0
 
 
 def test_config_overrides_rebuild_only_their_path():
@@ -129,14 +139,24 @@ def test_noise_image_fails_cleanly(random_localizer):
     assert set(res.times) == set(TIME_KEYS) and res.times['total'] > 0
 
 
-def test_prior_always_without_agreement_fails(random_map):
-    loc = Localizer(random_map, LocalizerConfig(prior=PriorConf(mode='always'),
-                                                dense=DenseConf(iters=1)))
+@pytest.mark.parametrize('first_radius', [0, 2, 4, 8])
+def test_prior_always_without_agreement_fails(random_map, first_radius):
+    # a local search around any pose finds a consistent-looking quarter of inliers even on
+    # this random map; dense.min_inlier_ratio_local and the all-vs-all retry refuse it
+    loc = Localizer(random_map, with_overrides(LocalizerConfig(), {
+        'prior.mode': 'always', 'dense.iters': 2, 'dense.coarse.first_radius': first_radius}))
     rng = np.random.default_rng(2)
     img = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
     res = loc.localize(img, CAM, prior_T_cw=np.eye(4))
     assert not res.success and res.T_cw is None
     assert res.times['sparse_matching'] == 0.0 and res.times['render'] > 0
+    assert res.dense_iterations == (2 if first_radius else 1)   # local, then all-vs-all
+    # refine (tracking's step) does not retry all-vs-all: its caller relocalizes
+    q = loc.describe(img, CAM)
+    res = loc.refine(q, np.eye(4), first_radius=first_radius or None)
+    assert not res.success and 'rejected' in res.reason
+    with pytest.raises(ValueError):
+        loc.refine(q, np.eye(4), first_radius=-1)
 
 
 @pytest.fixture(scope='module')
@@ -163,6 +183,8 @@ def test_end_to_end_synthetic(synthetic_map):
         assert res.covariance.shape == (6, 6)
         assert np.all(np.linalg.eigvalsh(res.covariance) >= 0)
         assert all(res.times[k] > 0 for k in ('descriptors', 'render', 'dense_pnp', 'total'))
+        assert res.mode == 'single_shot' and res.fallback_reason == ''
+        assert 1 <= res.dense_iterations <= 4 and res.scene_depth_m > 0
     t_cm, r_deg = np.median(errors, axis=0)
     print('synthetic errors (cm, deg):', np.round(errors, 3).tolist())
     assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG, errors
@@ -190,3 +212,38 @@ def test_other_scene_fails_on_synthetic_map(synthetic_map):
     for img in photos + [noise]:
         res = loc.localize(img, CAM)
         assert not res.success and res.T_cw is None and res.reason
+
+
+@pytest.mark.slow
+def test_describe_then_localize_features_equals_localize(synthetic_map):
+    path, scene = synthetic_map
+    loc = Localizer(path, LocalizerConfig())
+    fr = load_dataset(scene).split('test')[1]
+    image = read_image(fr.image_path)
+    a = loc.localize(image, fr.camera)
+    b = loc.localize_features(loc.describe(image, fr.camera))
+    assert a.success and b.success and np.allclose(a.T_cw, b.T_cw)
+    assert b.times['descriptors'] > 0 and b.times['total'] >= b.times['descriptors']
+    # fixed 4 iterations run all 4; the adaptive default stops when a step is negligible
+    c = Localizer(path, get_conf('fixed4')).localize(image, fr.camera)
+    assert c.success and c.dense_iterations == 4 and a.dense_iterations <= 4
+
+
+@pytest.mark.slow
+def test_tracking_the_mapping_sequence(synthetic_map):
+    path, scene = synthetic_map
+    loc = Localizer(path, LocalizerConfig())
+    frames = load_dataset(scene).split('train')[:8]
+    tracker = Tracker(loc)
+    modes, errors = [], []
+    for i, fr in enumerate(frames):
+        res = tracker.step(read_image(fr.image_path), fr.camera, 0.2 * i)
+        assert res.success, res.reason
+        modes.append(res.mode)
+        errors.append(pose_error(res.T_cw, fr.T_cw))
+        if res.mode == 'tracking':
+            assert res.times['sparse_matching'] == 0.0 and res.source == 'prior'
+    print('tracking modes', modes, 'errors (cm, deg)', np.round(errors, 3).tolist())
+    assert modes[0] == 'single_shot' and modes[1:].count('tracking') >= 5
+    t_cm, r_deg = np.median(errors, axis=0)
+    assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG, errors

@@ -17,13 +17,18 @@ Settings of :class:`liteloc_ros.localization.localizer.Localizer`, nested by pip
 
 :class:`LocalizerConfig` holds one sub-config per stage: ``sparse`` (keypoints to landmarks,
 coarse pose), ``dense`` (render, ``coarse`` / ``fine`` matching, lifting, ``condense``, PnP
-and acceptance of each refinement iteration), ``prior`` (use of a prior pose) and ``pnp``
-(the RANSAC shared by both PnP stages). Every sub-config validates itself on construction;
-they are frozen, so change them with :func:`dataclasses.replace` or :func:`with_overrides`.
+and acceptance of each refinement iteration), ``prior`` (use of a prior pose), ``pnp``
+(the RANSAC shared by both PnP stages) and ``tracking`` (frame-to-frame tracking,
+:class:`liteloc_ros.localization.tracking.Tracker`). Every sub-config validates itself on
+construction; they are frozen, so change them with :func:`dataclasses.replace` or
+:func:`with_overrides`.
 
 Pixel thresholds are given for a :data:`REFERENCE_LONG_SIDE` long side and scale with the
-working image. Presets (:data:`confs`, :func:`get_conf`): ``'default'``, the defaults below.
-Why the defaults are what they are: ``docs/decisions/localization.md``.
+working image. Presets (:data:`confs`, :func:`get_conf`): ``'default'``, the defaults below
+(dense iterations stop adaptively, at most 4; the first one searches near the sparse pose);
+``'fixed4'``, always 4 dense iterations, the first one all-vs-all (the default before
+adaptive stopping, STDLoc's 7-Scenes setting). Why the defaults are what they
+are: ``docs/decisions/localization.md``.
 """
 
 from dataclasses import dataclass, field, fields, is_dataclass, replace
@@ -34,6 +39,7 @@ import numpy as np
 from .condense import BACKENDS as CONDENSE_BACKENDS
 
 PRIOR_MODES = ('auto', 'always', 'never')
+MOTION_MODELS = ('constant_velocity', 'static')
 RENDER_DOWNSAMPLES = (1, 2, 4, 8)
 #: Pixel thresholds of :class:`LocalizerConfig` are for this long side.
 REFERENCE_LONG_SIDE = 640.0
@@ -62,6 +68,13 @@ def _check_unit(conf: Any, names: Iterable[str]) -> None:
         v = getattr(conf, name)
         if not 0.0 <= v < 1.0:
             raise ValueError(f'{_label(conf, name)} must be in [0, 1), got {v!r}')
+
+
+def _check_non_negative(conf: Any, names: Iterable[str]) -> None:
+    for name in names:
+        v = getattr(conf, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f'{_label(conf, name)} must be >= 0, got {v!r}')
 
 
 def _check_choice(conf: Any, name: str, choices: tuple) -> None:
@@ -123,6 +136,11 @@ class CoarseConf:
     :param radius: 0: all-vs-all matching in every dense iteration (STDLoc); R > 0: after the
         first kept iteration, search only within R cells of each query cell
         (:func:`liteloc_ros.localization.matching.coarse_match_local`), a CPU saving
+    :param first_radius: search radius of the first iteration around the sparse pose (or
+        the prior); 0: all-vs-all (STDLoc). A local first iteration must also reach
+        ``dense.min_inlier_ratio_local``; one that is not kept is run again all-vs-all, so a
+        coarse pose that is further off costs time, not the query. (In tracking the radius
+        comes from the predicted motion instead: :class:`TrackingConf`.)
     """
 
     _PATH: ClassVar[str] = 'dense.coarse'
@@ -130,9 +148,10 @@ class CoarseConf:
     temperature: float = 0.1
     min_confidence: float = 0.0
     radius: int = 2
+    first_radius: int = 4
 
     def __post_init__(self) -> None:
-        _check_ints(self, {'radius': 0})
+        _check_ints(self, {'radius': 0, 'first_radius': 0})
         _check_positive(self, ('temperature',))
         _check_unit(self, ('min_confidence',))
 
@@ -182,7 +201,7 @@ class CondenseConf:
     k: int = 1024
     kmeans_iters: int = 5
     points_per_centroid: int = 4
-    backend: str = 'kdtree'
+    backend: str = 'grid'
     warm_start: bool = True
 
     def __post_init__(self) -> None:
@@ -196,9 +215,11 @@ class DenseConf:
     Dense refinement: ``iters`` times render, match, lift, condense, PnP, accept.
 
     An iteration is kept only when its PnP is consistent (enough inliers and inlier ratio, a
-    bounded step); otherwise the stage stops.
+    bounded step); otherwise the stage stops. It also stops early (adaptive iterations) after a
+    kept iteration that moved the pose by less than both ``stop_step_m`` and
+    ``stop_step_deg``, or, with ``stop_no_gain``, that did not raise the best inlier ratio.
 
-    :param iters: refinement iterations (0: sparse stage only)
+    :param iters: most refinement iterations, the cap (0: sparse stage only)
     :param render_downsample: render at ``1 / render_downsample`` of the working resolution
         (1, 2, 4 or 8); 4 is as accurate as 2 or 1 at about half the time of 2
     :param min_alpha: rendered pixels with a lower accumulated opacity are not matched
@@ -210,12 +231,21 @@ class DenseConf:
     :param threshold_px: RANSAC threshold of the PnP (pixels at 640 px)
     :param min_inliers: fewest inliers (and fewest lifted matches) for an iteration to be kept
     :param min_inlier_ratio: fewest inliers as a fraction of the PnP input
+    :param min_inlier_ratio_local: fewest inliers as a fraction of the PnP input for a first
+        iteration that matched locally (``coarse.first_radius``, tracking): a local search
+        around any pose finds a consistent-looking quarter of inliers even on a random map,
+        whereas all-vs-all matching does not
     :param max_step_m: largest camera-centre move an iteration may make (metres)
     :param max_step_deg: largest rotation an iteration may make (degrees)
     :param keep_best: return the kept iteration with the highest inlier ratio instead of the
         last one (later iterations can drift on an imperfect map)
     :param require: with ``iters > 0``, fail when no iteration is kept (the dense stage then
         verifies the sparse pose; a wrong sparse pose rarely survives)
+    :param stop_step_m: stop after a kept iteration whose camera-centre step is below this
+        and whose rotation step is below ``stop_step_deg`` (0 with 0: always run ``iters``)
+    :param stop_step_deg: see ``stop_step_m`` (degrees)
+    :param stop_no_gain: stop after a kept iteration whose PnP inlier ratio is not above the
+        best one so far
     """
 
     _PATH: ClassVar[str] = 'dense'
@@ -230,10 +260,14 @@ class DenseConf:
     threshold_px: float = 8.0
     min_inliers: int = 50
     min_inlier_ratio: float = 0.1
+    min_inlier_ratio_local: float = 0.5
     max_step_m: float = 1.0
     max_step_deg: float = 20.0
     keep_best: bool = True
     require: bool = True
+    stop_step_m: float = 0.001
+    stop_step_deg: float = 0.05
+    stop_no_gain: bool = True
 
     def __post_init__(self) -> None:
         _check_types(self, {'coarse': CoarseConf, 'fine': FineConf, 'condense': CondenseConf})
@@ -241,7 +275,8 @@ class DenseConf:
         _check_ints(self, {'min_inliers': 4, 'iters': 0})
         _check_positive(self, ('threshold_px', 'depth_max_rel_spread', 'max_step_m',
                                'max_step_deg'))
-        _check_unit(self, ('min_alpha', 'min_inlier_ratio'))
+        _check_unit(self, ('min_alpha', 'min_inlier_ratio', 'min_inlier_ratio_local'))
+        _check_non_negative(self, ('stop_step_m', 'stop_step_deg'))
 
 
 @dataclass(frozen=True)
@@ -288,6 +323,63 @@ class PnPConf:
 
 
 @dataclass(frozen=True)
+class TrackingConf:
+    """
+    Frame-to-frame tracking (:class:`liteloc_ros.localization.tracking.Tracker`).
+
+    While tracking, the last good pose, extrapolated by the motion model, starts the dense
+    stage and the sparse stage is skipped. The first dense iteration searches only a window
+    around each query cell (:func:`liteloc_ros.localization.matching.coarse_match_local`)
+    whose radius comes from the predicted motion: ``motion_gain`` times the image motion of the
+    predicted step (pixels, at the median depth of the last pose's inliers) plus
+    ``margin_px``, in coarse cells, clamped to ``[min_radius, max_radius]``. Without a known
+    velocity (the frame after a relocalization) the radius is ``initial_radius``. A frame
+    relocalizes with the full single-shot pipeline when there is no pose to track, the last
+    one is older than ``max_gap_s``, the dense stage is rejected, its inliers are fewer than
+    ``min_inliers``, or the tracked pose is more than ``max_jump_m`` / ``max_jump_deg`` from
+    the prediction.
+
+    :param motion_model: 'constant_velocity' (extrapolate the last inter-frame motion over the
+        time step) or 'static' (the last pose)
+    :param max_gap_s: relocalize when the last good pose is older than this (seconds)
+    :param dense_iters: most dense iterations while tracking (0: ``dense.iters``)
+    :param motion_gain: radius per pixel of predicted image motion
+    :param margin_px: radius added to the predicted motion (pixels at 640 px)
+    :param min_radius: smallest search radius (coarse cells)
+    :param max_radius: largest search radius (coarse cells)
+    :param initial_radius: search radius when no velocity is known (coarse cells; 0: the first
+        iteration matches all-vs-all)
+    :param min_inliers: fewest dense inliers of a tracked pose
+    :param max_jump_m: largest camera-centre distance of a tracked pose from the prediction
+    :param max_jump_deg: largest rotation of a tracked pose from the prediction (degrees)
+    """
+
+    _PATH: ClassVar[str] = 'tracking'
+
+    motion_model: str = 'constant_velocity'
+    max_gap_s: float = 1.0
+    dense_iters: int = 0
+    motion_gain: float = 1.0
+    margin_px: float = 16.0
+    min_radius: int = 2
+    max_radius: int = 8
+    initial_radius: int = 8
+    min_inliers: int = 100
+    max_jump_m: float = 0.3
+    max_jump_deg: float = 15.0
+
+    def __post_init__(self) -> None:
+        _check_choice(self, 'motion_model', MOTION_MODELS)
+        _check_ints(self, {'dense_iters': 0, 'min_radius': 1, 'max_radius': 1,
+                           'initial_radius': 0, 'min_inliers': 4})
+        _check_positive(self, ('max_gap_s', 'max_jump_m', 'max_jump_deg'))
+        _check_non_negative(self, ('motion_gain', 'margin_px'))
+        if self.max_radius < self.min_radius:
+            raise ValueError(f'{self._PATH}.max_radius ({self.max_radius}) is below '
+                             f'{self._PATH}.min_radius ({self.min_radius})')
+
+
+@dataclass(frozen=True)
 class LocalizerConfig:
     """
     Options of :class:`liteloc_ros.localization.localizer.Localizer`; validated on construction.
@@ -299,7 +391,12 @@ class LocalizerConfig:
     :param dense: dense refinement
     :param prior: use of a prior pose
     :param pnp: PnP-RANSAC of both stages
+    :param tracking: frame-to-frame tracking (used by
+        :class:`liteloc_ros.localization.tracking.Tracker`, not by :meth:`Localizer.localize`)
     :param pose_min_sigma_px: floor of the residual standard deviation of the covariance (px)
+    :param reuse_freed_memory: let the localizer make glibc keep freed memory for reuse,
+        process-wide (:func:`liteloc_ros.localization.localizer.reuse_freed_memory`): page
+        faults of per-query buffers otherwise cost about 10 ms per render
     """
 
     _PATH: ClassVar[str] = ''
@@ -311,11 +408,13 @@ class LocalizerConfig:
     dense: DenseConf = field(default_factory=DenseConf)
     prior: PriorConf = field(default_factory=PriorConf)
     pnp: PnPConf = field(default_factory=PnPConf)
+    tracking: TrackingConf = field(default_factory=TrackingConf)
     pose_min_sigma_px: float = 0.3
+    reuse_freed_memory: bool = True
 
     def __post_init__(self) -> None:
         _check_types(self, {'sparse': SparseConf, 'dense': DenseConf, 'prior': PriorConf,
-                            'pnp': PnPConf})
+                            'pnp': PnPConf, 'tracking': TrackingConf})
         _check_positive(self, ('pose_min_sigma_px',))
 
 
@@ -372,8 +471,15 @@ def _default() -> LocalizerConfig:
     return LocalizerConfig()
 
 
+def _fixed4() -> LocalizerConfig:
+    return with_overrides(LocalizerConfig(), {'dense.iters': 4, 'dense.stop_step_m': 0.0,
+                                              'dense.stop_step_deg': 0.0,
+                                              'dense.stop_no_gain': False,
+                                              'dense.coarse.first_radius': 0})
+
+
 #: Named presets: name -> factory of a fresh :class:`LocalizerConfig`.
-confs: Dict[str, Callable[[], LocalizerConfig]] = {'default': _default}
+confs: Dict[str, Callable[[], LocalizerConfig]] = {'default': _default, 'fixed4': _fixed4}
 
 
 def get_conf(name: str) -> LocalizerConfig:

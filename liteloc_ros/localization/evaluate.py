@@ -21,10 +21,17 @@ localizer's counts and per-stage times. Summary: median errors and recalls at (5
 never a missing row), and median per-stage times. In the JSON output infinite errors are
 written as ``null``.
 
+``--tracking`` localizes the split in its order with a
+:class:`~liteloc_ros.localization.tracking.Tracker` (one track per sequence, i.e. per
+directory of the frame names), as a video: frames are stamped ``n / fps`` with ``n`` the frame
+number at the end of the frame name (7-Scenes' ``frame-000120``; else the frame's position in
+the split). Records then say whether each frame was tracked (``mode``) and why not
+(``fallback_reason``).
+
 Example::
 
     liteloc-eval --map maps/redkitchen.liteloc --dataset /data/7scenes/redkitchen \
-        --out results.json --plots plots/
+        --out results.json --plots plots/ [--tracking]
 """
 
 import argparse
@@ -34,8 +41,9 @@ import logging
 import math
 from pathlib import Path
 import platform
+import re
 import sys
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -44,6 +52,7 @@ from tqdm import tqdm
 from .config import LocalizerConfig, with_overrides
 from .localizer import Localizer, TIME_KEYS
 from .plots import error_cdf, trajectory_top_view
+from .tracking import Tracker
 from ..datasets import FORMATS, load_dataset, read_image
 from ..geometry import camera_center, pose_error, recall
 
@@ -56,19 +65,54 @@ def _finite_or_none(x: float) -> Optional[float]:
     return float(x) if math.isfinite(x) else None
 
 
-def evaluate_frames(localizer, frames: Sequence, progress: bool = True) -> List[Dict[str, Any]]:
+def frame_stamps(frames: Sequence, fps: float = 30.0) -> List[Tuple[str, float]]:
+    """
+    Sequence name and capture time of frames, for tracking them in order as a video.
+
+    :param frames: :class:`liteloc_ros.datasets.Frame` objects
+    :param fps: frame rate of the source video
+    :return: per frame ``(sequence, stamp_s)``: the sequence is the directory part of the
+        frame name; the stamp is the number at the end of the name over ``fps`` (7-Scenes'
+        ``seq-03/frame-000120`` -> 4 s), or the frame's position when a name has none
+    """
+    if not fps > 0:
+        raise ValueError(f'fps must be positive, got {fps}')
+    out = []
+    for i, fr in enumerate(frames):
+        seq, _, base = fr.name.rpartition('/')
+        m = re.search(r'(\d+)\D*$', base)
+        out.append((seq, (int(m.group(1)) if m else i) / fps))
+    return out
+
+
+def evaluate_frames(localizer, frames: Sequence, progress: bool = True, tracking: bool = False,
+                    fps: float = 30.0) -> List[Dict[str, Any]]:
     """
     Localize frames and measure their errors.
 
     :param localizer: a :class:`liteloc_ros.localization.localizer.Localizer`
     :param frames: :class:`liteloc_ros.datasets.Frame` objects with ground truth
     :param progress: show a tqdm bar
+    :param tracking: localize the frames in the given order with a
+        :class:`~liteloc_ros.localization.tracking.Tracker`, a new track per sequence
+        (:func:`frame_stamps`); otherwise every frame single-shot
+    :param fps: frame rate for the stamps of :func:`frame_stamps` (tracking only)
     :return: one record per frame (errors ``inf`` for failures)
     """
     records = []
-    for fr in tqdm(frames, desc='liteloc-eval', disable=not progress, unit='query'):
+    tracker = Tracker(localizer) if tracking else None
+    stamps = frame_stamps(frames, fps) if tracking else [('', 0.0)] * len(frames)
+    seq_now = None
+    for fr, (seq, stamp) in zip(tqdm(frames, desc='liteloc-eval', disable=not progress,
+                                     unit='query'), stamps):
         image = read_image(fr.image_path)
-        res = localizer.localize(image, fr.camera)
+        if tracker is None:
+            res = localizer.localize(image, fr.camera)
+        else:
+            if seq != seq_now:
+                tracker.reset()
+                seq_now = seq
+            res = tracker.step(image, fr.camera, stamp)
         if res.success:
             t_err, r_err = pose_error(res.T_cw, fr.T_cw)
         else:
@@ -78,7 +122,8 @@ def evaluate_frames(localizer, frames: Sequence, progress: bool = True) -> List[
             'source': res.source, 't_err_cm': t_err, 'r_err_deg': r_err,
             'sparse_inliers': res.sparse_inliers, 'dense_inliers': res.dense_inliers,
             'dense_matches': res.dense_matches, 'condensed_matches': res.condensed_matches,
-            'times': dict(res.times),
+            'dense_iterations': res.dense_iterations, 'mode': res.mode,
+            'fallback_reason': res.fallback_reason, 'times': dict(res.times),
             'T_cw': None if res.T_cw is None else np.asarray(res.T_cw).tolist(),
             'T_cw_gt': np.asarray(fr.T_cw).tolist(),
         })
@@ -108,6 +153,9 @@ def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
     times = {k: [r['times'].get(k, 0.0) for r in records] for k in TIME_KEYS}
     out['median_times_s'] = {k: float(np.median(v)) if v else 0.0 for k, v in times.items()}
     out['mean_times_s'] = {k: float(np.mean(v)) if v else 0.0 for k, v in times.items()}
+    out['mean_dense_iterations'] = float(np.mean([r.get('dense_iterations', 0)
+                                                  for r in records])) if n else 0.0
+    out['tracked'] = int(sum(r.get('mode') == 'tracking' for r in records))
     return out
 
 
@@ -139,7 +187,8 @@ def write_plots(records: Sequence[Dict[str, Any]], plot_dir: PathLike, title: st
 def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
          dataset_format: str = 'auto', split: str = 'test', dense_iters: Optional[int] = None,
          condense: bool = True, plots: Optional[PathLike] = None, limit: Optional[int] = None,
-         config: Optional[LocalizerConfig] = None, progress: bool = True) -> Dict[str, Any]:
+         config: Optional[LocalizerConfig] = None, progress: bool = True,
+         tracking: bool = False, fps: float = 30.0) -> Dict[str, Any]:
     """
     Evaluate a map on a dataset split.
 
@@ -155,6 +204,8 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
     :param limit: localize only the first ``limit`` queries
     :param config: base localizer configuration (defaults when None)
     :param progress: show a progress bar
+    :param tracking: localize the split in order with a tracker (:func:`evaluate_frames`)
+    :param fps: frame rate of the source video, for the tracker's stamps
     :return: the summary dictionary
     """
     cfg = config if config is not None else LocalizerConfig()
@@ -173,10 +224,10 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
     logger.info('evaluating %s on %d %s frames of %s (%s)', map_path, len(frames), split,
                 dataset, cfg)
     localizer = Localizer(map_path, cfg)
-    records = evaluate_frames(localizer, frames, progress=progress)
+    records = evaluate_frames(localizer, frames, progress=progress, tracking=tracking, fps=fps)
     summary = summarize(records)
     summary.update({'map': str(map_path), 'dataset': str(dataset), 'split': split,
-                    'format': ds.format})
+                    'format': ds.format, 'tracking': bool(tracking)})
     logger.info('median %.2f cm / %.3f deg, recall %s', summary['median_t_cm'] or math.inf,
                 summary['median_r_deg'] or math.inf, summary['recall'])
     if out is not None:
@@ -206,6 +257,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='dense iterations, dense.iters (default: the localizer default)')
     p.add_argument('--no-condense', action='store_true',
                    help='disable match condensing (dense.condense.enabled)')
+    p.add_argument('--tracking', action='store_true',
+                   help='localize the split in order with the frame-to-frame tracker')
+    p.add_argument('--fps', type=float, default=30.0,
+                   help='frame rate of the source video (tracking: frame stamps)')
     p.add_argument('--plots', type=Path, default=None, help='directory for PNG plots')
     p.add_argument('--limit', type=int, default=None, help='localize the first N queries')
     p.add_argument('--device', default='cpu', help="torch device ('cpu' or 'cuda')")
@@ -229,7 +284,8 @@ def cli(argv: Optional[Sequence[str]] = None) -> int:
     summary = main(args.map, args.dataset, out=args.out, dataset_format=args.format,
                    split=args.split, dense_iters=args.dense_iters, condense=not args.no_condense,
                    plots=args.plots, limit=args.limit,
-                   config=LocalizerConfig(device=args.device))
+                   config=LocalizerConfig(device=args.device), tracking=args.tracking,
+                   fps=args.fps)
     print(json.dumps(summary, indent=1))
     return 0
 

@@ -24,13 +24,19 @@ sub-config of :class:`~liteloc_ros.localization.config.LocalizerConfig` named in
 2. Sparse stage [``sparse``]: scene detector keypoints on the query descriptor map,
    descriptors sampled there, cosine top-1 against the map's landmarks, PnP-RANSAC -> coarse
    pose.
-3. Dense stage [``dense``], ``dense.iters`` times from the sparse pose (or the prior,
+3. Dense stage [``dense``], at most ``dense.iters`` times from the sparse pose (or the prior,
    [``prior``]): render features, depth and alpha at the current pose, coarse dual-softmax MNN
    on the 1/8 grids [``dense.coarse``], fine MNN in the windows under the coarse matches
    [``dense.fine``], rendered pixels lifted to 3D with the rendered depth, K-means condensing
-   [``dense.condense``], PnP-RANSAC, acceptance of the step.
+   [``dense.condense``], PnP-RANSAC, acceptance of the step; it stops early once a step is
+   negligible or no longer gains inliers.
 4. Covariance of the final pose from its inliers
    (:func:`liteloc_ros.localization.covariance.pose_covariance`).
+
+The steps are also public for frame-to-frame tracking
+(:class:`liteloc_ros.localization.tracking.Tracker`): :meth:`Localizer.describe` (step 1 and
+the descriptors), :meth:`Localizer.localize_features` (steps 2-4 on described features) and
+:meth:`Localizer.refine` (steps 3-4 from a given pose, the first iteration optionally local).
 
 Threads: the localizer never changes torch's thread count; set ``torch.set_num_threads`` in the
 caller (the ROS node, the evaluation CLI). Condensing with ``dense.condense.backend='faiss'``
@@ -39,9 +45,11 @@ uses faiss' OpenMP threads, also left to the caller (``faiss.omp_set_num_threads
 OpenMP pools of torch and numba starve each other.
 """
 
+import ctypes
 from dataclasses import dataclass, field
 import logging
 from pathlib import Path
+import sys
 import time
 from typing import Dict, Optional, Tuple
 
@@ -65,6 +73,7 @@ from ..networks.features import DescriptorExtractor
 logger = logging.getLogger(__name__)
 
 SOURCES = ('sparse', 'dense', 'prior', 'none')
+MODES = ('single_shot', 'tracking')
 TIME_KEYS = ('descriptors', 'detection', 'sparse_matching', 'sparse_pnp', 'render',
              'coarse_match', 'fine_match', 'clustering', 'dense_pnp', 'total')
 
@@ -80,13 +89,21 @@ class LocalizationResult:
     :param covariance: 6x6 covariance of the camera pose in the world frame, ordered
         ``(x, y, z, rot_x, rot_y, rot_z)`` as ROS ``PoseWithCovariance`` (m^2, rad^2)
     :param source: 'sparse' (sparse PnP pose; dense stage off or not kept), 'dense' (dense
-        refinement of the sparse pose), 'prior' (dense refinement started at the prior pose),
-        'none' (failure)
+        refinement of the sparse pose), 'prior' (dense refinement started at the prior pose,
+        or at the predicted pose while tracking), 'none' (failure)
     :param sparse_inliers: inliers of the sparse PnP
-    :param dense_inliers: inliers of the last kept dense PnP
-    :param dense_matches: dense matches of the last dense iteration (before condensing)
+    :param dense_inliers: inliers of the returned dense PnP
+    :param dense_matches: dense matches of that iteration (before condensing)
     :param condensed_matches: matches given to its PnP (after condensing)
     :param times: seconds per stage (:data:`TIME_KEYS`), summed over dense iterations
+    :param mode: 'single_shot' (the full pipeline: sparse stage, or a given prior) or
+        'tracking' (dense stage only, from the pose predicted by a
+        :class:`~liteloc_ros.localization.tracking.Tracker`)
+    :param fallback_reason: why a tracker relocalized this frame single-shot instead of
+        tracking it ('' when it tracked, or when no tracker was involved)
+    :param dense_iterations: dense iterations run (kept or not)
+    :param scene_depth_m: median camera-frame depth of the final pose's inliers (metres; 0
+        on failure), what a tracker converts predicted motion into image motion with
     """
 
     success: bool
@@ -99,6 +116,10 @@ class LocalizationResult:
     dense_matches: int = 0
     condensed_matches: int = 0
     times: Dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in TIME_KEYS})
+    mode: str = 'single_shot'
+    fallback_reason: str = ''
+    dense_iterations: int = 0
+    scene_depth_m: float = 0.0
 
 
 class _Timer:
@@ -112,6 +133,34 @@ class _Timer:
 
     def __exit__(self, *exc) -> None:
         self.times[self.key] += time.perf_counter() - self.t0
+
+
+#: glibc ``mallopt`` parameters (malloc.h) and the values :func:`reuse_freed_memory` sets.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_BYTES = 32 << 20          # glibc's largest allowed value on 64-bit
+_TRIM_THRESHOLD_BYTES = 256 << 20
+
+
+def reuse_freed_memory() -> bool:
+    """
+    Make glibc keep freed memory for reuse instead of returning it to the system.
+
+    A query allocates and frees buffers of a few MB (renders, correlation blocks, kernel
+    outputs); by default glibc maps such buffers fresh and unmaps them on free, so every query
+    faults their pages in again (about 2,300 page faults, 10 ms, per render on the 2-core
+    development VM). With buffers below 32 MB served from the heap and the heap trimmed only
+    above 256 MB free, they are reused. Process-wide; resident memory stays near its peak.
+
+    :return: whether the thresholds were set (False off glibc Linux)
+    """
+    if not sys.platform.startswith('linux'):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES)) and \
+            bool(libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES))
+    except (OSError, AttributeError):
+        return False
 
 
 def validate_pose(T: np.ndarray, name: str = 'pose', tol: float = 1e-4) -> np.ndarray:
@@ -224,9 +273,28 @@ class _View:
     depth: torch.Tensor
 
 
+@dataclass
+class QueryFeatures:
+    """
+    A query image prepared for matching (:meth:`Localizer.describe`).
+
+    :param camera: working pinhole camera: the input camera undistorted and scaled to the
+        map's descriptor input size
+    :param desc: L2-normalised dense descriptor map of the working image ``[D, h, w]``
+    :param seconds: time spent preparing and describing the image
+    """
+
+    camera: Camera
+    desc: torch.Tensor
+    seconds: float
+
+
 class Localizer:
     """
     Localizes images against one LiteLoc map, loaded once.
+
+    With ``config.reuse_freed_memory`` (the default) the constructor calls
+    :func:`reuse_freed_memory`, a process-wide allocator setting.
 
     :param map_or_path: a :class:`liteloc_ros.mapfile.LiteLocMap` or the path of a map file
     :param config: options (:class:`LocalizerConfig`)
@@ -235,6 +303,8 @@ class Localizer:
     def __init__(self, map_or_path, config: Optional[LocalizerConfig] = None):
         self.config = config if config is not None else LocalizerConfig()
         self.device = torch.device(self.config.device)
+        if self.config.reuse_freed_memory:
+            reuse_freed_memory()
         if isinstance(map_or_path, (str, Path)):
             self.map = load_map(map_or_path, device=self.device)
         else:
@@ -274,12 +344,86 @@ class Localizer:
         :raises ValueError: on an invalid image, camera or prior
         """
         t0 = time.perf_counter()
+        if prior_T_cw is not None:
+            prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
+        return self.localize_features(self.describe(image_rgb, camera), prior_T_cw, t0)
+
+    def describe(self, image_rgb: np.ndarray, camera: Camera) -> QueryFeatures:
+        """
+        Undistort and resize an image to the working camera and compute its descriptors.
+
+        :param image_rgb: RGB image, uint8 [H, W, 3], the size of ``camera``
+        :param camera: intrinsics of the image (distortion allowed)
+        :return: the features, for :meth:`localize_features` or :meth:`refine`
+        :raises ValueError: on an invalid image or camera
+        """
+        t0 = time.perf_counter()
         self._check_inputs(image_rgb, camera)
+        with torch.inference_mode():
+            image_w, cam_w = self._working_view(image_rgb, camera)
+            desc, _ = self.extractor.describe(image_w)          # [D, h, w]
+        return QueryFeatures(cam_w, desc, time.perf_counter() - t0)
+
+    def localize_features(self, query: QueryFeatures, prior_T_cw: Optional[np.ndarray] = None,
+                          start_time: Optional[float] = None) -> LocalizationResult:
+        """
+        Single-shot localization of described features (:meth:`localize` after :meth:`describe`).
+
+        :param query: features of :meth:`describe`
+        :param prior_T_cw: optional world-to-camera prior pose (see ``config.prior.mode``)
+        :param start_time: ``time.perf_counter()`` at which the query started (for
+            ``times['total']``; default: now minus the description time)
+        :return: the result, ``mode='single_shot'``
+        :raises ValueError: on an invalid prior
+        """
+        t0 = time.perf_counter() - query.seconds if start_time is None else start_time
         if prior_T_cw is not None:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
         times = {k: 0.0 for k in TIME_KEYS}
+        times['descriptors'] = query.seconds
         with torch.inference_mode():
-            result = self._localize(image_rgb, camera, prior_T_cw, times)
+            result = self._localize(query, prior_T_cw, times)
+        times['total'] = time.perf_counter() - t0
+        result.times = times
+        return result
+
+    def refine(self, query: QueryFeatures, T_start: np.ndarray,
+               first_radius: Optional[int] = None,
+               max_iters: Optional[int] = None) -> LocalizationResult:
+        """
+        Dense stage only, from a given pose (no sparse stage): tracking's step.
+
+        :param query: features of :meth:`describe`
+        :param T_start: world-to-camera pose the first dense iteration renders at
+        :param first_radius: search radius (coarse cells) of the first iteration's coarse
+            matching, 0: all-vs-all (None: ``dense.coarse.first_radius``). Later iterations
+            follow ``dense.coarse.radius``. Unlike :meth:`localize`, a local first iteration
+            that is not kept is not retried all-vs-all: the caller relocalizes instead.
+        :param max_iters: cap of dense iterations (None: ``dense.iters``; at least 1)
+        :return: the result (``source='prior'`` on success); ``times`` has no descriptor time
+        :raises ValueError: on an invalid pose, radius or cap
+        """
+        t0 = time.perf_counter()
+        T_start = validate_pose(T_start, 'T_start')
+        if first_radius is not None and (isinstance(first_radius, bool) or
+                                         not isinstance(first_radius, (int, np.integer)) or
+                                         first_radius < 0):
+            raise ValueError(f'first_radius must be None or an integer >= 0, got '
+                             f'{first_radius!r}')
+        iters = self.config.dense.iters if max_iters is None else int(max_iters)
+        if iters < 1:
+            raise ValueError(f'refine needs at least one dense iteration, got {iters}')
+        times = {k: 0.0 for k in TIME_KEYS}
+        px = max(query.camera.width, query.camera.height) / REFERENCE_LONG_SIDE
+        with torch.inference_mode():
+            dense, n_it, why = self._dense(query.desc, query.camera, T_start, px, times,
+                                           first_radius=first_radius, iters=iters,
+                                           retry_all=False)
+            if dense is None:
+                result = self._failure(f'dense stage rejected the start pose ({why})')
+            else:
+                result = self._finish(dense, query.camera, 'prior', 0)
+        result.dense_iterations = n_it
         times['total'] = time.perf_counter() - t0
         result.times = times
         return result
@@ -316,12 +460,10 @@ class Localizer:
         logger.debug('localization failed: %s', reason)
         return LocalizationResult(False, reason, None, None, 'none', sparse_inliers=sparse_inliers)
 
-    def _localize(self, image: np.ndarray, camera: Camera, prior: Optional[np.ndarray],
+    def _localize(self, query: QueryFeatures, prior: Optional[np.ndarray],
                   times: Dict[str, float]) -> LocalizationResult:
         cfg = self.config
-        with _Timer(times, 'descriptors'):
-            image_w, cam_w = self._working_view(image, camera)
-            desc, _ = self.extractor.describe(image_w)          # [D, h, w]
+        desc, cam_w = query.desc, query.camera
         px = max(cam_w.width, cam_w.height) / REFERENCE_LONG_SIDE
 
         use_prior = prior is not None and cfg.prior.mode != 'never'
@@ -347,23 +489,32 @@ class Localizer:
                 return self._failure('dense.iters is 0: nothing refines the prior', sparse_inl)
             return self._finish(sparse, cam_w, 'sparse', sparse_inl)
 
-        dense = self._dense(desc, cam_w, start, px, times)
+        dense, n_it, why = self._dense(desc, cam_w, start, px, times)
         if dense is None:
             if source == 'sparse' and not cfg.dense.require:
-                return self._finish(sparse, cam_w, 'sparse', sparse_inl)
-            return self._failure(f'dense stage did not confirm the {source} pose', sparse_inl)
-        return self._finish(dense, cam_w, 'dense' if source == 'sparse' else 'prior',
-                            sparse_inl)
+                result = self._finish(sparse, cam_w, 'sparse', sparse_inl)
+            else:
+                result = self._failure(f'dense stage did not confirm the {source} pose ({why})',
+                                       sparse_inl)
+        else:
+            result = self._finish(dense, cam_w, 'dense' if source == 'sparse' else 'prior',
+                                  sparse_inl)
+        result.dense_iterations = n_it
+        return result
 
     def _finish(self, est: _Estimate, cam_w: Camera, source: str,
                 sparse_inliers: int) -> LocalizationResult:
         """Build the result of a sparse (``source='sparse'``) or dense stage estimate."""
         cov = pose_covariance(est.T_cw, est.inliers_2d, est.inliers_3d, cam_w,
                               min_sigma_px=self.config.pose_min_sigma_px)
+        z = est.inliers_3d @ est.T_cw[2, :3] + est.T_cw[2, 3]
+        depth = float(np.median(z)) if z.size else 0.0
         if source == 'sparse':
-            return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers, 0, 0, 0)
+            return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers, 0, 0, 0,
+                                      scene_depth_m=depth)
         return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers,
-                                  est.num_inliers, est.num_matches, est.num_pnp)
+                                  est.num_inliers, est.num_matches, est.num_pnp,
+                                  scene_depth_m=depth)
 
     def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, cam: Camera, threshold: float,
              min_inliers: int, min_ratio: float) -> PnPResult:
@@ -406,12 +557,20 @@ class Localizer:
     # ------------------------------------------------------------------ dense stage
 
     def _dense(self, desc: torch.Tensor, cam_w: Camera, T_start: np.ndarray, px: float,
-               times: Dict[str, float]) -> Optional[_Estimate]:
+               times: Dict[str, float], first_radius: Optional[int] = None,
+               iters: Optional[int] = None,
+               retry_all: bool = True) -> Tuple[Optional[_Estimate], int, str]:
         """
         Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
+        :param first_radius: coarse search radius of the first iteration, 0: all-vs-all
+            (None: ``dense.coarse.first_radius``)
+        :param iters: cap of iterations (None: ``dense.iters``)
+        :param retry_all: run a local first iteration that is not kept again all-vs-all (not
+            counted against the cap)
         :return: the kept iteration with the best inlier ratio (``dense.keep_best``) or the
-            last kept one; None when none was kept
+            last kept one (None when none was kept), the number of iterations run, and why the
+            last one run was not kept ('' when it was)
         """
         cfg = self.config.dense
         grid = _DenseGrid.of(cam_w, self.stride, cfg.render_downsample, cfg.fine.full_res)
@@ -420,39 +579,62 @@ class Localizer:
         T = T_start
         best, best_ratio = None, 0.0
         centroids = None
-        for it in range(cfg.iters):
-            with _Timer(times, 'render'):
-                view = self._render_view(T, grid)
+        n_iters = cfg.iters if iters is None else iters
+        radius = cfg.coarse.first_radius if first_radius is None else first_radius
+        it, why, n_run, view = 0, '', 0, None
+        while it < n_iters:
+            if view is None or view.T_cw is not T:      # a retry reuses the render
+                with _Timer(times, 'render'):
+                    view = self._render_view(T, grid)
+            n_run += 1
             with _Timer(times, 'coarse_match'):
-                coarse = self._coarse_matches(query_coarse, view, grid, local=best is not None)
-            if len(coarse) < 3:
-                logger.debug('dense iteration %d: %d coarse matches', it, len(coarse))
+                coarse = self._coarse_matches(query_coarse, view, grid, radius)
+            why = '' if len(coarse) >= 3 else f'{len(coarse)} coarse matches'
+            if not why:
+                with _Timer(times, 'fine_match'):
+                    if query_fine is None and grid.window > 1:
+                        query_fine = matching.upsample_map(query_coarse, grid.h * grid.window,
+                                                           grid.w * grid.window)
+                    dm = self._fine_matches(query_fine, view, coarse, grid)
+                    q_uv, r_uv, X = self._lift(dm, view, grid)
+                n_dense = len(q_uv)
+                if n_dense < cfg.min_inliers:
+                    why = f'{n_dense} lifted matches, fewer than dense.min_inliers'
+            if not why:
+                with _Timer(times, 'clustering'):
+                    sel, centroids = self._condense(q_uv, r_uv, centroids)
+                with _Timer(times, 'dense_pnp'):
+                    res = self._pnp(q_uv[sel], X[sel], cam_w, cfg.threshold_px * px,
+                                    cfg.min_inliers, cfg.min_inlier_ratio)
+                why = self._rejection(res, T, it, len(sel))
+                if not why and best is None and radius > 0 and \
+                        res.num_inliers < cfg.min_inlier_ratio_local * len(sel):
+                    why = (f'{res.num_inliers} inliers of {len(sel)} after a local search, '
+                           f'below dense.min_inlier_ratio_local')
+            if why:
+                logger.debug('dense iteration %d (radius %d) not kept: %s', it, radius, why)
+                if best is None and radius > 0 and retry_all:
+                    radius, centroids = 0, None        # the same view, all-vs-all
+                    continue
                 break
-            with _Timer(times, 'fine_match'):
-                if query_fine is None and grid.window > 1:
-                    query_fine = matching.upsample_map(query_coarse, grid.h * grid.window,
-                                                       grid.w * grid.window)
-                dm = self._fine_matches(query_fine, view, coarse, grid)
-                q_uv, r_uv, X = self._lift(dm, view, grid)
-            n_dense = len(q_uv)
-            if n_dense < cfg.min_inliers:
-                logger.debug('dense iteration %d: %d lifted matches', it, n_dense)
-                break
-            with _Timer(times, 'clustering'):
-                sel, centroids = self._condense(q_uv, r_uv, centroids)
-            with _Timer(times, 'dense_pnp'):
-                res = self._pnp(q_uv[sel], X[sel], cam_w, cfg.threshold_px * px,
-                                cfg.min_inliers, cfg.min_inlier_ratio)
-            if not self._accept(res, T, it, len(sel)):
-                break
+            step_m, step_deg = _pose_step(res.T_cw, T)
             T = res.T_cw
             ratio = res.num_inliers / len(sel)
+            gained = best is None or ratio > best_ratio
             if best is None or not cfg.keep_best or ratio >= best_ratio:
                 inl = res.inliers
                 best = _Estimate(T, q_uv[sel][inl], X[sel][inl], int(res.num_inliers), n_dense,
                                  len(sel))
                 best_ratio = ratio
-        return best
+            it += 1
+            radius = cfg.coarse.radius
+            if step_m < cfg.stop_step_m and step_deg < cfg.stop_step_deg:
+                logger.debug('dense iteration %d: step below the stop thresholds', it - 1)
+                return best, n_run, ''
+            if cfg.stop_no_gain and not gained:
+                logger.debug('dense iteration %d: no inlier gain', it - 1)
+                return best, n_run, ''
+        return best, n_run, why
 
     def _render_view(self, T_cw: np.ndarray, grid: _DenseGrid) -> _View:
         """Render features, alpha and depth at ``T_cw`` at the render resolution."""
@@ -466,19 +648,18 @@ class Localizer:
         return _View(T_cw, out.features.float(), out.alpha.float(), out.depth)
 
     def _coarse_matches(self, query_coarse: torch.Tensor, view: _View, grid: _DenseGrid,
-                        local: bool) -> matching.CoarseMatches:
+                        radius: int) -> matching.CoarseMatches:
         """
         Coarse matches between the query grid and the render pooled to it.
 
-        :param local: search near each query cell (``dense.coarse.radius > 0``) instead of
-            all-vs-all; for iterations after a kept one
+        :param radius: search within this many cells of each query cell; 0: all-vs-all
         """
         cfg = self.config.dense
         rend_coarse = matching.downsample_map(view.features, grid.h, grid.w)
         a_coarse = F.adaptive_avg_pool2d(view.alpha[None, None], (grid.h, grid.w))[0, 0]
-        if cfg.coarse.radius > 0 and local:
+        if radius > 0:
             return matching.coarse_match_local(
-                query_coarse, rend_coarse, a_coarse > cfg.min_alpha, cfg.coarse.radius,
+                query_coarse, rend_coarse, a_coarse > cfg.min_alpha, radius,
                 cfg.coarse.temperature, cfg.coarse.min_confidence)
         return matching.coarse_match(query_coarse, rend_coarse, a_coarse > cfg.min_alpha,
                                      cfg.coarse.temperature, cfg.coarse.min_confidence)
@@ -536,16 +717,16 @@ class Localizer:
                      points_per_centroid=cfg.points_per_centroid, backend=cfg.backend)
         return c.indices, c.centroids
 
-    def _accept(self, res: PnPResult, T_prev: np.ndarray, it: int, n_input: int) -> bool:
-        """Whether dense iteration ``it`` is kept: its PnP succeeded and its step is bounded."""
+    def _rejection(self, res: PnPResult, T_prev: np.ndarray, it: int, n_input: int) -> str:
+        """Return why dense iteration ``it`` is not kept ('' for a bounded, successful PnP)."""
         cfg = self.config.dense
         if not res.success:
             logger.debug('dense iteration %d rejected: %s', it, res.reason)
-            return False
+            return f'dense PnP: {res.reason}'
         dt, dr = _pose_step(res.T_cw, T_prev)
         if dt > cfg.max_step_m or dr > cfg.max_step_deg:
             logger.debug('dense iteration %d rejected: step %.3f m / %.2f deg', it, dt, dr)
-            return False
+            return f'dense step {dt:.3f} m / {dr:.2f} deg beyond dense.max_step_m / _deg'
         logger.debug('dense iteration %d: %d / %d inliers, step %.4f m / %.3f deg', it,
                      res.num_inliers, n_input, dt, dr)
-        return True
+        return ''

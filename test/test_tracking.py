@@ -1,0 +1,170 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Tests of the frame-to-frame tracker: motion model, search radius, fall-backs and reasons."""
+
+from liteloc_ros.camera import Camera
+from liteloc_ros.geometry import make_pose, pose_error, so3_exp
+from liteloc_ros.localization import (LocalizationResult, Localizer, LocalizerConfig,
+                                      QueryFeatures, Tracker, TrackingConf, with_overrides)
+from liteloc_ros.localization.tracking import extrapolate, image_motion_px
+import numpy as np
+import pytest
+import torch
+
+CAM = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
+IMAGE = np.zeros((480, 640, 3), np.uint8)
+
+
+def _pose(rot=(0.0, 0.0, 0.0), t=(0.0, 0.0, 0.0)):
+    return make_pose(so3_exp(rot), t)
+
+
+def test_extrapolate_is_exact_for_constant_motions():
+    step = _pose((0.0, 0.02, 0.01), (0.03, -0.01, 0.02))
+    T0 = _pose((0.1, 0.2, 0.3), (1.0, 2.0, 3.0))
+    T1 = step @ T0
+    assert np.allclose(extrapolate(T0, T1, 0.0), T1)
+    # pure rotation and pure translation are extrapolated exactly, any multiple
+    for s in (_pose((0.0, 0.05, 0.0)), _pose(t=(0.1, 0.0, -0.05))):
+        T2 = s @ T1
+        assert np.allclose(extrapolate(T1, T2, 1.0), s @ T2)
+        assert np.allclose(extrapolate(T1, T2, 2.0), s @ s @ T2)
+    # a general small step is close
+    t_cm, r_deg = pose_error(extrapolate(T0, T1, 1.0), step @ step @ T0)
+    assert t_cm < 0.1 and r_deg < 1e-6
+    R = extrapolate(T0, T1, 0.5)[:3, :3]
+    assert np.allclose(R @ R.T, np.eye(3))
+
+
+def test_image_motion_px():
+    T = _pose((0.1, -0.2, 0.05), (0.5, 0.1, 1.0))
+    assert image_motion_px(T, T, CAM, 2.0) == pytest.approx(0.0, abs=1e-9)
+    # a sideways move of 10 cm at 2 m moves every point by f * 0.1 / 2 pixels
+    moved = _pose(t=(-0.1, 0.0, 0.0)) @ T
+    assert image_motion_px(T, moved, CAM, 2.0) == pytest.approx(525 * 0.1 / 2, rel=1e-6)
+    # a point goes behind the camera
+    assert image_motion_px(T, _pose(t=(0.0, 0.0, -5.0)) @ T, CAM, 2.0) == np.inf
+
+
+def test_tracking_conf_validation():
+    for path, value in (('tracking.motion_model', 'kalman'), ('tracking.max_gap_s', 0.0),
+                        ('tracking.min_radius', 0), ('tracking.max_jump_m', -1.0),
+                        ('tracking.margin_px', -1.0)):
+        with pytest.raises(ValueError, match=path):
+            with_overrides(LocalizerConfig(), {path: value})
+    with pytest.raises(ValueError, match='max_radius'):
+        TrackingConf(min_radius=5, max_radius=3)
+
+
+class FakeLocalizer(Localizer):
+    """A Localizer without a map: refine and single-shot return scripted results."""
+
+    def __init__(self, config=None):           # noqa: D107 - no map, no networks
+        self.config = config or LocalizerConfig()
+        self.stride = 8
+        self.calls = []
+        self.truth = _pose()
+        self.refine_offset = _pose()
+        self.refine_ok = True
+        self.single_ok = True
+
+    def describe(self, image_rgb, camera):
+        return QueryFeatures(camera, torch.zeros(1), 0.01)
+
+    def _result(self, T, source):
+        return LocalizationResult(True, '', T, np.eye(6), source, dense_inliers=500,
+                                  scene_depth_m=2.0)
+
+    def refine(self, query, T_start, first_radius=None, max_iters=None):
+        self.calls.append(('refine', T_start.copy(), first_radius))
+        if not self.refine_ok:
+            return LocalizationResult(False, 'dense stage rejected the start pose', None, None,
+                                      'none')
+        return self._result(self.refine_offset @ self.truth, 'prior')
+
+    def localize_features(self, query, prior_T_cw=None, start_time=None):
+        self.calls.append(('single', prior_T_cw))
+        if not self.single_ok:
+            return LocalizationResult(False, 'no pose', None, None, 'none')
+        return self._result(self.truth, 'dense')
+
+
+def test_tracker_falls_back_with_reasons():
+    loc = FakeLocalizer()
+    tr = Tracker(loc)
+    res = tr.step(IMAGE, CAM, 0.0)
+    assert res.success and res.mode == 'single_shot' and 'no pose to track' in res.fallback_reason
+    assert tr.tracking
+    # tracked: the last pose seeds the dense stage; no velocity yet -> the initial radius
+    loc.truth = _pose(t=(0.02, 0.0, 0.0))
+    res = tr.step(IMAGE, CAM, 0.1)
+    assert res.success and res.mode == 'tracking' and res.fallback_reason == ''
+    kind, T_start, radius = loc.calls[-1]
+    assert kind == 'refine' and np.allclose(T_start, _pose())
+    assert radius == tr.conf.initial_radius
+    assert res.times['descriptors'] > 0 and res.times['total'] > 0
+    # constant velocity: the prediction continues the motion, the radius follows it
+    loc.truth = _pose(t=(0.04, 0.0, 0.0))
+    tr.step(IMAGE, CAM, 0.2)
+    _, T_start, radius = loc.calls[-1]
+    assert np.allclose(T_start, _pose(t=(0.04, 0.0, 0.0)))
+    motion = 525 * 0.02 / 2.0
+    assert radius == int(np.ceil((motion + tr.conf.margin_px) / 8))
+    # a jump beyond the gates relocalizes, and says so
+    loc.refine_offset = _pose(t=(1.0, 0.0, 0.0))
+    res = tr.step(IMAGE, CAM, 0.3)
+    assert res.success and res.mode == 'single_shot' and 'jumped' in res.fallback_reason
+    assert loc.calls[-1][0] == 'single'
+    loc.refine_offset = _pose()
+    # the dense stage rejecting the prediction
+    loc.refine_ok = False
+    res = tr.step(IMAGE, CAM, 0.4)
+    assert res.mode == 'single_shot' and 'tracking lost' in res.fallback_reason
+    assert 'rejected' in res.fallback_reason
+    loc.refine_ok = True
+    # a gap in time
+    res = tr.step(IMAGE, CAM, 5.0)
+    assert res.mode == 'single_shot' and 'tracking.max_gap_s' in res.fallback_reason
+    # a failed relocalization loses the track
+    loc.refine_ok, loc.single_ok = False, False
+    res = tr.step(IMAGE, CAM, 5.1)
+    assert not res.success and not tr.tracking and tr.last_pose is None
+    loc.refine_ok, loc.single_ok = True, True
+    n = len(loc.calls)
+    res = tr.step(IMAGE, CAM, 5.2)
+    assert res.mode == 'single_shot' and 'no pose to track' in res.fallback_reason
+    assert [c[0] for c in loc.calls[n:]] == ['single']
+    # reset() on request
+    tr.step(IMAGE, CAM, 5.3)
+    assert loc.calls[-1][0] == 'refine'
+    tr.reset()
+    res = tr.step(IMAGE, CAM, 5.4)
+    assert res.mode == 'single_shot' and loc.calls[-1][0] == 'single'
+
+
+def test_tracker_prior_and_few_inliers():
+    loc = FakeLocalizer(with_overrides(LocalizerConfig(), {'tracking.min_inliers': 600}))
+    tr = Tracker(loc)
+    tr.step(IMAGE, CAM, 0.0)
+    prior = _pose(t=(0.01, 0.0, 0.0))
+    res = tr.step(IMAGE, CAM, 0.1, prior_T_cw=prior)
+    # the prior replaces the prediction; 500 inliers are below tracking.min_inliers
+    assert np.allclose(loc.calls[-2][1], prior)
+    assert res.mode == 'single_shot' and 'tracking.min_inliers' in res.fallback_reason
+    assert np.allclose(loc.calls[-1][1], prior)       # and is the single-shot prior
+    with pytest.raises(ValueError):
+        tr.step(IMAGE, CAM, float('nan'))
+    with pytest.raises(ValueError):
+        Tracker(object())
