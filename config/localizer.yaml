@@ -45,6 +45,9 @@
     # [configure] Warn when CameraInfo's field of view / aspect ratio differs from the map's
     # training cameras by more than this fraction.
     camera_mismatch_tolerance: 0.1
+    # [runtime] Frame-to-frame tracking: the last pose seeds the next frame's dense stage; the
+    # sparse stage runs only when tracking is lost or on ~/relocalize (false: single-shot).
+    tracking: true
     # [runtime] Dense refinement iterations (0: sparse stage only).
     dense_iterations: 4
     # [runtime] K-means clusters for condensing dense matches (0 disables condensing).

@@ -13,10 +13,15 @@ uint8 SOURCE_SPARSE = 1   # sparse stage only (dense refinement disabled or fail
 uint8 SOURCE_DENSE = 2    # dense refinement
 uint8 SOURCE_PRIOR = 3    # dense refinement started from the prior pose (sparse stage skipped)
 
+uint8 MODE_SINGLE_SHOT = 0  # localized from this image alone (sparse stage, then dense)
+uint8 MODE_TRACKING = 1     # dense stage started at the pose predicted from the last frames
+
 std_msgs/Header header    # stamp and frame of the image this status is about
 uint8 status
 uint8 pose_source
 string reason             # human-readable; empty when status is OK
+uint8 mode                # MODE_*: how this frame was localized
+string fallback_reason    # why a tracking node relocalized this frame; empty when tracked
 
 # inliers and matches
 uint32 sparse_inliers

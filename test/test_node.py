@@ -56,6 +56,7 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.signals import SignalHandlerOptions
+from std_srvs.srv import Trigger
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -280,7 +281,7 @@ def node_proc(real_map, tmp_path_factory):
     """Start the node process (params file + -p overrides), with a harness and test frames."""
     params = tmp_path_factory.mktemp('params') / 'params.yaml'
     params.write_text(yaml.safe_dump({'/**': {'ros__parameters': {
-        'dense_iterations': 2, 'prior_timeout_s': 2.5, 'condense_k': 64}}}))
+        'dense_iterations': 2, 'prior_timeout_s': 2.5, 'condense_k': 64, 'tracking': False}}}))
     domain = next(DOMAINS)
     env = ros_environment()
     env['ROS_DOMAIN_ID'] = str(domain)
@@ -450,6 +451,57 @@ def test_e2e_load_map_service(node_proc, real_map, tmp_path):
     stamp = _stamp()
     _send_good(harness, frames[1], stamp)
     assert harness.status_for(stamp, 120.0).status == LocalizationStatus.OK
+    assert proc.poll() is None
+
+
+def _set_tracking(harness: Harness, value: bool) -> None:
+    client = AsyncParameterClient(harness.node, 'localizer')
+    assert client.wait_for_services(10.0)
+    future = client.set_parameters([Parameter('tracking', value=value)])
+    harness.wait_for(future.done, 10.0, 'set tracking')
+    assert all(r.successful for r in future.result().results)
+
+
+def test_e2e_tracking_mode_relocalize_and_fallback_reasons(node_proc):
+    """Tracking seeds a frame from the last pose; ~/relocalize and a gap fall back, saying why."""
+    proc, harness, frames = node_proc
+    _set_tracking(harness, True)
+    try:
+        rgb, camera = _frame_rgb(frames[0]), frames[0].camera
+        base = _stamp()
+        stamps = [base + k * 100_000_000 for k in range(3)]       # 10 Hz
+        statuses = []
+        for stamp in stamps:
+            harness.send(rgb, camera, stamp)
+            statuses.append(harness.status_for(stamp, 120.0))
+        first, second, third = statuses
+        assert first.status == LocalizationStatus.OK, first.reason
+        assert first.mode == LocalizationStatus.MODE_SINGLE_SHOT
+        assert 'no pose to track' in first.fallback_reason and first.sparse_inliers > 0
+        for status in (second, third):
+            assert status.status == LocalizationStatus.OK, status.reason
+            assert status.mode == LocalizationStatus.MODE_TRACKING
+            assert status.fallback_reason == '' and status.sparse_inliers == 0
+            assert status.dense_inliers > 0
+        pose = harness.pose_for(stamps[-1], 5.0)
+        t_err, r_err = pose_error(pose_from_msg(pose), frames[0].T_cw)
+        assert t_err < 20.0 and r_err < 3.0
+
+        response = harness.call(Trigger, '/localizer/relocalize', Trigger.Request())
+        assert response.success
+        stamp = stamps[-1] + 100_000_000
+        harness.send(rgb, camera, stamp)
+        status = harness.status_for(stamp, 120.0)
+        assert status.mode == LocalizationStatus.MODE_SINGLE_SHOT
+        assert 'relocalize' in status.fallback_reason and status.sparse_inliers > 0
+
+        stamp = _stamp() + 1000 * 1_000_000_000        # a gap far beyond tracking.max_gap_s
+        harness.send(rgb, camera, stamp)
+        status = harness.status_for(stamp, 120.0)
+        assert status.mode == LocalizationStatus.MODE_SINGLE_SHOT
+        assert 'max_gap_s' in status.fallback_reason
+    finally:
+        _set_tracking(harness, False)
     assert proc.poll() is None
 
 

@@ -64,6 +64,11 @@ SOURCES = {
     'dense': LocalizationStatus.SOURCE_DENSE,
     'prior': LocalizationStatus.SOURCE_PRIOR,
 }
+#: ``LocalizationResult.mode`` -> ``LocalizationStatus.mode``.
+MODES = {
+    'single_shot': LocalizationStatus.MODE_SINGLE_SHOT,
+    'tracking': LocalizationStatus.MODE_TRACKING,
+}
 
 #: ``LocalizationResult.times`` key -> ``LocalizationStatus`` field.
 TIME_FIELDS = {
@@ -364,6 +369,8 @@ def result_to_status(result: 'LocalizationResult', header: Header, latency: floa
         status=LocalizationStatus.OK if result.success else LocalizationStatus.LOST,
         pose_source=SOURCES.get(result.source, LocalizationStatus.SOURCE_NONE),
         reason='' if result.success else (result.reason or 'localization failed'),
+        mode=MODES.get(result.mode, LocalizationStatus.MODE_SINGLE_SHOT),
+        fallback_reason=result.fallback_reason,
         sparse_inliers=_clamp_count(result.sparse_inliers),
         dense_inliers=_clamp_count(result.dense_inliers),
         dense_matches=_clamp_count(result.dense_matches),

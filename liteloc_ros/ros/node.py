@@ -94,6 +94,7 @@ from ..geometry import camera_center, invert_pose
 from ..localization.config import LocalizerConfig
 from ..localization.covariance import attached_frame_covariance
 from ..localization.localizer import Localizer
+from ..localization.tracking import Tracker
 
 __all__ = ['CONFIG_PARAMETERS', 'LatestSlot', 'load_localizer', 'localizer_config',
            'LocalizerNode', 'main', 'PARAMETERS', 'StartupError']
@@ -224,6 +225,7 @@ class LocalizerNode(LifecycleNode):
         # held by the worker around each localize call and by the map swap
         self._localizer_lock = threading.Lock()
         self._relocalize = threading.Event()
+        self._tracker: Optional[Tracker] = None     # the worker's; follows self._localizer
         self._stats_lock = threading.Lock()
         self._stats = {'received': 0, 'processed': 0, 'failed': 0, 'bad_input': 0}
         self._last_latency = float('nan')
@@ -376,7 +378,7 @@ class LocalizerNode(LifecycleNode):
             if srv is not None:
                 self.destroy_service(srv)
         with self._localizer_lock:
-            self._localizer = None
+            self._localizer, self._tracker = None, None
         self._settings, self._map_record, self._configured = None, None, False
         self._camera, self._camera_msg_key, self._prior, self._mismatch = None, None, None, ''
         self._odom_tf.clear()
@@ -615,18 +617,34 @@ class LocalizerNode(LifecycleNode):
     # --- worker thread -------------------------------------------------------------------------
     def _run_localizer(self, job: _Job) -> Any:
         """
-        Localize one frame: the worker's only call into the localizer (tracking plugs in here).
+        Localize one frame: the worker's only call into the localizer.
 
-        Called with the map lock held, so a map swap happens between two frames. A pending
-        relocalize request drops the prior, so this frame runs the sparse stage.
+        Called with the map lock held, so a map swap happens between two frames. With
+        ``tracking`` on (and a real :class:`Localizer`), a :class:`Tracker` over the current
+        map seeds the frame from the last good pose and relocalizes when tracking is lost; a
+        new map starts a new track. A pending relocalize request forgets the track and drops
+        the prior, so this frame runs the sparse stage.
 
-        :return: the ``LocalizationResult``.
+        :return: the ``LocalizationResult`` (``mode`` and ``fallback_reason`` say how).
         """
         prior = job.prior_T_cw
-        if self._relocalize.is_set():
+        relocalize = self._relocalize.is_set()
+        if relocalize:
             self._relocalize.clear()
             prior = None
-        return self._localizer.localize(job.image, job.camera, prior_T_cw=prior)
+        localizer = self._localizer
+        if not (self._params['tracking'] and isinstance(localizer, Localizer)):
+            self._tracker = None
+            return localizer.localize(job.image, job.camera, prior_T_cw=prior)
+        if self._tracker is None or self._tracker.localizer is not localizer:
+            self._tracker = Tracker(localizer)
+        elif relocalize:
+            self._tracker.reset()
+        result = self._tracker.step(job.image, job.camera, stamp_to_ns(job.header.stamp) * 1e-9,
+                                    prior_T_cw=prior)
+        if relocalize:
+            result.fallback_reason = 'relocalization requested (~/relocalize)'
+        return result
 
     def _work(self) -> None:
         while not self._stop.is_set():
