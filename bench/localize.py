@@ -13,133 +13,285 @@
 # limitations under the License.
 
 """
-LiteLoc with and without dense match condensing, and the classical SIFT peer; prints JSON.
+LiteLoc single-shot, tracking and condensing variants beside the SIFT peer; prints JSON.
 
-All variants run in one process on the same queries, so their times are comparable even on
-a shared machine (compare ratios): condensed and uncondensed dense stage with 1 and 4 dense
-iterations (dense PnP time ratio, total time ratios, median error change), then the SIFT
-structure-based peer (``bench/sift_peer.py``) built from the dataset's training frames:
-accuracy, time per query and map size against LiteLoc's.
+Every variant runs in one process on the same queries, interleaved query by query (query i
+goes through every variant before query i + 1), so their times are comparable even on a
+shared machine whose load drifts: compare ratios. Rows (:data:`VARIANTS`):
+
+- ``single_shot``: the default localizer (adaptive dense iterations, at most 4);
+- ``fixed4``: 4 dense iterations, the first all-vs-all (preset ``'fixed4'``: the default
+  before adaptive iterations) - with ``--baseline-src``, also ``baseline``: the default
+  localizer of another source tree (e.g. the commit before this one, ``git archive``), in the
+  same process;
+- ``tracking``: a :class:`~liteloc_ros.localization.tracking.Tracker` over the queries in
+  dataset order (stamps from the frame numbers, ``--fps``); ``tracking_1`` /
+  ``tracking_1_uncondensed``: the same with one dense iteration, condensed or not;
+- the condensing ablation, single-shot: ``condensed_4`` / ``uncondensed_4`` (fixed 4
+  iterations), ``condensed_1`` / ``uncondensed_1`` (1 iteration);
+- ``sift``: the structure-based SIFT peer (``bench/sift_peer.py``), built from the training
+  frames (or loaded, ``--sift-map``).
+
+Per variant: accuracy (median errors, recalls at 5 cm / 5 deg and 2 cm / 2 deg), median and
+mean seconds per query (wall) and CPU seconds per query, per-stage median times, mean dense
+iterations, tracked frames and fall-back reasons; with ``--profile``, the cProfile functions
+with the most own time.
 
 Run: ``python bench/localize.py --map maps/redkitchen.liteloc
---dataset /data/7scenes/redkitchen --limit 20``.
+--dataset /data/7scenes/redkitchen --out results.json``.
 """
 
 import argparse
+from collections import Counter
+import cProfile
+import importlib
+import importlib.util
 import json
+import math
+import os
 from pathlib import Path
 import platform
+import pstats
 import sys
 import time
 
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import pose_error, recall
-from liteloc_ros.localization import Localizer, LocalizerConfig, with_overrides
-from liteloc_ros.localization.evaluate import evaluate_frames, summarize
+from liteloc_ros.localization import get_conf, Localizer, Tracker, with_overrides
+from liteloc_ros.localization.evaluate import frame_stamps
+from liteloc_ros.localization.localizer import TIME_KEYS
 from liteloc_ros.mapfile import load_map
 import numpy as np
 import torch
 
-#: Variant name -> overrides of the base configuration (dotted :class:`LocalizerConfig` paths).
+#: Variant name -> (preset, overrides of it, tracking).
 VARIANTS = {
-    'condensed_4': {'dense.condense.enabled': True, 'dense.iters': 4},
-    'uncondensed_4': {'dense.condense.enabled': False, 'dense.iters': 4},
-    'condensed_1': {'dense.condense.enabled': True, 'dense.iters': 1},
-    'uncondensed_1': {'dense.condense.enabled': False, 'dense.iters': 1},
+    'single_shot': ('default', {}, False),
+    'fixed4': ('fixed4', {}, False),
+    'tracking': ('default', {}, True),
+    'tracking_1': ('default', {'tracking.dense_iters': 1}, True),
+    'tracking_1_uncondensed': ('default', {'tracking.dense_iters': 1,
+                                           'dense.condense.enabled': False}, True),
+    'condensed_4': ('fixed4', {}, False),
+    'uncondensed_4': ('fixed4', {'dense.condense.enabled': False}, False),
+    'condensed_1': ('default', {'dense.iters': 1}, False),
+    'uncondensed_1': ('default', {'dense.iters': 1, 'dense.condense.enabled': False}, False),
 }
 
 
-def run_liteloc(map_path: Path, frames, base: LocalizerConfig) -> dict:
-    """Every variant of :data:`VARIANTS` on the same frames."""
-    m = load_map(map_path, device=base.device)
-    out = {}
-    for name, kw in VARIANTS.items():
-        cfg = with_overrides(base, kw)
-        loc = Localizer(m, cfg)
-        loc.localize(read_image(frames[0].image_path), frames[0].camera)     # warm-up
-        recs = evaluate_frames(loc, frames, progress=False)
-        s = summarize(recs)
-        s['mean_dense_pnp_s'] = float(np.mean([r['times']['dense_pnp'] for r in recs]))
-        s['mean_clustering_s'] = float(np.mean([r['times']['clustering'] for r in recs]))
-        s['mean_dense_matches'] = float(np.mean([r['dense_matches'] for r in recs]))
-        s['mean_condensed_matches'] = float(np.mean([r['condensed_matches'] for r in recs]))
-        s['t_err_cm'] = [r['t_err_cm'] if np.isfinite(r['t_err_cm']) else None for r in recs]
-        out[name] = s
-    return out
+def load_baseline(src: Path):
+    """
+    Import the ``liteloc_ros`` package of another source tree as ``liteloc_baseline``.
+
+    :return: its ``localization`` module and its ``Camera`` class
+    """
+    init = src / 'liteloc_ros' / '__init__.py'
+    if not init.is_file():
+        raise SystemExit(f'--baseline-src: {init} does not exist')
+    spec = importlib.util.spec_from_file_location(
+        'liteloc_baseline', init, submodule_search_locations=[str(init.parent)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules['liteloc_baseline'] = module
+    spec.loader.exec_module(module)
+    return (importlib.import_module('liteloc_baseline.localization'),
+            importlib.import_module('liteloc_baseline.camera').Camera)
 
 
-def run_sift(frames_train, frames_test, work_dir: Path) -> dict:
-    """Build the SIFT peer and localize the queries."""
-    # a sibling script that needs the optional faiss and pycolmap: loaded only without --no-sift
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import sift_peer
-    t0 = time.perf_counter()
-    smap = sift_peer.build(frames_train, work_dir)
-    build_s = time.perf_counter() - t0
-    t_err, r_err, secs = [], [], []
-    for f in frames_test:
-        ok, T_cw, sec = smap.localize(read_image(f.image_path), f.camera)
-        dt, dr = pose_error(T_cw, f.T_cw) if ok else (np.inf, np.inf)
-        t_err.append(dt)
-        r_err.append(dr)
-        secs.append(sec)
-    med_t, med_r = float(np.median(t_err)), float(np.median(r_err))
-    return {'median_t_cm': med_t if np.isfinite(med_t) else None,
-            'median_r_deg': med_r if np.isfinite(med_r) else None,
-            'recall': recall(t_err, r_err), 'successes': int(np.isfinite(t_err).sum()),
-            'median_seconds': float(np.median(secs)), 'mean_seconds': float(np.mean(secs)),
-            'map_bytes': smap.size_bytes(), 'build_seconds': build_s}
+class Runner:
+    """One variant: localizes a frame (single-shot or tracking) and keeps its records."""
+
+    def __init__(self, name: str, localize, profile: bool, reset=None):
+        self.name, self.localize, self.reset = name, localize, reset
+        self.records = []
+        self.profiler = cProfile.Profile() if profile else None
+
+    def run(self, frame, image, stamp: float) -> None:
+        """Localize one frame, timing wall and CPU seconds."""
+        if self.profiler is not None:
+            self.profiler.enable()
+        c0, t0 = time.process_time(), time.perf_counter()
+        res = self.localize(image, frame, stamp)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        if self.profiler is not None:
+            self.profiler.disable()
+        rec = {'name': frame.name, 'wall_s': wall, 'cpu_s': cpu}
+        if isinstance(res, tuple):                           # the SIFT peer
+            ok, T_cw = res
+            rec.update(success=bool(ok), times={}, mode='single_shot', fallback_reason='',
+                       dense_iterations=0)
+        else:
+            ok, T_cw = res.success, res.T_cw
+            rec.update(success=bool(ok), times=dict(res.times),
+                       mode=getattr(res, 'mode', 'single_shot'),
+                       fallback_reason=getattr(res, 'fallback_reason', ''),
+                       dense_iterations=getattr(res, 'dense_iterations', 0),
+                       dense_pnp_input=res.condensed_matches, dense_matches=res.dense_matches)
+        t, r = pose_error(T_cw, frame.T_cw) if ok else (math.inf, math.inf)
+        rec.update(t_err_cm=t, r_err_deg=r)
+        self.records.append(rec)
+
+    def summary(self, top: int = 25) -> dict:
+        """Accuracy, times and (when profiled) the hottest functions of this variant."""
+        recs = self.records
+        t = np.array([r['t_err_cm'] for r in recs])
+        rd = np.array([r['r_err_deg'] for r in recs])
+
+        def fin(x):
+            return float(x) if np.isfinite(x) else None
+
+        out = {
+            'queries': len(recs), 'successes': int(sum(r['success'] for r in recs)),
+            'median_t_cm': fin(np.median(t)), 'median_r_deg': fin(np.median(rd)),
+            'recall': recall(t, rd),
+            'median_s': float(np.median([r['wall_s'] for r in recs])),
+            'mean_s': float(np.mean([r['wall_s'] for r in recs])),
+            'p95_s': float(np.percentile([r['wall_s'] for r in recs], 95)),
+            'median_cpu_s': float(np.median([r['cpu_s'] for r in recs])),
+            'mean_dense_iterations': float(np.mean([r['dense_iterations'] for r in recs])),
+            'tracked': int(sum(r['mode'] == 'tracking' for r in recs)),
+            'fallback_reasons': dict(Counter(
+                r['fallback_reason'].split(':')[0].split(' (')[0] for r in recs
+                if r['fallback_reason'])),
+        }
+        if recs and recs[0]['times']:
+            out['median_times_s'] = {k: float(np.median([r['times'].get(k, 0.0) for r in recs]))
+                                     for k in TIME_KEYS}
+            out['mean_times_s'] = {k: float(np.mean([r['times'].get(k, 0.0) for r in recs]))
+                                   for k in TIME_KEYS}
+            out['mean_dense_matches'] = float(np.mean([r['dense_matches'] for r in recs]))
+            out['mean_dense_pnp_input'] = float(np.mean([r['dense_pnp_input'] for r in recs]))
+        if self.profiler is not None:
+            st = pstats.Stats(self.profiler)
+            rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]
+            out['profile_tottime_s_per_query'] = [
+                {'function': f'{Path(f).name}:{line}({fn})', 'calls': nc,
+                 'tottime': tt / max(len(recs), 1), 'cumtime': ct / max(len(recs), 1)}
+                for (f, line, fn), (cc, nc, tt, ct, _) in rows]
+        out['per_query'] = [{'name': r['name'], 't_err_cm': fin(r['t_err_cm']),
+                             'r_err_deg': fin(r['r_err_deg']), 'wall_s': r['wall_s'],
+                             'mode': r['mode'], 'fallback_reason': r['fallback_reason'],
+                             'dense_iterations': r['dense_iterations']} for r in recs]
+        return out
 
 
-def _ratio(a: float, b: float):
-    return float(a / b) if b > 0 else None
+def _ratio(a, b):
+    return float(a / b) if a is not None and b else None
 
 
 def main() -> None:
-    """Parse arguments, run every variant, print the JSON report."""
+    """Parse arguments, run every variant interleaved, print (and write) the JSON report."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--map', required=True, type=Path)
     p.add_argument('--dataset', required=True, type=Path)
     p.add_argument('--format', default='auto')
-    p.add_argument('--limit', type=int, default=20, help='queries, evenly spaced over the split')
+    p.add_argument('--limit', type=int, default=None,
+                   help='queries, evenly spaced over the split (default: all, in order)')
+    p.add_argument('--variants', nargs='+', default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    p.add_argument('--fps', type=float, default=30.0, help='source frame rate (tracking)')
+    p.add_argument('--baseline-src', type=Path, default=None,
+                   help='source tree whose liteloc_ros default localizer is the baseline row')
+    p.add_argument('--profile', action='store_true', help='cProfile every variant')
+    p.add_argument('--backend', default='auto', help='renderer backend (render_backend)')
+    p.add_argument('--device', default='cpu')
     p.add_argument('--sift-dir', type=Path, default=Path('/tmp/liteloc_bench_sift'))
+    p.add_argument('--sift-map', type=Path, default=None, help='reuse a built SIFT map.npz')
     p.add_argument('--no-sift', action='store_true', help='skip the SIFT peer')
     p.add_argument('--sift-map-every', type=int, default=1,
                    help='build the SIFT map from every n-th training frame')
+    p.add_argument('--out', type=Path, default=None, help='also write the report here')
     args = p.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     ds = load_dataset(args.dataset, format=args.format)
     test = ds.split('test')
-    idx = np.unique(np.linspace(0, len(test) - 1, min(args.limit, len(test))).astype(int))
-    frames = [test[i] for i in idx]
-    lite = run_liteloc(args.map, frames, LocalizerConfig())
-    c4, u4, c1, u1 = (lite[k] for k in ('condensed_4', 'uncondensed_4', 'condensed_1',
-                                        'uncondensed_1'))
-    dt_med = None
-    if c4['median_t_cm'] is not None and u4['median_t_cm'] is not None:
-        dt_med = c4['median_t_cm'] - u4['median_t_cm']
+    n = len(test) if args.limit is None else min(args.limit, len(test))
+    frames = [test[i] for i in np.unique(np.linspace(0, len(test) - 1, n).astype(int))]
+    stamps = frame_stamps(frames, args.fps)
+    m = load_map(args.map, device=args.device)
+    runners = []
+    for name in args.variants:
+        preset, kw, tracking = VARIANTS[name]
+        cfg = with_overrides(get_conf(preset), dict(kw, device=args.device,
+                                                    render_backend=args.backend))
+        loc = Localizer(m, cfg)
+        if tracking:
+            tracker = Tracker(loc)
+
+            def step(image, fr, stamp, tracker=tracker, seq=[None]):
+                s = fr.name.rpartition('/')[0]
+                if s != seq[0]:
+                    tracker.reset()
+                    seq[0] = s
+                return tracker.step(image, fr.camera, stamp)
+            runners.append(Runner(name, step, args.profile, reset=tracker.reset))
+        else:
+            runners.append(Runner(name, lambda image, fr, stamp, loc=loc:
+                                  loc.localize(image, fr.camera), args.profile))
+    if args.baseline_src is not None:
+        base, BaseCamera = load_baseline(args.baseline_src)
+        bloc = base.Localizer(str(args.map), base.LocalizerConfig())
+
+        def baseline(image, fr, stamp):
+            c = fr.camera
+            return bloc.localize(image, BaseCamera(c.width, c.height, c.K, c.dist))
+        runners.insert(0, Runner('baseline', baseline, args.profile))
+    sift = None
+    if not args.no_sift:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import sift_peer     # a sibling script that needs the optional faiss and pycolmap
+        t0 = time.perf_counter()
+        if args.sift_map is not None:
+            smap = sift_peer.SiftMap.load(args.sift_map)
+        else:
+            smap = sift_peer.build(ds.split('train')[::args.sift_map_every], args.sift_dir)
+        sift = {'build_seconds': time.perf_counter() - t0, 'map_bytes': smap.size_bytes(),
+                'map_every': args.sift_map_every}
+        runners.append(Runner('sift', lambda image, fr, stamp:
+                              smap.localize(image, fr.camera)[:2], args.profile))
+    warm = read_image(frames[0].image_path)
+    for r in runners:                      # warm-up: numba caches, first allocations
+        r.localize(warm, frames[0], 0.0)
+        if r.reset is not None:
+            r.reset()
+    for fr, (_, stamp) in zip(frames, stamps):
+        image = read_image(fr.image_path)
+        for r in runners:
+            r.run(fr, image, stamp)
+    rows = {r.name: r.summary() for r in runners}
+    if sift is not None:
+        rows['sift'].update(sift)
+    med = {k: v['median_s'] for k, v in rows.items()}
+    ratios = {f'{a}/{b}': _ratio(med.get(a), med.get(b))
+              for a, b in (('single_shot', 'fixed4'), ('single_shot', 'baseline'),
+                           ('tracking', 'fixed4'), ('tracking', 'baseline'),
+                           ('tracking', 'single_shot'), ('single_shot', 'sift'),
+                           ('tracking', 'sift'), ('fixed4', 'baseline'))
+              if a in med and b in med}
+    cond = {}
+    for c, u in (('condensed_4', 'uncondensed_4'), ('condensed_1', 'uncondensed_1'),
+                 ('tracking_1', 'tracking_1_uncondensed')):
+        if c in rows and u in rows:
+            cond[c] = {
+                'dense_pnp_speedup': _ratio(rows[u]['mean_times_s']['dense_pnp'],
+                                            rows[c]['mean_times_s']['dense_pnp']),
+                'total_ratio': _ratio(rows[c]['mean_s'], rows[u]['mean_s']),
+                'median_t_change_cm': (None if None in (rows[c]['median_t_cm'],
+                                                        rows[u]['median_t_cm'])
+                                       else rows[c]['median_t_cm'] - rows[u]['median_t_cm'])}
     report = {
-        'map': str(args.map), 'dataset': str(args.dataset), 'queries': len(frames),
-        'machine': {'platform': platform.platform(), 'torch_threads': torch.get_num_threads()},
-        'liteloc': lite,
-        'condensing': {
-            'dense_pnp_speedup_4iter': _ratio(u4['mean_dense_pnp_s'], c4['mean_dense_pnp_s']),
-            'dense_pnp_speedup_1iter': _ratio(u1['mean_dense_pnp_s'], c1['mean_dense_pnp_s']),
-            'total_ratio_4iter': _ratio(c4['mean_times_s']['total'],
-                                        u4['mean_times_s']['total']),
-            'total_ratio_1iter': _ratio(c1['mean_times_s']['total'],
-                                        u1['mean_times_s']['total']),
-            'median_t_change_cm_4iter': dt_med,
-        },
+        'date': time.strftime('%Y-%m-%d %H:%M'), 'map': str(args.map),
+        'dataset': str(args.dataset), 'queries': len(frames),
+        'machine': {'platform': platform.platform(), 'torch_threads': torch.get_num_threads(),
+                    'cpus': len(os.sched_getaffinity(0)), 'load_avg_end': os.getloadavg()},
+        'interleaved': True, 'median_s_ratios': ratios, 'condensing': cond, 'rows': rows,
         'liteloc_map_bytes': args.map.stat().st_size,
     }
-    if not args.no_sift:
-        report['sift'] = run_sift(ds.split('train')[::args.sift_map_every], frames,
-                                  args.sift_dir)
-        report['sift']['map_every'] = args.sift_map_every
-    print(json.dumps(report, indent=1))
+    text = json.dumps(report, indent=1)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    print(text)
 
 
 if __name__ == '__main__':

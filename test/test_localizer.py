@@ -92,7 +92,8 @@ def test_fixed4_preset_runs_every_iteration_all_vs_all():
     assert d.iters == 4 and d.stop_step_m == 0 and d.stop_step_deg == 0
     assert not d.stop_no_gain and d.coarse.first_radius == 0
     d = LocalizerConfig().dense
-    assert d.iters == 4 and d.stop_step_m > 0 and d.stop_no_gain and d.coarse.first_radius > 0
+    assert d.iters == 4 and d.stop_step_m > 0 and d.stop_step_deg > 0
+    assert not d.stop_no_gain and d.coarse.first_radius == 0
 
 
 def test_config_overrides_rebuild_only_their_path():

@@ -271,3 +271,18 @@ def test_fine_kernel_matches_torch(window, subpixel):
     assert torch.equal(a.query_uv, b.query_uv)
     assert torch.allclose(a.rendered_uv, b.rendered_uv, atol=1e-4)
     assert torch.allclose(a.confidence, b.confidence, atol=1e-5)
+
+
+def test_local_coarse_match_with_offset_finds_a_large_shift():
+    q = _random_map(30, 40, seed=12, smooth=1)
+    r = _shift(q, 5, -6)                 # content moves by (+5 rows, -6 columns)
+    valid = r.norm(dim=-1) > 0
+    w = 40
+    # radius 1 around an offset near the true shift finds it; without the offset it cannot
+    m = coarse_match_local(q, r, valid, radius=1, offset=(4, -5))
+    assert len(m) > 500
+    assert torch.all(m.rendered_idx // w - m.query_idx // w == 5)
+    assert torch.all(m.rendered_idx % w - m.query_idx % w == -6)
+    assert torch.all(valid.reshape(-1)[m.rendered_idx])
+    far = coarse_match_local(q, r, valid, radius=1)
+    assert not torch.any(far.rendered_idx // w - far.query_idx // w == 5)

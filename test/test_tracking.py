@@ -85,16 +85,16 @@ class FakeLocalizer(Localizer):
 
     def _result(self, T, source):
         return LocalizationResult(True, '', T, np.eye(6), source, dense_inliers=500,
-                                  scene_depth_m=2.0)
+                                  scene_depth_m=2.0, view=f'view at {T[0, 3]:.2f}')
 
-    def refine(self, query, T_start, first_radius=None, max_iters=None):
-        self.calls.append(('refine', T_start.copy(), first_radius))
+    def refine(self, query, T_start, first_radius=None, max_iters=None, first_view=None):
+        self.calls.append(('refine', T_start.copy(), first_radius, first_view))
         if not self.refine_ok:
             return LocalizationResult(False, 'dense stage rejected the start pose', None, None,
                                       'none')
         return self._result(self.refine_offset @ self.truth, 'prior')
 
-    def localize_features(self, query, prior_T_cw=None, start_time=None):
+    def localize_features(self, query, prior_T_cw=None, start_time=None, keep_view=False):
         self.calls.append(('single', prior_T_cw))
         if not self.single_ok:
             return LocalizationResult(False, 'no pose', None, None, 'none')
@@ -102,7 +102,7 @@ class FakeLocalizer(Localizer):
 
 
 def test_tracker_falls_back_with_reasons():
-    loc = FakeLocalizer()
+    loc = FakeLocalizer(with_overrides(LocalizerConfig(), {'tracking.reuse_render': True}))
     tr = Tracker(loc)
     res = tr.step(IMAGE, CAM, 0.0)
     assert res.success and res.mode == 'single_shot' and 'no pose to track' in res.fallback_reason
@@ -111,14 +111,17 @@ def test_tracker_falls_back_with_reasons():
     loc.truth = _pose(t=(0.02, 0.0, 0.0))
     res = tr.step(IMAGE, CAM, 0.1)
     assert res.success and res.mode == 'tracking' and res.fallback_reason == ''
-    kind, T_start, radius = loc.calls[-1]
+    kind, T_start, radius, view = loc.calls[-1]
     assert kind == 'refine' and np.allclose(T_start, _pose())
     assert radius == tr.conf.initial_radius
+    assert view == 'view at 0.00'                    # the last frame's render, reused
+    assert res.view is None                          # kept by the tracker, not the result
     assert res.times['descriptors'] > 0 and res.times['total'] > 0
     # constant velocity: the prediction continues the motion, the radius follows it
     loc.truth = _pose(t=(0.04, 0.0, 0.0))
     tr.step(IMAGE, CAM, 0.2)
-    _, T_start, radius = loc.calls[-1]
+    _, T_start, radius, view = loc.calls[-1]
+    assert view == 'view at 0.02'
     assert np.allclose(T_start, _pose(t=(0.04, 0.0, 0.0)))
     motion = 525 * 0.02 / 2.0
     assert radius == int(np.ceil((motion + tr.conf.margin_px) / 8))
@@ -168,3 +171,19 @@ def test_tracker_prior_and_few_inliers():
         tr.step(IMAGE, CAM, float('nan'))
     with pytest.raises(ValueError):
         Tracker(object())
+
+
+def test_dense_view_image_shift():
+    from liteloc_ros.localization import DenseView
+    cam = Camera.pinhole(160, 120, 131.25, 131.25, 80.0, 60.0)
+    depth = torch.full((120, 160), 2.0)
+    view = DenseView(np.eye(4), cam, torch.zeros(120, 160, 4), torch.ones(120, 160), depth)
+    assert view.image_shift(np.eye(4), 2) == ((0, 0), 0.0)
+    # the camera moves 12 cm to the right: the content moves left by f * 0.12 / 2 = 7.9 px,
+    # so the rendered cell of query cell j is about j + 4 cells (of 2 px)
+    (dy, dx), spread = view.image_shift(_pose(t=(-0.12, 0.0, 0.0)), 2)
+    assert (dy, dx) == (0, 4) and spread < 0.1
+    # nothing rendered: no usable shift
+    empty = DenseView(np.eye(4), cam, torch.zeros(120, 160, 4), torch.zeros(120, 160),
+                      torch.zeros(120, 160))
+    assert empty.image_shift(np.eye(4), 2)[1] == np.inf

@@ -25,9 +25,8 @@ construction; they are frozen, so change them with :func:`dataclasses.replace` o
 
 Pixel thresholds are given for a :data:`REFERENCE_LONG_SIDE` long side and scale with the
 working image. Presets (:data:`confs`, :func:`get_conf`): ``'default'``, the defaults below
-(dense iterations stop adaptively, at most 4; the first one searches near the sparse pose);
-``'fixed4'``, always 4 dense iterations, the first one all-vs-all (the default before
-adaptive stopping, STDLoc's 7-Scenes setting). Why the defaults are what they
+(dense iterations stop adaptively, at most 4); ``'fixed4'``, always 4 dense iterations (the
+default before adaptive stopping, STDLoc's 7-Scenes setting). Why the defaults are what they
 are: ``docs/decisions/localization.md``.
 """
 
@@ -137,10 +136,11 @@ class CoarseConf:
         first kept iteration, search only within R cells of each query cell
         (:func:`liteloc_ros.localization.matching.coarse_match_local`), a CPU saving
     :param first_radius: search radius of the first iteration around the sparse pose (or
-        the prior); 0: all-vs-all (STDLoc). A local first iteration must also reach
-        ``dense.min_inlier_ratio_local``; one that is not kept is run again all-vs-all, so a
-        coarse pose that is further off costs time, not the query. (In tracking the radius
-        comes from the predicted motion instead: :class:`TrackingConf`.)
+        the prior); 0: all-vs-all (STDLoc, the default: a local first iteration was 0.05-0.09
+        cm less accurate on redkitchen, its softmaxes no longer penalising matches that are
+        ambiguous across the whole view). A local first iteration must also reach
+        ``dense.min_inlier_ratio_local``; one that is not kept is run again all-vs-all. (In
+        tracking the radius comes from the predicted motion instead: :class:`TrackingConf`.)
     """
 
     _PATH: ClassVar[str] = 'dense.coarse'
@@ -148,7 +148,7 @@ class CoarseConf:
     temperature: float = 0.1
     min_confidence: float = 0.0
     radius: int = 2
-    first_radius: int = 4
+    first_radius: int = 0
 
     def __post_init__(self) -> None:
         _check_ints(self, {'radius': 0, 'first_radius': 0})
@@ -217,7 +217,7 @@ class DenseConf:
     An iteration is kept only when its PnP is consistent (enough inliers and inlier ratio, a
     bounded step); otherwise the stage stops. It also stops early (adaptive iterations) after a
     kept iteration that moved the pose by less than both ``stop_step_m`` and
-    ``stop_step_deg``, or, with ``stop_no_gain``, that did not raise the best inlier ratio.
+    ``stop_step_deg`` or, with ``stop_no_gain``, that did not raise the best inlier ratio.
 
     :param iters: most refinement iterations, the cap (0: sparse stage only)
     :param render_downsample: render at ``1 / render_downsample`` of the working resolution
@@ -244,8 +244,9 @@ class DenseConf:
     :param stop_step_m: stop after a kept iteration whose camera-centre step is below this
         and whose rotation step is below ``stop_step_deg`` (0 with 0: always run ``iters``)
     :param stop_step_deg: see ``stop_step_m`` (degrees)
-    :param stop_no_gain: stop after a kept iteration whose PnP inlier ratio is not above the
-        best one so far
+    :param stop_no_gain: also stop after a kept iteration whose PnP inlier ratio is not above
+        the best one so far (off: on fountain-P11 the ratio saturates while the pose still
+        improves by centimetres per iteration)
     """
 
     _PATH: ClassVar[str] = 'dense'
@@ -267,7 +268,7 @@ class DenseConf:
     require: bool = True
     stop_step_m: float = 0.001
     stop_step_deg: float = 0.05
-    stop_no_gain: bool = True
+    stop_no_gain: bool = False
 
     def __post_init__(self) -> None:
         _check_types(self, {'coarse': CoarseConf, 'fine': FineConf, 'condense': CondenseConf})
@@ -342,7 +343,8 @@ class TrackingConf:
     :param motion_model: 'constant_velocity' (extrapolate the last inter-frame motion over the
         time step) or 'static' (the last pose)
     :param max_gap_s: relocalize when the last good pose is older than this (seconds)
-    :param dense_iters: most dense iterations while tracking (0: ``dense.iters``)
+    :param dense_iters: most dense iterations while tracking (0: ``dense.iters``); the
+        prediction starts closer than a sparse pose does, so fewer are needed
     :param motion_gain: radius per pixel of predicted image motion
     :param margin_px: radius added to the predicted motion (pixels at 640 px)
     :param min_radius: smallest search radius (coarse cells)
@@ -352,13 +354,17 @@ class TrackingConf:
     :param min_inliers: fewest dense inliers of a tracked pose
     :param max_jump_m: largest camera-centre distance of a tracked pose from the prediction
     :param max_jump_deg: largest rotation of a tracked pose from the prediction (degrees)
+    :param reuse_render: the first dense iteration matches against the previous frame's last
+        render (its window moved by the predicted image shift and widened by its spread)
+        instead of rendering at the prediction: one render less per frame, but more
+        iterations to converge; as fast overall on redkitchen, so off
     """
 
     _PATH: ClassVar[str] = 'tracking'
 
     motion_model: str = 'constant_velocity'
     max_gap_s: float = 1.0
-    dense_iters: int = 0
+    dense_iters: int = 3
     motion_gain: float = 1.0
     margin_px: float = 16.0
     min_radius: int = 2
@@ -367,6 +373,7 @@ class TrackingConf:
     min_inliers: int = 100
     max_jump_m: float = 0.3
     max_jump_deg: float = 15.0
+    reuse_render: bool = False
 
     def __post_init__(self) -> None:
         _check_choice(self, 'motion_model', MOTION_MODELS)

@@ -33,7 +33,7 @@ import logging
 import numpy as np
 
 from ..camera import Camera
-from ..geometry import camera_center, skew
+from ..geometry import camera_center
 
 logger = logging.getLogger(__name__)
 
@@ -63,7 +63,10 @@ def pose_jacobian(T_cw: np.ndarray, points3d: np.ndarray,
     # X_cam = R exp(-[dtheta]_x) (X_w - c - dc): dX/ddc = -R, dX/ddtheta = R [v]_x
     d_cam = np.zeros((len(X), 3, 6))
     d_cam[:, :, :3] = -R
-    d_cam[:, :, 3:] = R @ np.stack([skew(vi) for vi in v])
+    v_x = np.zeros((len(v), 3, 3))                # [v]_x of every ray, as geometry.skew
+    v_x[:, 0, 1], v_x[:, 0, 2], v_x[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    v_x[:, 1, 0], v_x[:, 2, 0], v_x[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    d_cam[:, :, 3:] = R @ v_x
     return d_proj @ d_cam
 
 

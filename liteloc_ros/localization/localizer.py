@@ -51,7 +51,7 @@ import logging
 from pathlib import Path
 import sys
 import time
-from typing import Dict, Optional, Tuple
+from typing import Dict, NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -104,6 +104,9 @@ class LocalizationResult:
     :param dense_iterations: dense iterations run (kept or not)
     :param scene_depth_m: median camera-frame depth of the final pose's inliers (metres; 0
         on failure), what a tracker converts predicted motion into image motion with
+    :param view: the last dense render, for the next frame's :meth:`Localizer.refine` to start
+        from; set by :meth:`Localizer.refine` and on request by
+        :meth:`Localizer.localize_features`, else None
     """
 
     success: bool
@@ -120,6 +123,7 @@ class LocalizationResult:
     fallback_reason: str = ''
     dense_iterations: int = 0
     scene_depth_m: float = 0.0
+    view: Optional['DenseView'] = field(default=None, repr=False)
 
 
 class _Timer:
@@ -257,20 +261,53 @@ class _DenseGrid:
 
 
 @dataclass
-class _View:
+class DenseView:
     """
-    A render at the current pose: features ``[D, H, W]``, alpha and depth ``[H, W]``.
+    A dense-stage render: what the matching uses of it, reusable while the camera is the same.
 
-    :param T_cw: the pose rendered
-    :param features: rendered features (float32)
-    :param alpha: accumulated opacity (float32)
-    :param depth: rendered depth (renderer's tensor)
+    :param T_cw: the world-to-camera pose rendered (4x4)
+    :param camera: the render's pinhole camera (``1 / dense.render_downsample`` of the
+        working camera)
+    :param features: rendered features, channel last ``[H, W, D]`` float32
+    :param alpha: accumulated opacity ``[H, W]`` float32
+    :param depth: rendered depth ``[H, W]`` (metres, 0 where nothing is hit)
     """
 
     T_cw: np.ndarray
+    camera: Camera
     features: torch.Tensor
     alpha: torch.Tensor
     depth: torch.Tensor
+
+    def image_shift(self, T_cw: np.ndarray, stride: int) -> Tuple[Tuple[int, int], float]:
+        """
+        Shift of the rendered content when seen from another pose (cells).
+
+        The rendered surface points move, in cells of ``stride`` render pixels, when the
+        camera is at ``T_cw`` instead: their median shift (rounded) and the spread around it.
+
+        :param T_cw: the other world-to-camera pose (4x4)
+        :param stride: render pixels per cell
+        :return: ``((dy, dx), spread)``: the median shift of the rendered surface points (rows,
+            columns) and the 90th percentile of their distance to it, in cells; ``((0, 0),
+            inf)`` when nothing usable is rendered
+        """
+        depth = self.depth.detach().cpu().numpy()[stride // 2::stride, stride // 2::stride]
+        ii, jj = np.nonzero(depth > 0)
+        if ii.size < 10:
+            return (0, 0), float('inf')
+        uv = np.stack([jj * stride + stride // 2 + 0.5, ii * stride + stride // 2 + 0.5], 1)
+        X = self.camera.unproject(uv, depth[ii, jj])
+        D = T_cw @ np.linalg.inv(self.T_cw)
+        Y = X @ D[:3, :3].T + D[:3, 3]
+        front = Y[:, 2] > 1e-6
+        if front.sum() < 10:
+            return (0, 0), float('inf')
+        uv2, _ = self.camera.project(Y[front])
+        d = uv[front] - uv2                       # rendered position minus position seen
+        med = np.median(d, axis=0)
+        spread = float(np.percentile(np.linalg.norm(d - med, axis=1), 90)) / stride
+        return (int(np.round(med[1] / stride)), int(np.round(med[0] / stride))), spread
 
 
 @dataclass
@@ -287,6 +324,23 @@ class QueryFeatures:
     camera: Camera
     desc: torch.Tensor
     seconds: float
+
+
+class _DenseOutcome(NamedTuple):
+    """
+    What the dense stage ends with.
+
+    :param best: the kept iteration with the best inlier ratio (``dense.keep_best``) or the
+        last kept one; None when none was kept
+    :param iterations: iterations run (kept or not)
+    :param reason: why the last iteration run was not kept ('' when it was)
+    :param view: the last render made (None when none was)
+    """
+
+    best: Optional[_Estimate]
+    iterations: int
+    reason: str
+    view: Optional[DenseView]
 
 
 class Localizer:
@@ -365,7 +419,8 @@ class Localizer:
         return QueryFeatures(cam_w, desc, time.perf_counter() - t0)
 
     def localize_features(self, query: QueryFeatures, prior_T_cw: Optional[np.ndarray] = None,
-                          start_time: Optional[float] = None) -> LocalizationResult:
+                          start_time: Optional[float] = None,
+                          keep_view: bool = False) -> LocalizationResult:
         """
         Single-shot localization of described features (:meth:`localize` after :meth:`describe`).
 
@@ -373,6 +428,7 @@ class Localizer:
         :param prior_T_cw: optional world-to-camera prior pose (see ``config.prior.mode``)
         :param start_time: ``time.perf_counter()`` at which the query started (for
             ``times['total']``; default: now minus the description time)
+        :param keep_view: return the last dense render in ``result.view`` (for a tracker)
         :return: the result, ``mode='single_shot'``
         :raises ValueError: on an invalid prior
         """
@@ -383,24 +439,31 @@ class Localizer:
         times['descriptors'] = query.seconds
         with torch.inference_mode():
             result = self._localize(query, prior_T_cw, times)
+        if not keep_view:
+            result.view = None
         times['total'] = time.perf_counter() - t0
         result.times = times
         return result
 
     def refine(self, query: QueryFeatures, T_start: np.ndarray,
-               first_radius: Optional[int] = None,
-               max_iters: Optional[int] = None) -> LocalizationResult:
+               first_radius: Optional[int] = None, max_iters: Optional[int] = None,
+               first_view: Optional['DenseView'] = None) -> LocalizationResult:
         """
         Dense stage only, from a given pose (no sparse stage): tracking's step.
 
         :param query: features of :meth:`describe`
-        :param T_start: world-to-camera pose the first dense iteration renders at
+        :param T_start: world-to-camera pose the first dense iteration starts from
         :param first_radius: search radius (coarse cells) of the first iteration's coarse
             matching, 0: all-vs-all (None: ``dense.coarse.first_radius``). Later iterations
             follow ``dense.coarse.radius``. Unlike :meth:`localize`, a local first iteration
             that is not kept is not retried all-vs-all: the caller relocalizes instead.
         :param max_iters: cap of dense iterations (None: ``dense.iters``; at least 1)
-        :return: the result (``source='prior'`` on success); ``times`` has no descriptor time
+        :param first_view: a render to match the first iteration against instead of rendering
+            at ``T_start`` (e.g. the previous frame's ``result.view``); its window is centred
+            on where its content moves seen from ``T_start`` and widened by how unevenly it
+            moves (:meth:`DenseView.image_shift`). Ignored when rendered for another camera.
+        :return: the result (``source='prior'`` on success, ``view`` set to the last render);
+            ``times`` has no descriptor time
         :raises ValueError: on an invalid pose, radius or cap
         """
         t0 = time.perf_counter()
@@ -416,14 +479,15 @@ class Localizer:
         times = {k: 0.0 for k in TIME_KEYS}
         px = max(query.camera.width, query.camera.height) / REFERENCE_LONG_SIDE
         with torch.inference_mode():
-            dense, n_it, why = self._dense(query.desc, query.camera, T_start, px, times,
-                                           first_radius=first_radius, iters=iters,
-                                           retry_all=False)
-            if dense is None:
-                result = self._failure(f'dense stage rejected the start pose ({why})')
+            out = self._dense(query.desc, query.camera, T_start, px, times,
+                              first_radius=first_radius, iters=iters, retry_all=False,
+                              first_view=first_view)
+            if out.best is None:
+                result = self._failure(f'dense stage rejected the start pose ({out.reason})')
             else:
-                result = self._finish(dense, query.camera, 'prior', 0)
-        result.dense_iterations = n_it
+                result = self._finish(out.best, query.camera, 'prior', 0)
+        result.dense_iterations = out.iterations
+        result.view = out.view
         times['total'] = time.perf_counter() - t0
         result.times = times
         return result
@@ -489,17 +553,18 @@ class Localizer:
                 return self._failure('dense.iters is 0: nothing refines the prior', sparse_inl)
             return self._finish(sparse, cam_w, 'sparse', sparse_inl)
 
-        dense, n_it, why = self._dense(desc, cam_w, start, px, times)
-        if dense is None:
+        out = self._dense(desc, cam_w, start, px, times)
+        if out.best is None:
             if source == 'sparse' and not cfg.dense.require:
                 result = self._finish(sparse, cam_w, 'sparse', sparse_inl)
             else:
-                result = self._failure(f'dense stage did not confirm the {source} pose ({why})',
-                                       sparse_inl)
+                result = self._failure(f'dense stage did not confirm the {source} pose '
+                                       f'({out.reason})', sparse_inl)
         else:
-            result = self._finish(dense, cam_w, 'dense' if source == 'sparse' else 'prior',
+            result = self._finish(out.best, cam_w, 'dense' if source == 'sparse' else 'prior',
                                   sparse_inl)
-        result.dense_iterations = n_it
+        result.dense_iterations = out.iterations
+        result.view = out.view
         return result
 
     def _finish(self, est: _Estimate, cam_w: Camera, source: str,
@@ -558,8 +623,8 @@ class Localizer:
 
     def _dense(self, desc: torch.Tensor, cam_w: Camera, T_start: np.ndarray, px: float,
                times: Dict[str, float], first_radius: Optional[int] = None,
-               iters: Optional[int] = None,
-               retry_all: bool = True) -> Tuple[Optional[_Estimate], int, str]:
+               iters: Optional[int] = None, retry_all: bool = True,
+               first_view: Optional[DenseView] = None) -> _DenseOutcome:
         """
         Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
@@ -568,9 +633,9 @@ class Localizer:
         :param iters: cap of iterations (None: ``dense.iters``)
         :param retry_all: run a local first iteration that is not kept again all-vs-all (not
             counted against the cap)
-        :return: the kept iteration with the best inlier ratio (``dense.keep_best``) or the
-            last kept one (None when none was kept), the number of iterations run, and why the
-            last one run was not kept ('' when it was)
+        :param first_view: a render the first iteration matches against instead of rendering
+            at ``T_start`` (see :meth:`refine`)
+        :return: the outcome (:class:`_DenseOutcome`)
         """
         cfg = self.config.dense
         grid = _DenseGrid.of(cam_w, self.stride, cfg.render_downsample, cfg.fine.full_res)
@@ -581,14 +646,21 @@ class Localizer:
         centroids = None
         n_iters = cfg.iters if iters is None else iters
         radius = cfg.coarse.first_radius if first_radius is None else first_radius
-        it, why, n_run, view = 0, '', 0, None
+        it, why, n_run, view, last_render, offset = 0, '', 0, None, None, (0, 0)
+        if first_view is not None and first_view.camera == grid.cam_render:
+            view = first_view
+            offset, spread = first_view.image_shift(T, self.stride // cfg.render_downsample)
+            if not np.isfinite(spread):
+                view, offset = None, (0, 0)
+            elif radius > 0:
+                radius += int(np.ceil(spread))
         while it < n_iters:
-            if view is None or view.T_cw is not T:      # a retry reuses the render
+            if view is None or (view.T_cw is not T and view is not first_view):
                 with _Timer(times, 'render'):
-                    view = self._render_view(T, grid)
+                    view = last_render = self._render_view(T, grid)
             n_run += 1
             with _Timer(times, 'coarse_match'):
-                coarse = self._coarse_matches(query_coarse, view, grid, radius)
+                coarse = self._coarse_matches(query_coarse, view, grid, radius, offset)
             why = '' if len(coarse) >= 3 else f'{len(coarse)} coarse matches'
             if not why:
                 with _Timer(times, 'fine_match'):
@@ -614,7 +686,7 @@ class Localizer:
             if why:
                 logger.debug('dense iteration %d (radius %d) not kept: %s', it, radius, why)
                 if best is None and radius > 0 and retry_all:
-                    radius, centroids = 0, None        # the same view, all-vs-all
+                    radius, centroids, offset = 0, None, (0, 0)  # the same view, all-vs-all
                     continue
                 break
             step_m, step_deg = _pose_step(res.T_cw, T)
@@ -627,16 +699,18 @@ class Localizer:
                                  len(sel))
                 best_ratio = ratio
             it += 1
-            radius = cfg.coarse.radius
+            radius, offset = cfg.coarse.radius, (0, 0)
+            if view is first_view:
+                view = None                           # render at the new pose next
             if step_m < cfg.stop_step_m and step_deg < cfg.stop_step_deg:
                 logger.debug('dense iteration %d: step below the stop thresholds', it - 1)
-                return best, n_run, ''
+                return _DenseOutcome(best, n_run, '', last_render)
             if cfg.stop_no_gain and not gained:
                 logger.debug('dense iteration %d: no inlier gain', it - 1)
-                return best, n_run, ''
-        return best, n_run, why
+                return _DenseOutcome(best, n_run, '', last_render)
+        return _DenseOutcome(best, n_run, why, last_render)
 
-    def _render_view(self, T_cw: np.ndarray, grid: _DenseGrid) -> _View:
+    def _render_view(self, T_cw: np.ndarray, grid: _DenseGrid) -> DenseView:
         """Render features, alpha and depth at ``T_cw`` at the render resolution."""
         cam = grid.cam_render
         # The field was fitted to renders on the descriptor grid (1 / stride of the working
@@ -645,14 +719,16 @@ class Localizer:
         k = cam.width / grid.w
         out = render(self.field, cam.K, T_cw, cam.width, cam.height,
                      backend=self.config.render_backend, eps2d=EPS2D * k * k)
-        return _View(T_cw, out.features.float(), out.alpha.float(), out.depth)
+        return DenseView(T_cw, cam, out.features.float(), out.alpha.float(), out.depth)
 
-    def _coarse_matches(self, query_coarse: torch.Tensor, view: _View, grid: _DenseGrid,
-                        radius: int) -> matching.CoarseMatches:
+    def _coarse_matches(self, query_coarse: torch.Tensor, view: DenseView, grid: _DenseGrid,
+                        radius: int, offset: Tuple[int, int] = (0, 0)
+                        ) -> matching.CoarseMatches:
         """
         Coarse matches between the query grid and the render pooled to it.
 
         :param radius: search within this many cells of each query cell; 0: all-vs-all
+        :param offset: centre of the search window relative to the query cell (cells)
         """
         cfg = self.config.dense
         rend_coarse = matching.downsample_map(view.features, grid.h, grid.w)
@@ -660,11 +736,11 @@ class Localizer:
         if radius > 0:
             return matching.coarse_match_local(
                 query_coarse, rend_coarse, a_coarse > cfg.min_alpha, radius,
-                cfg.coarse.temperature, cfg.coarse.min_confidence)
+                cfg.coarse.temperature, cfg.coarse.min_confidence, offset)
         return matching.coarse_match(query_coarse, rend_coarse, a_coarse > cfg.min_alpha,
                                      cfg.coarse.temperature, cfg.coarse.min_confidence)
 
-    def _fine_matches(self, query_fine: Optional[torch.Tensor], view: _View,
+    def _fine_matches(self, query_fine: Optional[torch.Tensor], view: DenseView,
                       coarse: matching.CoarseMatches,
                       grid: _DenseGrid) -> matching.DenseMatches:
         """Fine matches in the windows under the coarse matches (cell centres for 1x1 ones)."""
@@ -684,7 +760,7 @@ class Localizer:
                                    rendered_valid=a_fine > cfg.min_alpha,
                                    subpixel=cfg.fine.subpixel)
 
-    def _lift(self, dm: matching.DenseMatches, view: _View,
+    def _lift(self, dm: matching.DenseMatches, view: DenseView,
               grid: _DenseGrid) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
         Lift the rendered side of fine matches to world points with the rendered depth.

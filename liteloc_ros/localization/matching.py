@@ -178,11 +178,13 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     correlation ``S`` of every query cell with every valid rendered cell. P is never formed:
     with ``Z_r, Z_c`` the row and column sums of ``exp(S / T)``, the best column of row i
     maximises ``S_ij / T - log(Z_c,j) / 2`` and the best row of column j maximises
-    ``S_ij / T - log(Z_r,i) / 2``; the column maximum is checked by value, which avoids slow
-    column-wise ``argmax`` on CPU. The correlation is computed in blocks of ``chunk`` rows,
-    twice (once for the sums, once for the maxima): a block stays in cache while it is used,
-    whereas the whole ``(h w)^2`` matrix is memory-bound (its writing and reading cost more
-    than the second product; measurements in ``docs/decisions/localization.md``).
+    ``S_ij / T - log(Z_r,i) / 2``, i.e. both maximise ``log(P_ij) / 2``, which the second pass
+    computes directly as a product with the two log terms appended to the feature vectors;
+    the column maximum is checked by value, which avoids slow column-wise ``argmax`` on CPU.
+    The correlation is computed in blocks of ``chunk`` rows, twice (once for the sums, once
+    for the maxima): a block stays in cache while it is used, whereas the whole ``(h w)^2``
+    matrix is memory-bound (writing and reading it cost more than the second product;
+    measurements in ``docs/decisions/localization.md``).
 
     :param query: query feature grid [h, w, D]
     :param rendered: rendered feature grid of the same size [h, w, D]
@@ -212,7 +214,6 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     r = r_all[cols].T.contiguous()                             # [D, Nr]
     nq, nr = q.shape[0], r.shape[1]
     blk_buf = q.new_empty(min(chunk, nq), nr)
-    tmp_buf = q.new_empty(min(chunk, nq), nr)
     z_row = q.new_empty(nq)
     z_col = q.new_zeros(nr)
     for a in range(0, nq, chunk):
@@ -223,25 +224,25 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
         z_col += blk.sum(0)
     half_lr = 0.5 * torch.log(z_row)                           # [Nq]
     half_lc = 0.5 * torch.log(z_col)                           # [Nr]
+    # The second product, with the two log terms folded in as extra dimensions, is
+    # B = S/T - lr/2 - lc/2 = log(P) / 2: its row argmax and column max are the MNN test.
+    qa = torch.cat([q, -half_lr[:, None], q.new_ones(nq, 1)], 1)
+    ra = torch.cat([r, r.new_ones(1, nr), -half_lc[None]], 0).contiguous()
     col_max = torch.full_like(half_lc, -float('inf'))
     best_col, best_val = [], []
     for a in range(0, nq, chunk):
         blk = blk_buf[:min(chunk, nq - a)]
-        torch.mm(q[a:a + chunk], r, out=blk)
-        t = tmp_buf[:blk.shape[0]]
-        torch.sub(blk, half_lc, out=t)
-        idx = torch.argmax(t, dim=1)                           # best column of each row
+        torch.mm(qa[a:a + chunk], ra, out=blk)
+        val, idx = torch.max(blk, dim=1)                       # best column of each row
         best_col.append(idx)
-        # S/T - lr/2 there, the same subtraction as the column pass below does
-        best_val.append(blk.gather(1, idx[:, None])[:, 0] - half_lr[a:a + chunk])
-        blk.sub_(half_lr[a:a + chunk, None])
+        best_val.append(val)
         torch.maximum(col_max, torch.amax(blk, dim=0), out=col_max)
     best_col = torch.cat(best_col)
-    best_val = torch.cat(best_val)                             # S/T - lr/2 at the best column
+    best_val = torch.cat(best_val)
     mutual = best_val >= col_max[best_col]
     qi = torch.nonzero(mutual, as_tuple=False).reshape(-1)
     cj = best_col[qi]
-    conf = torch.exp(2.0 * (best_val[qi] - half_lc[cj]))
+    conf = torch.exp(2.0 * best_val[qi])
     keep = conf >= min_confidence
     return CoarseMatches(qi[keep], cols[cj[keep]], conf[keep])
 
@@ -257,7 +258,8 @@ def _shift_grid(x: Tensor, dy: int, dx: int, fill: float) -> Tensor:
 
 def coarse_match_local(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tensor] = None,
                        radius: int = 2, temperature: float = 0.1,
-                       min_confidence: float = 0.0) -> CoarseMatches:
+                       min_confidence: float = 0.0,
+                       offset: Tuple[int, int] = (0, 0)) -> CoarseMatches:
     """
     Dual-softmax MNN restricted to rendered cells within ``radius`` cells of the query cell.
 
@@ -275,6 +277,9 @@ def coarse_match_local(query: Tensor, rendered: Tensor, rendered_valid: Optional
     :param radius: search radius in cells
     :param temperature: softmax temperature
     :param min_confidence: pairs with a lower probability are dropped
+    :param offset: ``(dy, dx)`` cells: the window of query cell ``(i, j)`` is centred on
+        rendered cell ``(i + dy, j + dx)`` (a rendered view whose content is shifted by a
+        known amount, e.g. a render at a previous pose)
     :return: the mutual nearest neighbours, by increasing query index
     """
     _check_map('query', query)
@@ -283,6 +288,17 @@ def coarse_match_local(query: Tensor, rendered: Tensor, rendered_valid: Optional
         raise ValueError(f'grids differ: {tuple(query.shape)} vs {tuple(rendered.shape)}')
     if temperature <= 0 or radius < 0:
         raise ValueError(f'invalid temperature {temperature} or radius {radius}')
+    h, w, _ = query.shape
+    dy, dx = (int(v) for v in offset)
+    if dy or dx:
+        # match against the rendered grid moved by -offset, then move the indices back
+        valid = torch.ones(h, w, dtype=torch.bool, device=query.device) \
+            if rendered_valid is None else rendered_valid.bool()
+        m = coarse_match_local(query, _shift_grid(rendered.permute(2, 0, 1), dy, dx,
+                                                  0.0).permute(1, 2, 0).contiguous(),
+                               _shift_grid(valid, dy, dx, False), radius, temperature,
+                               min_confidence)
+        return CoarseMatches(m.query_idx, m.rendered_idx + dy * w + dx, m.confidence)
     if _kernels is not None and query.device.type == 'cpu':
         return _coarse_match_local_numba(query, rendered, rendered_valid, int(radius),
                                          temperature, min_confidence)

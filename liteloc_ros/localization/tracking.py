@@ -30,7 +30,8 @@ Per frame (options: :class:`~liteloc_ros.localization.config.TrackingConf`,
 2. With a recent good pose, the predicted pose (the last pose moved by the last inter-frame
    motion, scaled to the time step, or the caller's ``prior_T_cw``) starts the dense stage
    (:meth:`Localizer.refine`); its first iteration searches a window around each query cell
-   sized from the predicted image motion. The sparse stage does not run.
+   sized from the predicted image motion, in the previous frame's last render
+   (``reuse_render``) or in one at the prediction. The sparse stage does not run.
 3. The frame is relocalized single-shot (:meth:`Localizer.localize_features`, on the same
    descriptors) when there is no pose to track (first frame, after :meth:`reset` or a loss),
    the last pose is older than ``max_gap_s``, the dense stage rejected the prediction, it kept
@@ -51,7 +52,7 @@ import cv2
 import numpy as np
 
 from .config import REFERENCE_LONG_SIDE, TrackingConf
-from .localizer import LocalizationResult, Localizer, validate_pose
+from .localizer import DenseView, LocalizationResult, Localizer, validate_pose
 from ..camera import Camera
 from ..geometry import rotation_angle_deg, so3_exp
 
@@ -135,6 +136,7 @@ class Tracker:
         self.conf = conf
         self._history: List[Tuple[float, np.ndarray]] = []      # (stamp, T_cw), oldest first
         self._depth_m = 0.0
+        self._view: Optional[DenseView] = None
 
     @property
     def tracking(self) -> bool:
@@ -150,6 +152,7 @@ class Tracker:
         """Forget the track: the next :meth:`step` relocalizes single-shot (on request)."""
         self._history.clear()
         self._depth_m = 0.0
+        self._view = None
 
     def step(self, image_rgb: np.ndarray, camera: Camera, stamp_s: float,
              prior_T_cw: Optional[np.ndarray] = None) -> LocalizationResult:
@@ -174,8 +177,9 @@ class Tracker:
         reason, tracked = self._why_not_track(stamp_s), None
         if not reason:
             T_pred, radius = self._predict(stamp_s, prior_T_cw, query.camera)
-            tracked = self.localizer.refine(query, T_pred, first_radius=radius,
-                                            max_iters=self.conf.dense_iters or None)
+            tracked = self.localizer.refine(
+                query, T_pred, first_radius=radius, max_iters=self.conf.dense_iters or None,
+                first_view=self._view if self.conf.reuse_render else None)
             reason = self._rejection(tracked, T_pred)
             if not reason:
                 tracked.mode = 'tracking'
@@ -184,7 +188,8 @@ class Tracker:
                 self._remember(stamp_s, tracked)
                 return tracked
             logger.debug('tracking lost at %.3f s: %s', stamp_s, reason)
-        result = self.localizer.localize_features(query, prior_T_cw, start_time=t0)
+        result = self.localizer.localize_features(query, prior_T_cw, start_time=t0,
+                                                  keep_view=self.conf.reuse_render)
         if tracked is not None:
             for k, v in tracked.times.items():
                 if k != 'total':
@@ -261,3 +266,5 @@ class Tracker:
         del self._history[:-2]
         if res.scene_depth_m > 0:
             self._depth_m = res.scene_depth_m
+        self._view = res.view
+        res.view = None                 # the tracker keeps it; results stay light
