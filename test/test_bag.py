@@ -240,3 +240,10 @@ def test_replay_eval_compressed_base_frame_attached(scene, tmp_path, monkeypatch
     cov = summary['covariance']
     assert cov['queries'] == N_TEST and cov['position']['coverage_95'] == 1.0
     assert 'covariance:' in bagtool.format_summary(summary)
+
+
+def test_process_cpu_s_reads_this_process_and_none_for_a_missing_one():
+    busy = sum(i * i for i in range(200_000))          # burn a little CPU first
+    used = bagtool.process_cpu_s(os.getpid())
+    assert busy > 0 and used is not None and used > 0
+    assert bagtool.process_cpu_s(2 ** 22 + 12345) is None

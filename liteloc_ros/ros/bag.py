@@ -39,6 +39,7 @@ import importlib
 import json
 import logging
 import math
+import os
 from pathlib import Path
 import signal
 import struct
@@ -302,6 +303,21 @@ def _wait(predicate, timeout: float, what: str, proc: Optional[subprocess.Popen]
         time.sleep(poll)
 
 
+def process_cpu_s(pid: int) -> Optional[float]:
+    """
+    CPU time (user + system, seconds) a process has used so far, from ``/proc/<pid>/stat``.
+
+    :param pid: process id.
+    :return: seconds, or None where ``/proc`` cannot be read (not Linux, process gone).
+    """
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    # after the command name: state is field 3, utime and stime are fields 14 and 15
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
 def stop_node(proc: subprocess.Popen, timeout: float = 60.0) -> int:
     """
     Stop a node process with SIGINT (then SIGKILL if it hangs).
@@ -453,6 +469,7 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
     orig_stamp: Dict[int, int] = {}
     node_rc = None
     timed_out = False
+    play_s, node_cpu = 0.0, None
     try:
         if not attach:
             cmd = _node_command(Path(map_path), node_params)
@@ -471,6 +488,7 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
         n_images = next(c.msgcount for c in connections if c.topic == image_topic)
         period_ns = bag_duration / max(n_images - 1, 1)     # gap between two loops
         play_start = time.monotonic()
+        cpu_start = None if proc is None else process_cpu_s(proc.pid)
         for k in range(loop):
             loop_offset = k * (bag_duration + period_ns) / rate * 1e-9
             new_stamps: Dict[int, int] = {}
@@ -504,6 +522,10 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
                       'the status of the last frame', proc)
             except TimeoutError as e:
                 logger.warning('%s', e)
+        play_s = time.monotonic() - play_start
+        cpu_end = None if proc is None else process_cpu_s(proc.pid)
+        if cpu_start is not None and cpu_end is not None and play_s > 0:
+            node_cpu = (cpu_end - cpu_start) / play_s
     finally:
         if proc is not None:
             node_rc = stop_node(proc)
@@ -516,6 +538,10 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
     baseline = min(counts, default=0) if attach else 0
     summary['frames_dropped_by_node'] = max(counts, default=0) - baseline
     summary['node_exit_status'] = node_rc
+    # sustained output rate and the node's CPU use (cores busy) while the bag played
+    summary['play_s'] = play_s
+    summary['poses_per_s'] = summary['successes'] / play_s if play_s > 0 else None
+    summary['node_cpu_cores'] = node_cpu
     summary['timed_out'] = timed_out
     summary['conf'] = {'bag': str(bag), 'map': None if map_path is None else str(map_path),
                        'rate': rate, 'loop': loop, 'attach': attach,
@@ -544,7 +570,10 @@ def format_summary(summary: Dict[str, Any]) -> str:
             f"median error {num(summary['median_t_cm'])} cm / "
             f"{num(summary['median_r_deg'])} deg; recall {recalls}\n"
             f"latency (image stamp to pose) median {num(summary['latency_median_s'], 1e3, '.0f')}"
-            f" ms, p95 {num(summary['latency_p95_s'], 1e3, '.0f')} ms"
+            f" ms, p95 {num(summary['latency_p95_s'], 1e3, '.0f')} ms\n"
+            f"{num(summary.get('poses_per_s'))} poses per second over "
+            f"{num(summary.get('play_s'), 1.0, '.1f')} s, node CPU "
+            f"{num(summary.get('node_cpu_cores'))} cores"
             + (f'\ncovariance: {format_covariance_report(cov)}' if cov else ''))
 
 
