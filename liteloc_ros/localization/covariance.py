@@ -61,7 +61,7 @@ from typing import Any, Dict, Sequence
 import numpy as np
 
 from ..camera import Camera
-from ..geometry import camera_center
+from ..geometry import camera_center, skew
 
 logger = logging.getLogger(__name__)
 

@@ -149,8 +149,8 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
               "Warn when the camera's field of view or aspect ratio differs from the map's "
               'training cameras by more than this fraction.', value_range=(0.0, 10.0)),
     ParamSpec('tracking', True,
-              "Frame-to-frame tracking: the last good pose (moved by the motion model) starts "
-              "the next frame's dense stage and the sparse stage runs only when tracking is "
+              'Frame-to-frame tracking: the last good pose (moved by the motion model) starts '
+              'the dense stage of the next frame; the sparse stage runs only when tracking is '
               'lost or on ~/relocalize; the status says why a frame fell back. false: every '
               'frame single-shot.', when='runtime'),
     ParamSpec('dense_iterations', 4, 'Dense refinement iterations (0: sparse stage only).',
