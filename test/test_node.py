@@ -468,7 +468,7 @@ def test_e2e_tracking_mode_relocalize_and_fallback_reasons(node_proc):
     _set_tracking(harness, True)
     try:
         rgb, camera = _frame_rgb(frames[0]), frames[0].camera
-        base = _stamp()
+        base = _stamp() + 500 * 1_000_000_000      # far from the priors of earlier tests
         stamps = [base + k * 100_000_000 for k in range(3)]       # 10 Hz
         statuses = []
         for stamp in stamps:
@@ -495,7 +495,7 @@ def test_e2e_tracking_mode_relocalize_and_fallback_reasons(node_proc):
         assert status.mode == LocalizationStatus.MODE_SINGLE_SHOT
         assert 'relocalize' in status.fallback_reason and status.sparse_inliers > 0
 
-        stamp = _stamp() + 1000 * 1_000_000_000        # a gap far beyond tracking.max_gap_s
+        stamp = base + 1000 * 1_000_000_000            # a gap far beyond tracking.max_gap_s
         harness.send(rgb, camera, stamp)
         status = harness.status_for(stamp, 120.0)
         assert status.mode == LocalizationStatus.MODE_SINGLE_SHOT
