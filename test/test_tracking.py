@@ -87,8 +87,11 @@ class FakeLocalizer(Localizer):
         return LocalizationResult(True, '', T, np.eye(6), source, dense_inliers=500,
                                   scene_depth_m=2.0, view=f'view at {T[0, 3]:.2f}')
 
-    def refine(self, query, T_start, first_radius=None, max_iters=None, first_view=None):
+    def refine(self, query, T_start, first_radius=None, max_iters=None, first_view=None,
+               max_offset=None):
         self.calls.append(('refine', T_start.copy(), first_radius, first_view))
+        assert max_offset == (self.config.tracking.max_jump_m, self.config.tracking.max_jump_deg)
+        assert max_iters == self.config.tracking.dense_iters
         if not self.refine_ok:
             return LocalizationResult(False, 'dense stage rejected the start pose', None, None,
                                       'none')

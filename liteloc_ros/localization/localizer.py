@@ -447,7 +447,8 @@ class Localizer:
 
     def refine(self, query: QueryFeatures, T_start: np.ndarray,
                first_radius: Optional[int] = None, max_iters: Optional[int] = None,
-               first_view: Optional['DenseView'] = None) -> LocalizationResult:
+               first_view: Optional['DenseView'] = None,
+               max_offset: Optional[Tuple[float, float]] = None) -> LocalizationResult:
         """
         Dense stage only, from a given pose (no sparse stage): tracking's step.
 
@@ -462,6 +463,8 @@ class Localizer:
             at ``T_start`` (e.g. the previous frame's ``result.view``); its window is centred
             on where its content moves seen from ``T_start`` and widened by how unevenly it
             moves (:meth:`DenseView.image_shift`). Ignored when rendered for another camera.
+        :param max_offset: ``(metres, degrees)``: an iteration whose pose is further than this
+            from ``T_start`` is not kept (so a tracker's jump gate ends a lost attempt early)
         :return: the result (``source='prior'`` on success, ``view`` set to the last render);
             ``times`` has no descriptor time
         :raises ValueError: on an invalid pose, radius or cap
@@ -481,7 +484,7 @@ class Localizer:
         with torch.inference_mode():
             out = self._dense(query.desc, query.camera, T_start, px, times,
                               first_radius=first_radius, iters=iters, retry_all=False,
-                              first_view=first_view)
+                              first_view=first_view, max_offset=max_offset)
             if out.best is None:
                 result = self._failure(f'dense stage rejected the start pose ({out.reason})')
             else:
@@ -624,7 +627,8 @@ class Localizer:
     def _dense(self, desc: torch.Tensor, cam_w: Camera, T_start: np.ndarray, px: float,
                times: Dict[str, float], first_radius: Optional[int] = None,
                iters: Optional[int] = None, retry_all: bool = True,
-               first_view: Optional[DenseView] = None) -> _DenseOutcome:
+               first_view: Optional[DenseView] = None,
+               max_offset: Optional[Tuple[float, float]] = None) -> _DenseOutcome:
         """
         Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
@@ -635,6 +639,7 @@ class Localizer:
             counted against the cap)
         :param first_view: a render the first iteration matches against instead of rendering
             at ``T_start`` (see :meth:`refine`)
+        :param max_offset: largest distance ``(m, deg)`` of a kept pose from ``T_start``
         :return: the outcome (:class:`_DenseOutcome`)
         """
         cfg = self.config.dense
@@ -679,6 +684,11 @@ class Localizer:
                     res = self._pnp(q_uv[sel], X[sel], cam_w, cfg.threshold_px * px,
                                     cfg.min_inliers, cfg.min_inlier_ratio)
                 why = self._rejection(res, T, it, len(sel))
+                if not why and max_offset is not None:
+                    dt, dr = _pose_step(res.T_cw, T_start)
+                    if dt > max_offset[0] or dr > max_offset[1]:
+                        why = (f'pose {dt:.3f} m / {dr:.2f} deg from the start pose, beyond '
+                               f'{max_offset[0]:g} m / {max_offset[1]:g} deg')
                 if not why and best is None and radius > 0 and \
                         res.num_inliers < cfg.min_inlier_ratio_local * len(sel):
                     why = (f'{res.num_inliers} inliers of {len(sel)} after a local search, '

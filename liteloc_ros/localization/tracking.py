@@ -179,7 +179,8 @@ class Tracker:
             T_pred, radius = self._predict(stamp_s, prior_T_cw, query.camera)
             tracked = self.localizer.refine(
                 query, T_pred, first_radius=radius, max_iters=self.conf.dense_iters or None,
-                first_view=self._view if self.conf.reuse_render else None)
+                first_view=self._view if self.conf.reuse_render else None,
+                max_offset=(self.conf.max_jump_m, self.conf.max_jump_deg))
             reason = self._rejection(tracked, T_pred)
             if not reason:
                 tracked.mode = 'tracking'
