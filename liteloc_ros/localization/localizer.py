@@ -326,6 +326,26 @@ class QueryFeatures:
     seconds: float
 
 
+class _Trial(NamedTuple):
+    """
+    One dense iteration's matches and PnP, before its acceptance checks.
+
+    :param reason: why no PnP ran ('' when one did)
+    :param pnp: the PnP result (None when none ran)
+    :param q_uv: query pixels of the lifted dense matches [M, 2]
+    :param X: their world points [M, 3]
+    :param selected: indices of the matches given to the PnP (after condensing)
+    :param centroids: the condensing's centroids, for the next iteration's warm start
+    """
+
+    reason: str
+    pnp: Optional[PnPResult] = None
+    q_uv: Optional[np.ndarray] = None
+    X: Optional[np.ndarray] = None
+    selected: Optional[np.ndarray] = None
+    centroids: Optional[np.ndarray] = None
+
+
 class _DenseOutcome(NamedTuple):
     """
     What the dense stage ends with.
@@ -664,35 +684,24 @@ class Localizer:
                 with _Timer(times, 'render'):
                     view = last_render = self._render_view(T, grid)
             n_run += 1
-            with _Timer(times, 'coarse_match'):
-                coarse = self._coarse_matches(query_coarse, view, grid, radius, offset)
-            why = '' if len(coarse) >= 3 else f'{len(coarse)} coarse matches'
-            if not why:
+            if query_fine is None and grid.window > 1:
                 with _Timer(times, 'fine_match'):
-                    if query_fine is None and grid.window > 1:
-                        query_fine = matching.upsample_map(query_coarse, grid.h * grid.window,
-                                                           grid.w * grid.window)
-                    dm = self._fine_matches(query_fine, view, coarse, grid)
-                    q_uv, r_uv, X = self._lift(dm, view, grid)
-                n_dense = len(q_uv)
-                if n_dense < cfg.min_inliers:
-                    why = f'{n_dense} lifted matches, fewer than dense.min_inliers'
+                    query_fine = matching.upsample_map(query_coarse, grid.h * grid.window,
+                                                       grid.w * grid.window)
+            trial = self._match_and_solve(query_coarse, query_fine, view, grid, radius, offset,
+                                          centroids, cam_w, px, times)
+            why, res, sel, centroids = trial.reason, trial.pnp, trial.selected, trial.centroids
             if not why:
-                with _Timer(times, 'clustering'):
-                    sel, centroids = self._condense(q_uv, r_uv, centroids)
-                with _Timer(times, 'dense_pnp'):
-                    res = self._pnp(q_uv[sel], X[sel], cam_w, cfg.threshold_px * px,
-                                    cfg.min_inliers, cfg.min_inlier_ratio)
                 why = self._rejection(res, T, it, len(sel))
-                if not why and max_offset is not None:
-                    dt, dr = _pose_step(res.T_cw, T_start)
-                    if dt > max_offset[0] or dr > max_offset[1]:
-                        why = (f'pose {dt:.3f} m / {dr:.2f} deg from the start pose, beyond '
-                               f'{max_offset[0]:g} m / {max_offset[1]:g} deg')
-                if not why and best is None and radius > 0 and \
-                        res.num_inliers < cfg.min_inlier_ratio_local * len(sel):
-                    why = (f'{res.num_inliers} inliers of {len(sel)} after a local search, '
-                           f'below dense.min_inlier_ratio_local')
+            if not why and max_offset is not None:
+                dt, dr = _pose_step(res.T_cw, T_start)
+                if dt > max_offset[0] or dr > max_offset[1]:
+                    why = (f'pose {dt:.3f} m / {dr:.2f} deg from the start pose, beyond '
+                           f'{max_offset[0]:g} m / {max_offset[1]:g} deg')
+            if not why and best is None and radius > 0 and \
+                    res.num_inliers < cfg.min_inlier_ratio_local * len(sel):
+                why = (f'{res.num_inliers} inliers of {len(sel)} after a local search, '
+                       f'below dense.min_inlier_ratio_local')
             if why:
                 logger.debug('dense iteration %d (radius %d) not kept: %s', it, radius, why)
                 if best is None and radius > 0 and retry_all:
@@ -705,8 +714,8 @@ class Localizer:
             gained = best is None or ratio > best_ratio
             if best is None or not cfg.keep_best or ratio >= best_ratio:
                 inl = res.inliers
-                best = _Estimate(T, q_uv[sel][inl], X[sel][inl], int(res.num_inliers), n_dense,
-                                 len(sel))
+                best = _Estimate(T, trial.q_uv[sel][inl], trial.X[sel][inl],
+                                 int(res.num_inliers), len(trial.q_uv), len(sel))
                 best_ratio = ratio
             it += 1
             radius, offset = cfg.coarse.radius, (0, 0)
@@ -730,6 +739,34 @@ class Localizer:
         out = render(self.field, cam.K, T_cw, cam.width, cam.height,
                      backend=self.config.render_backend, eps2d=EPS2D * k * k)
         return DenseView(T_cw, cam, out.features.float(), out.alpha.float(), out.depth)
+
+    def _match_and_solve(self, query_coarse: torch.Tensor, query_fine: Optional[torch.Tensor],
+                         view: DenseView, grid: _DenseGrid, radius: int,
+                         offset: Tuple[float, float], centroids: Optional[np.ndarray],
+                         cam_w: Camera, px: float, times: Dict[str, float]) -> '_Trial':
+        """
+        One dense iteration against ``view``: coarse and fine matches, lifting, condensing, PnP.
+
+        :return: the trial; its ``reason`` is set (and ``pnp`` None) when too few matches
+            reached the PnP, else the PnP result still has to pass :meth:`_rejection`
+        """
+        cfg = self.config.dense
+        with _Timer(times, 'coarse_match'):
+            coarse = self._coarse_matches(query_coarse, view, grid, radius, offset)
+        if len(coarse) < 3:
+            return _Trial(f'{len(coarse)} coarse matches', centroids=centroids)
+        with _Timer(times, 'fine_match'):
+            dm = self._fine_matches(query_fine, view, coarse, grid)
+            q_uv, r_uv, X = self._lift(dm, view, grid)
+        if len(q_uv) < cfg.min_inliers:
+            return _Trial(f'{len(q_uv)} lifted matches, fewer than dense.min_inliers',
+                          centroids=centroids)
+        with _Timer(times, 'clustering'):
+            sel, centroids = self._condense(q_uv, r_uv, centroids)
+        with _Timer(times, 'dense_pnp'):
+            res = self._pnp(q_uv[sel], X[sel], cam_w, cfg.threshold_px * px, cfg.min_inliers,
+                            cfg.min_inlier_ratio)
+        return _Trial('', res, q_uv, X, sel, centroids)
 
     def _coarse_matches(self, query_coarse: torch.Tensor, view: DenseView, grid: _DenseGrid,
                         radius: int, offset: Tuple[int, int] = (0, 0)
