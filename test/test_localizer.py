@@ -248,3 +248,13 @@ def test_tracking_the_mapping_sequence(synthetic_map):
     assert modes[0] == 'single_shot' and modes[1:].count('tracking') >= 5
     t_cm, r_deg = np.median(errors, axis=0)
     assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG, errors
+
+
+def test_warm_up_runs_every_stage_and_changes_no_result(random_localizer):
+    cam = Camera.pinhole(64, 48, 50.0, 50.0, 32.0, 24.0)
+    image = np.random.default_rng(3).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    before = random_localizer.localize(image, cam)
+    assert random_localizer.warm_up(cam) > 0
+    after = random_localizer.localize(image, cam)
+    assert (before.success, before.reason, before.source) == \
+        (after.success, after.reason, after.source)

@@ -65,7 +65,7 @@ from .covariance import pose_covariance
 from .pnp import estimate_pose, PnPResult
 from ..camera import Camera
 from ..gaussians.rendering import EPS2D, render
-from ..geometry import rotation_angle_deg
+from ..geometry import make_pose, rotation_angle_deg
 from ..mapfile import load_map
 from ..networks.detector import SceneDetector
 from ..networks.features import DescriptorExtractor
@@ -421,6 +421,32 @@ class Localizer:
         if prior_T_cw is not None:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
         return self.localize_features(self.describe(image_rgb, camera), prior_T_cw, t0)
+
+    def warm_up(self, camera: Optional[Camera] = None) -> float:
+        """
+        Run every stage once on a noise image, so the compiled (numba) kernels are ready.
+
+        numba compiles the kernels on first use and caches them on disk; in the first process
+        after an install that takes tens of seconds on two cores, so a server calls this
+        before it takes frames (the ROS node does at configure). The result is discarded.
+
+        :param camera: camera of the images to come (default: 640x480, f = 525)
+        :return: seconds it took
+        """
+        t0 = time.perf_counter()
+        cam = camera or Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
+        image = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3),
+                                                  dtype=np.uint8)
+        # a camera 2 m in front of the landmarks' median, looking at them (+z)
+        centre = np.median(self.landmark_xyz, axis=0)
+        T_cw = make_pose(np.eye(3), -(centre - np.array([0.0, 0.0, 2.0])))
+        with torch.inference_mode():
+            query = self.describe(image, cam)
+            self.localize_features(query)
+            self.refine(query, T_cw, first_radius=0, max_iters=1)
+            self.refine(query, T_cw, first_radius=self.config.dense.coarse.radius or 2,
+                        max_iters=1)
+        return time.perf_counter() - t0
 
     def describe(self, image_rgb: np.ndarray, camera: Camera) -> QueryFeatures:
         """

@@ -72,6 +72,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
@@ -286,6 +287,13 @@ class LocalizerNode(LifecycleNode):
             self._publish_diagnostics()
             return TransitionCallbackReturn.FAILURE
         self._configure_error = ''
+        if isinstance(localizer, Localizer):
+            # compile the numba kernels now (tens of seconds once after an install), before
+            # activate subscribes, so no frame waits on the compiler
+            try:
+                self.get_logger().info(f'warm-up in {localizer.warm_up():.2f} s')
+            except Exception as e:  # noqa: B902 - a failed warm-up must not block configure
+                self.get_logger().warning(f'warm-up failed: {type(e).__name__}: {e}')
         self._settings, self._localizer = settings, localizer
         self._map_record = _map_camera_record(localizer)
         self._prior_timeout_ns = int(settings['prior_timeout_s'] * 1e9)
@@ -842,6 +850,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError:
+        # a signal can shut the context down while the multi-threaded executor builds its
+        # wait set; that is the same clean shutdown, anything else is a real error
+        if rclpy.ok():
+            raise
     finally:
         executor.shutdown()
         if node is not None:
