@@ -35,3 +35,17 @@ def shared_path(*parts: str) -> Path:
 def shared_data():
     """Give tests the shared-data lookup (skips when the data is absent)."""
     return shared_path
+
+
+@pytest.fixture
+def scripted():
+    """Make a ``LocalizerNode`` around a scripted localizer (or a factory), with a harness."""
+    # imported here, not at the top: only the node tests need rclpy and the ROS messages
+    from node_harness import make_scripted
+    harnesses = []
+
+    def make(**kwargs):
+        return make_scripted(harnesses, **kwargs)
+    yield make
+    for harness in harnesses:
+        harness.close()

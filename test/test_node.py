@@ -48,7 +48,7 @@ from liteloc_ros.ros.params import (CONFIG_PARAMETERS, localizer_config, PARAMET
                                     rigid_from_xyz_quat, StartupError)
 from liteloc_ros.ros.transforms import transform_to_matrix
 from nav_msgs.msg import Odometry
-from node_harness import CAM, DOMAINS, Harness, make_scripted, next_stamp, RGB, ScriptedLocalizer
+from node_harness import CAM, DOMAINS, Harness, next_stamp, RGB, ScriptedLocalizer
 import numpy as np
 import pytest
 import rclpy
@@ -68,16 +68,6 @@ def _info(camera: Camera, stamp: int):
 
 
 # --- in-process: node logic with a scripted localizer -----------------------------------------
-@pytest.fixture
-def scripted():
-    """Make a :class:`LocalizerNode` around a :class:`ScriptedLocalizer`, with a harness."""
-    harnesses = []
-
-    def make(delay: float = 0.0, **overrides):
-        return make_scripted(harnesses, delay, **overrides)
-    yield make
-    for harness in harnesses:
-        harness.close()
 
 
 def test_parameter_table_matches_yaml():

@@ -30,25 +30,13 @@ from liteloc_ros.geometry import make_pose, so3_exp
 from liteloc_ros.ros.convert import make_header, pose_to_msg
 from liteloc_ros.ros.node import LocalizerNode
 from liteloc_ros.ros.params import StartupError
-from node_harness import CAM, DOMAINS, make_scripted, next_stamp, RGB, ScriptedLocalizer
+from node_harness import CAM, DOMAINS, next_stamp, RGB, ScriptedLocalizer
 import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
-
-
-@pytest.fixture
-def scripted():
-    """Make a :class:`LocalizerNode` (scripted localizer or factory) with a harness."""
-    harnesses = []
-
-    def make(**kwargs):
-        return make_scripted(harnesses, **kwargs)
-    yield make
-    for harness in harnesses:
-        harness.close()
 
 
 class Factory:

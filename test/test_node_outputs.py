@@ -30,7 +30,7 @@ from liteloc_ros.ros.convert import camera_to_info, make_header, pose_from_msg, 
 from liteloc_ros.ros.params import rigid_from_xyz_quat
 from liteloc_ros.ros.transforms import interpolate_pose, matrix_to_transform, transform_to_matrix
 from nav_msgs.msg import Odometry
-from node_harness import CAM, make_scripted, next_stamp, RGB, ScriptedLocalizer
+from node_harness import CAM, next_stamp, RGB, ScriptedLocalizer
 import numpy as np
 import pytest
 from tf2_msgs.msg import TFMessage
@@ -39,18 +39,6 @@ BASE_FROM_CAMERA = [0.25, -0.05, 0.6, -0.5, 0.5, -0.5, 0.5]
 T_BASE_CAM = rigid_from_xyz_quat(BASE_FROM_CAMERA)
 TF_PARAMS = {'base_frame': 'base_link', 'base_from_camera': BASE_FROM_CAMERA, 'publish_tf': True,
              'tf_rate': 20.0, 'transform_tolerance': 0.5, 'odom_tolerance_s': 0.1}
-
-
-@pytest.fixture
-def scripted():
-    """Make a :class:`LocalizerNode` around a :class:`ScriptedLocalizer`, with a harness."""
-    harnesses = []
-
-    def make(**kwargs):
-        return make_scripted(harnesses, **kwargs)
-    yield make
-    for harness in harnesses:
-        harness.close()
 
 
 def _odometry(stamp: int, T_odom_base: np.ndarray, child: str = 'base_link') -> Odometry:
