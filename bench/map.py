@@ -20,8 +20,14 @@ the phase times from its metadata) and prints one JSON object. Held-out fidelity
 test-split frame (never used in training) the field is rendered at the ground-truth pose at
 the descriptor resolution and compared with the descriptors extracted from the image: mean
 cosine similarity over the pixels with rendered alpha > 0.5, and the fraction of such pixels
-(coverage). The same is reported for a subset of training views, and the detector's time on
-one query descriptor map.
+(coverage); where the frames have depth, the rendered depth's relative error against the
+measured depth resampled onto the same grid (median of ``|d_render - d| / d`` over pixels with
+alpha > 0.5 and a measurement; 7-Scenes depth is not registered to colour, so this error has a
+floor of the few-centimetre offset between the two cameras). The same is reported for a subset
+of training views, and the detector's time on one query descriptor map. With ``--curve``, the
+held-out figures are also computed for every training snapshot
+(``train.snapshot_steps``, ``field_<step>.safetensors`` in the work directory), so a preset's
+step count can be read off a curve.
 
 Example::
 
@@ -40,10 +46,12 @@ import time
 from typing import Dict, List, Optional
 
 from liteloc_ros.datasets import Frame, load_dataset, read_image
+from liteloc_ros.gaussians.gaussian_field import load_field
 from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.mapping.descriptors import grid_camera
+from liteloc_ros.mapping.train import grid_depth
 from liteloc_ros.networks.detector import SceneDetector
 from liteloc_ros.networks.features import DescriptorExtractor
 import numpy as np
@@ -54,8 +62,8 @@ logger = logging.getLogger('bench.map')
 
 def fidelity(field, frames: List[Frame], ext: DescriptorExtractor,
              min_alpha: float = 0.5) -> Dict[str, float]:
-    """Mean cosine similarity (alpha > min_alpha) and coverage over frames."""
-    sims, cover, render_s = [], [], []
+    """Mean cosine similarity and depth error (alpha > min_alpha) and coverage over frames."""
+    sims, cover, render_s, depth_err = [], [], [], []
     for f in frames:
         image = f.camera.undistort_image(read_image(f.image_path))
         desc, size = ext.describe(image)
@@ -68,7 +76,14 @@ def fidelity(field, frames: List[Frame], ext: DescriptorExtractor,
         cover.append(float(hit.float().mean()))
         if bool(hit.any()):
             sims.append(float((r.features * desc.permute(1, 2, 0)).sum(-1)[hit].mean()))
+        d = grid_depth(f, cam)
+        if d is not None:
+            d = torch.from_numpy(d)
+            m = hit & (d > 0)
+            if bool(m.any()):
+                depth_err.append(float(((r.depth - d).abs() / d)[m].median()))
     return {'similarity': float(np.mean(sims)) if sims else 0.0,
+            'depth_rel_error': float(np.median(depth_err)) if depth_err else None,
             'similarity_median': float(np.median(sims)) if sims else 0.0,
             'coverage': float(np.mean(cover)) if cover else 0.0, 'frames': len(frames),
             'render_ms': 1000 * float(np.median(render_s)) if render_s else 0.0}
@@ -97,6 +112,8 @@ def main(argv: Optional[List[str]] = None) -> Dict:
     p.add_argument('--work-dir', type=Path, default=None)
     p.add_argument('--reuse', action='store_true', help='evaluate an existing map file')
     p.add_argument('--train-views', type=int, default=20, help='training views to score')
+    p.add_argument('--curve', action='store_true',
+                   help='also score every training snapshot on the held-out frames')
     p.add_argument('--json', type=Path, default=None, help='also write the record here')
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO,
@@ -139,6 +156,12 @@ def main(argv: Optional[List[str]] = None) -> Dict:
                     'torch': torch.__version__},
         'conf': m.meta.get('conf'),
     }
+    if args.curve:
+        work = args.work_dir or args.out.with_name(args.out.name + '.work')
+        record['curve'] = [dict(fidelity(load_field(p).to(dtype=torch.float32), test, ext),
+                                step=int(p.stem.split('_')[1]))
+                           for p in sorted((Path(work) / 'train').glob('field_*.safetensors'))]
+        record['curve'].append(dict(held_out, step=training.get('steps')))
     text = json.dumps(record, indent=1)
     if args.json:
         args.json.write_text(text)

@@ -128,7 +128,7 @@ def test_training_resume_is_deterministic(mapped):
     ds = load_dataset(root)
     cache = descriptors.DescriptorCache(work / 'descriptors' / 'xfeat-64d-160')
     frames = ds.split('train')
-    views = train.load_views(frames, cache, False)
+    views = train.load_views(frames, cache, None)
     means, feats = init_points.load(work / 'init_points.safetensors')
     keep = torch.arange(0, len(means), 4)
     c = replace(conf.train, steps=12, densify_start=3, densify_every=4, grad_threshold=1e-6,
@@ -164,6 +164,28 @@ def test_voxel_downsample_caps_points_and_averages_features():
     np.testing.assert_allclose(np.linalg.norm(f, axis=1), 1.0, rtol=1e-5)
     same, fs, v0 = init_points.voxel_downsample(pts[:10], feats[:10], 1000)
     assert v0 == 0.0 and len(same) == 10
+
+
+def test_points_depth_keeps_the_nearest_point_per_cell():
+    cam = Camera.pinhole(8, 6, 4.0, 4.0, 4.0, 3.0)
+    T = np.eye(4)
+    T[2, 3] = 1.0                               # world z = 1 is 2 m in front of the camera
+    u, v = np.meshgrid(np.arange(8) + 0.5, np.arange(6) + 0.5)
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    wall = cam.unproject(uv, np.full(len(uv), 2.0)) - [0, 0, 1.0]
+    near = cam.unproject(uv[:1], np.array([1.5])) - [0, 0, 1.0]   # occludes cell (0, 0)
+    behind = np.array([[0.0, 0.0, -5.0]])                         # behind the camera
+    d = train.points_depth(np.vstack([wall, near, behind]), cam, T)
+    assert d.shape == (6, 8) and d[0, 0] == pytest.approx(1.5)
+    np.testing.assert_allclose(d.ravel()[1:], 2.0, rtol=1e-6)
+    assert not train.points_depth(wall[:3], cam, T)[3:].any()    # no point, no depth
+    view = train.View('v', cam, T, torch.zeros(6, 8, 4), torch.from_numpy(d))
+    c = train.TrainConf(max_gaussians=1000, max_gaussians_per_cell=0.5)
+    assert train.gaussian_cap(c, [view, view]) == 48
+    assert train.gaussian_cap(replace(c, max_gaussians_per_cell=0.0), [view]) == 1000
+    assert train.gaussian_cap(replace(c, max_gaussians=10), [view]) == 10
+    with pytest.raises(ValueError, match='depth_source'):
+        train.TrainConf(depth_source='lidar')
 
 
 def test_grid_camera_and_descriptor_sampling():

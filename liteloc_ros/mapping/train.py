@@ -33,13 +33,13 @@ state are written to ``checkpoint.safetensors`` and the step, losses and timings
 """
 
 import argparse
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 import json
 import logging
 import math
 from pathlib import Path
 import time
-from typing import Dict, List, Optional, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 from safetensors.torch import load_file, save_file
@@ -59,6 +59,7 @@ from ..geometry import camera_center
 logger = logging.getLogger(__name__)
 
 PathLike = Union[str, Path]
+DEPTH_SOURCES = ('auto', 'sensor', 'points')
 
 
 @dataclass
@@ -73,7 +74,11 @@ class TrainConf:
     :param lr_opacity: opacity-logit learning rate.
     :param lr_features: feature learning rate (LiteLoc: 1e-3).
     :param init_opacity: initial opacity of every Gaussian.
-    :param depth_weight: weight of the depth L1 term (0 disables; needs dataset depth).
+    :param depth_weight: weight of the relative depth L1 term (0 disables).
+    :param depth_source: where the depth of that term comes from: ``'sensor'`` (the dataset's
+        depth images), ``'points'`` (the initial points, z-buffered into each view: sparse
+        depth for datasets without a depth sensor, e.g. triangulated or SfM points) or
+        ``'auto'`` (sensor depth where a frame has it, else the points).
     :param densify: run adaptive density control.
     :param densify_start: first step of densification.
     :param densify_stop: last step of densification (fraction of ``steps`` when <= 1).
@@ -82,7 +87,12 @@ class TrainConf:
     :param reset_every: opacity reset period in steps (0 disables).
     :param prune_opacity: prune Gaussians below this opacity.
     :param max_gaussians: cap on the number of Gaussians.
+    :param max_gaussians_per_cell: also cap them at this many per supervised descriptor cell
+        (training views x grid cells; 0 disables): few training views cannot constrain more
+        Gaussians than they have cells, and the excess over-fits them.
     :param checkpoint_every: checkpoint period in steps (0 disables).
+    :param snapshot_steps: steps after which the field is also saved as
+        ``field_<step>.safetensors`` (for fidelity-against-steps curves).
     :param seed: random seed.
     :param device: torch device.
     :param backend: renderer backend (``'auto'``, ``'torch'``, ``'numba'``, ``'gsplat'``).
@@ -96,6 +106,7 @@ class TrainConf:
     lr_features: float = 1e-3
     init_opacity: float = 0.1
     depth_weight: float = 0.0
+    depth_source: str = 'auto'
     densify: bool = True
     densify_start: int = 300
     densify_stop: float = 0.6
@@ -104,10 +115,18 @@ class TrainConf:
     reset_every: int = 0
     prune_opacity: float = 0.005
     max_gaussians: int = 70000
+    max_gaussians_per_cell: float = 0.0
     checkpoint_every: int = 500
+    snapshot_steps: Tuple[int, ...] = ()
     seed: int = 0
     device: str = 'cpu'
     backend: str = 'auto'
+
+    def __post_init__(self):
+        if self.depth_source not in DEPTH_SOURCES:
+            raise ValueError(f'depth_source {self.depth_source!r} is not one of {DEPTH_SOURCES}')
+        if self.max_gaussians_per_cell < 0:
+            raise ValueError('max_gaussians_per_cell must be >= 0')
 
 
 @dataclass
@@ -138,6 +157,19 @@ def grid_depth(frame: Frame, cam: Camera) -> Optional[np.ndarray]:
         dcam = dcam.scaled(depth.shape[1], depth.shape[0])
     ii, jj = np.nonzero(depth > 0)
     X = dcam.unproject(np.stack([jj + 0.5, ii + 0.5], 1), depth[ii, jj])
+    return points_depth(X, cam, np.eye(4))
+
+
+def points_depth(points: np.ndarray, cam: Camera, T_cw: np.ndarray) -> np.ndarray:
+    """
+    Sparse depth of a view from 3D points: the nearest point's depth in each grid cell.
+
+    :param points: ``[N, 3]`` world points.
+    :param cam: grid camera.
+    :param T_cw: world-to-camera pose.
+    :return: ``[h, w]`` float32 metres, 0 in cells no point falls in.
+    """
+    X = points @ T_cw[:3, :3].T + T_cw[:3, 3]
     uv, valid = cam.project(X)
     u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
     valid &= (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
@@ -147,16 +179,34 @@ def grid_depth(frame: Frame, cam: Camera) -> Optional[np.ndarray]:
     return out.reshape(cam.height, cam.width)
 
 
-def load_views(frames: List[Frame], cache: DescriptorCache, with_depth: bool) -> List[View]:
-    """Training views with their descriptor maps (and depth when asked and present)."""
+def load_views(frames: List[Frame], cache: DescriptorCache, depth_source: Optional[str],
+               points: Optional[np.ndarray] = None) -> List[View]:
+    """
+    Training views with their descriptor maps and, unless ``depth_source`` is None, depth.
+
+    :param depth_source: ``'sensor'``, ``'points'``, ``'auto'`` (:class:`TrainConf`) or None.
+    :param points: world points for ``'points'`` depth (``[N, 3]``).
+    """
     views = []
     for f in tqdm(frames, desc='load views', unit='view', disable=len(frames) < 50):
         cam = cache.grid_camera(f)
         desc = cache.load(f.name, torch.float16).permute(1, 2, 0).contiguous()
-        depth = grid_depth(f, cam) if with_depth else None
+        depth = None
+        if depth_source in ('sensor', 'auto'):
+            depth = grid_depth(f, cam)
+        if depth is None and depth_source in ('points', 'auto') and points is not None:
+            depth = points_depth(points, cam, f.T_cw)
         views.append(View(f.name, cam, f.T_cw, desc,
                           None if depth is None else torch.from_numpy(depth)))
     return views
+
+
+def gaussian_cap(conf: TrainConf, views: List[View]) -> int:
+    """``max_gaussians``, lowered to ``max_gaussians_per_cell`` x the views' grid cells."""
+    if conf.max_gaussians_per_cell <= 0:
+        return conf.max_gaussians
+    cells = sum(v.camera.width * v.camera.height for v in views)
+    return min(conf.max_gaussians, max(int(conf.max_gaussians_per_cell * cells), 1))
 
 
 def scene_extent(frames: List[Frame]) -> float:
@@ -314,9 +364,15 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
     cache = DescriptorCache(descriptors)
     frames = ds.split('train')
     t0 = time.perf_counter()
-    views = load_views(frames, cache, conf.depth_weight > 0)
-    t_load = time.perf_counter() - t0
     means, feats = init_points.load(init_path)
+    views = load_views(frames, cache, conf.depth_source if conf.depth_weight > 0 else None,
+                       means.double().numpy())
+    t_load = time.perf_counter() - t0
+    cap = gaussian_cap(conf, views)
+    if cap < conf.max_gaussians:
+        logger.info('train: %d supervised cells cap the field at %d Gaussians',
+                    sum(v.camera.width * v.camera.height for v in views), cap)
+        conf = replace(conf, max_gaussians=cap)
     field = GaussianField.from_points(means, feats.shape[1], init_opacity=conf.init_opacity,
                                       features=feats, seed=conf.seed)
     extent = scene_extent(frames)
@@ -337,6 +393,9 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
             record['losses'].append([trainer.step, ema, r['depth_loss']])
             bar.set_postfix(loss=f'{ema:.4f}', n=trainer.field.num)
         bar.update(1)
+        if trainer.step in conf.snapshot_steps:
+            save_field(trainer.field.detach(), out_dir / f'field_{trainer.step:06d}.safetensors',
+                       meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
         if conf.checkpoint_every > 0 and trainer.step % conf.checkpoint_every == 0 \
                 and trainer.step < conf.steps:
             record['train_s'] += time.perf_counter() - t1
