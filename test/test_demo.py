@@ -48,3 +48,13 @@ def test_demo_tiny_end_to_end(tmp_path, monkeypatch, capsys):
     mtime = (work / 'map.liteloc').stat().st_mtime
     assert demo.main(['--work-dir', str(work), '--size', 'tiny']) == 0
     assert (work / 'map.liteloc').stat().st_mtime == mtime
+
+
+def test_demo_map_conf_applies_its_overrides():
+    c = demo.CONFS['demo']
+    mc = demo.map_conf(c)
+    assert (mc.train.steps, mc.train.lr_features, mc.detector.steps) == \
+        (c.map_steps, c.lr_features, c.detector_steps)
+    tiny, fast = demo.map_conf(demo.CONFS['tiny']), pipeline.get_conf('fast')
+    assert tiny.train.lr_features == fast.train.lr_features
+    assert tiny.detector.steps == fast.detector.steps

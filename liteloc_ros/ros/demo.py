@@ -55,6 +55,9 @@ class DemoConf:
     :param rate: frame rate of the bag, Hz.
     :param map_steps: field training steps (``None``: the preset's).
     :param long_side: descriptor input long side (``None``: the preset's).
+    :param lr_features: feature learning rate (``None``: the preset's); a short schedule
+        needs a larger one for the features to move as far.
+    :param detector_steps: detector training steps (``None``: the preset's).
     """
 
     n_train: int = 48
@@ -66,11 +69,14 @@ class DemoConf:
     rate: float = 1.0
     map_steps: Optional[int] = None
     long_side: Optional[int] = None
+    lr_features: Optional[float] = None
+    detector_steps: Optional[int] = None
 
 
 #: Named demo sizes: ``demo`` is the README's, ``tiny`` is for tests.
 CONFS = {
-    'demo': DemoConf(n_train=24, n_test=8, map_steps=150, rate=0.5),
+    'demo': DemoConf(n_train=24, n_test=8, map_steps=500, rate=0.5, lr_features=3e-3,
+                     detector_steps=50),
     'tiny': DemoConf(n_train=24, n_test=6, width=320, height=240, map_preset='fast',
                      rate=0.5, map_steps=120),
 }
@@ -86,6 +92,10 @@ def map_conf(conf: DemoConf) -> pipeline.MapConf:
     mc = pipeline.with_overrides(pipeline.get_conf(conf.map_preset), steps=conf.map_steps)
     if conf.long_side is not None:
         mc = replace(mc, descriptors=replace(mc.descriptors, long_side=conf.long_side))
+    if conf.lr_features is not None:
+        mc = replace(mc, train=replace(mc.train, lr_features=conf.lr_features))
+    if conf.detector_steps is not None:
+        mc = replace(mc, detector=replace(mc.detector, steps=conf.detector_steps))
     return mc
 
 
