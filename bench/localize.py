@@ -30,7 +30,10 @@ shared machine whose load drifts: compare ratios. Rows (:data:`VARIANTS`):
 - the condensing ablation, single-shot: ``condensed_4`` / ``uncondensed_4`` (fixed 4
   iterations), ``condensed_1`` / ``uncondensed_1`` (1 iteration);
 - ``sift``: the structure-based SIFT peer (``bench/sift_peer.py``), built from the training
-  frames (or loaded, ``--sift-map``).
+  frames (or loaded, ``--sift-map``);
+- ``--extra NAME:PATH=VALUE,...``: rows of the default preset with overrides (values read as
+  JSON, e.g. ``mutual:sparse.mutual=true``), single-shot unless NAME starts with
+  ``tracking``, for one-change-at-a-time ablations.
 
 Per variant: accuracy (median errors, recalls at 5 cm / 5 deg and 2 cm / 2 deg), median and
 mean seconds per query (wall) and CPU seconds per query, per-stage median times, mean dense
@@ -79,6 +82,21 @@ VARIANTS = {
 }
 
 
+def parse_extra(spec: str):
+    """``'name:a.b=1,c=true'`` -> ``('name', ('default', {'a.b': 1, 'c': True}, tracking))``."""
+    name, _, rest = spec.partition(':')
+    if not name or not rest:
+        raise SystemExit(f'--extra {spec!r}: expected NAME:PATH=VALUE[,PATH=VALUE]')
+    kw = {}
+    for item in rest.split(','):
+        key, _, value = item.partition('=')
+        try:
+            kw[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise SystemExit(f'--extra {spec!r}: {value!r} is not a JSON value') from None
+    return name, ('default', kw, name.startswith('tracking'))
+
+
 def load_baseline(src: Path):
     """
     Import the ``liteloc_ros`` package of another source tree as ``liteloc_baseline``.
@@ -121,7 +139,8 @@ class Runner:
                        dense_iterations=0)
         else:
             ok, T_cw = res.success, res.T_cw
-            rec.update(success=bool(ok), times=dict(res.times),
+            rec.update(success=bool(ok), times=dict(res.times), reason=res.reason,
+                       source=res.source, sparse_inliers=res.sparse_inliers,
                        mode=getattr(res, 'mode', 'single_shot'),
                        fallback_reason=getattr(res, 'fallback_reason', ''),
                        dense_iterations=getattr(res, 'dense_iterations', 0),
@@ -170,7 +189,9 @@ class Runner:
         out['per_query'] = [{'name': r['name'], 't_err_cm': fin(r['t_err_cm']),
                              'r_err_deg': fin(r['r_err_deg']), 'wall_s': r['wall_s'],
                              'mode': r['mode'], 'fallback_reason': r['fallback_reason'],
-                             'dense_iterations': r['dense_iterations']} for r in recs]
+                             'dense_iterations': r['dense_iterations'],
+                             **{k: r[k] for k in ('reason', 'source', 'sparse_inliers') if k in r}}
+                            for r in recs]
         return out
 
 
@@ -187,6 +208,9 @@ def main() -> None:
     p.add_argument('--limit', type=int, default=None,
                    help='queries, evenly spaced over the split (default: all, in order)')
     p.add_argument('--variants', nargs='+', default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument('--extra', nargs='+', default=[], metavar='NAME:PATH=VALUE[,...]',
+                   help='extra rows: the default preset with these overrides (tracking when '
+                   'NAME starts with "tracking")')
     p.add_argument('--threads', type=int, default=None, help='torch CPU threads')
     p.add_argument('--fps', type=float, default=30.0, help='source frame rate (tracking)')
     p.add_argument('--baseline-src', type=Path, default=None,
@@ -210,8 +234,9 @@ def main() -> None:
     stamps = frame_stamps(frames, args.fps)
     m = load_map(args.map, device=args.device)
     runners = []
-    for name in args.variants:
-        preset, kw, tracking = VARIANTS[name]
+    specs = {name: VARIANTS[name] for name in args.variants}
+    specs.update(parse_extra(spec) for spec in args.extra)
+    for name, (preset, kw, tracking) in specs.items():
         cfg = with_overrides(get_conf(preset), dict(kw, device=args.device,
                                                     render_backend=args.backend))
         loc = Localizer(m, cfg)

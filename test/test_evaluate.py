@@ -46,18 +46,19 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
                        '--split', 'train', '--out', str(tmp_path / 'r.json'),
                        '--dense-iters', '2', '--no-condense', '--plots', str(tmp_path / 'p'),
                        '--limit', '3', '--device', 'cpu', '--threads', '1', '--tracking',
-                       '--fps', '15'])
+                       '--fps', '15', '--conf', 'fine'])
     assert rc == 0
     assert str(seen['map_path']) == 'm.liteloc' and str(seen['dataset']) == 'd'
     assert seen['dataset_format'] == 'colmap' and seen['split'] == 'train'
     assert seen['out'] == tmp_path / 'r.json' and seen['plots'] == tmp_path / 'p'
     assert seen['dense_iters'] == 2 and seen['condense'] is False and seen['limit'] == 3
-    assert seen['config'].device == 'cpu'
+    assert seen['config'].device == 'cpu' and seen['config'].dense.final_downsample == 2
     assert seen['tracking'] is True and seen['fps'] == 15.0
     evaluate.cli(['--map', 'm', '--dataset', 'd'])
     assert seen['condense'] is True and seen['dense_iters'] is None and seen['limit'] is None
     assert seen['tracking'] is False and seen['fps'] == 30.0
     assert seen['dataset_format'] == 'auto' and seen['split'] == 'test' and seen['out'] is None
+    assert seen['config'] == evaluate.LocalizerConfig()
 
 
 def test_summary_counts_failures_as_failures():

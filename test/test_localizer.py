@@ -90,7 +90,7 @@ def test_config_validation():
 def test_fixed4_preset_runs_every_iteration_all_vs_all():
     d = get_conf('fixed4').dense
     assert d.iters == 4 and d.stop_step_m == 0 and d.stop_step_deg == 0
-    assert not d.stop_no_gain and d.coarse.first_radius == 0
+    assert not d.stop_no_gain and d.coarse.first_radius == 0 and d.final_downsample == 0
     d = LocalizerConfig().dense
     assert d.iters == 4 and d.stop_step_m > 0 and d.stop_step_deg > 0
     assert not d.stop_no_gain and d.coarse.first_radius == 0
@@ -258,3 +258,78 @@ def test_warm_up_runs_every_stage_and_changes_no_result(random_localizer):
     after = random_localizer.localize(image, cam)
     assert (before.success, before.reason, before.source) == \
         (after.success, after.reason, after.source)
+
+
+@pytest.mark.slow
+def test_weak_sparse_pose_is_a_result_only_after_dense_confirmation(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    image = read_image(fr.image_path)
+    weak = {'sparse.min_inlier_ratio': 1.0, 'sparse.weak_inlier_ratio': 0.0}
+    res = Localizer(path, with_overrides(LocalizerConfig(), weak)).localize(image, fr.camera)
+    assert res.success and res.source == 'dense', res.reason
+    assert pose_error(res.T_cw, fr.T_cw)[0] < 2 * MAX_T_CM
+    # nothing confirms it: no dense stage, or one that keeps no iteration
+    res = Localizer(path, with_overrides(LocalizerConfig(), dict(weak, **{'dense.iters': 0}))
+                    ).localize(image, fr.camera)
+    assert not res.success and 'weak sparse pose' in res.reason
+    loose = with_overrides(LocalizerConfig(), dict(weak, **{'dense.require': False,
+                                                            'dense.max_step_m': 1e-9}))
+    res = Localizer(path, loose).localize(image, fr.camera)
+    assert not res.success and 'did not confirm' in res.reason
+    # the same pose above the ratio gate stands on its own when the dense stage may fail
+    strong = with_overrides(LocalizerConfig(), {'dense.require': False, 'dense.max_step_m': 1e-9})
+    res = Localizer(path, strong).localize(image, fr.camera)
+    assert res.success and res.source == 'sparse'
+
+
+@pytest.mark.slow
+def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    cfg = with_overrides(LocalizerConfig(), {
+        'sparse.hypotheses': 3, 'sparse.candidates': 3, 'sparse.min_inliers': 6,
+        'sparse.weak_inlier_ratio': 0.0})
+    loc = Localizer(path, cfg)
+    query = loc.describe(read_image(fr.image_path), fr.camera)
+    px = max(query.camera.width, query.camera.height) / 640.0
+    hyps, _, _ = loc._sparse(query.desc, query.camera, px, {k: 0.0 for k in TIME_KEYS})
+    assert 2 <= len(hyps) <= 3
+    seen = [set(map(tuple, np.hstack([h.estimate.inliers_2d, h.estimate.inliers_3d]).tolist()))
+            for h in hyps]
+    # each PnP ran on the matches its predecessors did not explain
+    assert all(not (a & b) for i, a in enumerate(seen) for b in seen[i + 1:])
+    starts, real = [], loc._dense
+
+    def first_fails(desc, cam, T_start, *a, **kw):
+        starts.append(T_start)
+        out = real(desc, cam, T_start, *a, **kw)
+        return out._replace(best=None, reason='forced') if len(starts) == 1 else out
+    loc._dense = first_fails
+    res = loc.localize_features(query)
+    assert len(starts) >= 2 and not np.allclose(starts[0], starts[1])
+    assert (res.success and res.source == 'dense') or 'did not confirm' in res.reason
+    loc._dense = lambda desc, cam, T_start, *a, **kw: real(desc, cam, T_start, *a, **kw)._replace(
+        best=None, reason='forced')
+    res = loc.localize_features(query)
+    assert not res.success and f'did not confirm {len(hyps)} sparse poses (forced)' in res.reason
+
+
+@pytest.mark.slow
+def test_final_iteration_renders_finer_and_runs_once_more(synthetic_map, monkeypatch):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[1]
+    image = read_image(fr.image_path)
+    base = Localizer(path, LocalizerConfig()).localize(image, fr.camera)
+    loc = Localizer(path, get_conf('fine'))
+    assert loc.config.dense.final_downsample == 2 and base.dense_iterations >= 1
+    sizes, real = [], loc._render_view
+    monkeypatch.setattr(loc, '_render_view', lambda T, grid: sizes.append(
+        grid.cam_render.size) or real(T, grid))
+    res = loc.localize(image, fr.camera)
+    assert res.success and res.dense_iterations == base.dense_iterations + 1
+    # every iteration renders at 1/4 of the working image, the last one at 1/2
+    assert sizes[-1] == (320, 240) and set(sizes[:-1]) == {(160, 120)}
+    assert pose_error(res.T_cw, fr.T_cw)[0] <= 2 * MAX_T_CM
+    with pytest.raises(ValueError, match='final_downsample'):
+        DenseConf(final_downsample=3)

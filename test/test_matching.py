@@ -219,12 +219,40 @@ def test_fine_match_subpixel_no_shift_at_map_edges():
 needs_numba = pytest.mark.skipif(matching._kernels is None, reason='numba not installed')
 
 
+def test_sparse_match_candidates_keep_the_next_most_similar_landmarks():
+    land = F.normalize(torch.randn(200, 32, generator=torch.Generator().manual_seed(3)), dim=1)
+    query = land[:10]
+    m = sparse_match(query, land, candidates=3)
+    sim = query @ land.T
+    want = torch.topk(sim, 3, dim=1).indices
+    assert torch.equal(m.query_idx, torch.arange(10).repeat_interleave(3))
+    assert torch.equal(m.landmark_idx, want.reshape(-1))
+    assert torch.equal(m.landmark_idx[::3], torch.arange(10))     # the exact landmark first
+    one = sparse_match(query, land)
+    assert torch.equal(one.landmark_idx, m.landmark_idx[::3])
+
+
+def test_sparse_match_mutual_drops_pairs_a_landmark_prefers_elsewhere():
+    land = F.normalize(torch.randn(50, 32, generator=torch.Generator().manual_seed(4)), dim=1)
+    exact = land[:5]
+    # a second, noisier copy of landmark 0: its best landmark is 0, but 0 prefers query 0
+    blurred = F.normalize(land[:1] + 0.3 * F.normalize(torch.randn(1, 32), dim=1), dim=1)
+    query = torch.cat([exact, blurred])
+    plain = sparse_match(query, land)
+    assert plain.landmark_idx.tolist() == [0, 1, 2, 3, 4, 0]
+    mutual = sparse_match(query, land, mutual=True)
+    assert mutual.query_idx.tolist() == [0, 1, 2, 3, 4]
+    assert mutual.landmark_idx.tolist() == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match='candidates'):
+        sparse_match(query, land, candidates=0)
+
+
 def test_sparse_match_blocks_do_not_change_the_matches():
     q = _random_map(40, 50, seed=20).reshape(-1, 32)
     lm = _random_map(30, 30, seed=21).reshape(-1, 32)
-    for ratio in (1.0, 0.9):
-        a = sparse_match(q, lm, 0.1, ratio, chunk=7)
-        b = sparse_match(q, lm, 0.1, ratio, chunk=100000)
+    for ratio, k, mutual in ((1.0, 1, False), (0.9, 1, False), (1.0, 3, True)):
+        a = sparse_match(q, lm, 0.1, ratio, chunk=7, candidates=k, mutual=mutual)
+        b = sparse_match(q, lm, 0.1, ratio, chunk=100000, candidates=k, mutual=mutual)
         assert torch.equal(a.query_idx, b.query_idx) and torch.equal(a.landmark_idx,
                                                                      b.landmark_idx)
 

@@ -25,8 +25,10 @@ construction; they are frozen, so change them with :func:`dataclasses.replace` o
 
 Pixel thresholds are given for a :data:`REFERENCE_LONG_SIDE` long side and scale with the
 working image. Presets (:data:`confs`, :func:`get_conf`): ``'default'``, the defaults below
-(dense iterations stop adaptively, at most 4); ``'fixed4'``, always 4 dense iterations (the
-default before adaptive stopping, STDLoc's 7-Scenes setting). Why the defaults are what they
+(dense iterations stop adaptively, at most 4); ``'fine'``, the same and then one more
+iteration rendered at half the working resolution (more accurate on maps of few views, at the
+cost of one larger render); ``'fixed4'``, always 4 dense iterations (the default before
+adaptive stopping, STDLoc's 7-Scenes setting). Why the defaults are what they
 are: ``docs/decisions/localization.md``.
 """
 
@@ -102,6 +104,15 @@ class SparseConf:
     :param threshold_px: RANSAC threshold of the PnP (pixels at 640 px)
     :param min_inliers: fewest inliers for a coarse pose (and fewest matches to try PnP)
     :param min_inlier_ratio: fewest inliers as a fraction of the matches
+    :param candidates: landmarks matched per keypoint, most similar first (all go to one
+        PnP-RANSAC)
+    :param mutual: keep a keypoint-landmark pair only when the keypoint is also the
+        landmark's most similar keypoint
+    :param hypotheses: most sparse poses tried in turn: after a pose the dense stage does not
+        confirm, PnP-RANSAC runs again on the matches that were not its inliers
+    :param weak_inlier_ratio: a pose whose inlier ratio is below ``min_inlier_ratio`` but at
+        least this is kept as a weak hypothesis, which only a dense confirmation can turn
+        into a result (>= ``min_inlier_ratio`` disables weak hypotheses)
     """
 
     _PATH: ClassVar[str] = 'sparse'
@@ -113,11 +124,15 @@ class SparseConf:
     threshold_px: float = 12.0
     min_inliers: int = 30
     min_inlier_ratio: float = 0.05
+    candidates: int = 1
+    mutual: bool = False
+    hypotheses: int = 3
+    weak_inlier_ratio: float = 0.02
 
     def __post_init__(self) -> None:
-        _check_ints(self, {'top_k': 1, 'min_inliers': 4})
+        _check_ints(self, {'top_k': 1, 'min_inliers': 4, 'candidates': 1, 'hypotheses': 1})
         _check_positive(self, ('threshold_px', 'nms_radius_px'))
-        _check_unit(self, ('min_inlier_ratio',))
+        _check_unit(self, ('min_inlier_ratio', 'weak_inlier_ratio'))
         if not -1.0 <= self.min_similarity < 1.0:
             raise ValueError(f'{self._PATH}.min_similarity must be in [-1, 1), got '
                              f'{self.min_similarity!r}')
@@ -222,6 +237,8 @@ class DenseConf:
     :param iters: most refinement iterations, the cap (0: sparse stage only)
     :param render_downsample: render at ``1 / render_downsample`` of the working resolution
         (1, 2, 4 or 8); 4 is as accurate as 2 or 1 at about half the time of 2
+    :param final_downsample: 0, or one more iteration from the converged pose rendered at
+        this finer downsampling (1, 2 or 4), kept when its PnP passes the same checks
     :param min_alpha: rendered pixels with a lower accumulated opacity are not matched
     :param depth_max_rel_spread: a rendered depth sample is refused when its four neighbours
         spread by more than this fraction (an occlusion edge)
@@ -253,6 +270,7 @@ class DenseConf:
 
     iters: int = 4
     render_downsample: int = 4
+    final_downsample: int = 0
     min_alpha: float = 0.05
     depth_max_rel_spread: float = 0.1
     coarse: CoarseConf = field(default_factory=CoarseConf)
@@ -273,6 +291,8 @@ class DenseConf:
     def __post_init__(self) -> None:
         _check_types(self, {'coarse': CoarseConf, 'fine': FineConf, 'condense': CondenseConf})
         _check_choice(self, 'render_downsample', RENDER_DOWNSAMPLES)
+        if self.final_downsample:
+            _check_choice(self, 'final_downsample', RENDER_DOWNSAMPLES)
         _check_ints(self, {'min_inliers': 4, 'iters': 0})
         _check_positive(self, ('threshold_px', 'depth_max_rel_spread', 'max_step_m',
                                'max_step_deg'))
@@ -478,15 +498,21 @@ def _default() -> LocalizerConfig:
     return LocalizerConfig()
 
 
+def _fine() -> LocalizerConfig:
+    return with_overrides(LocalizerConfig(), {'dense.final_downsample': 2})
+
+
 def _fixed4() -> LocalizerConfig:
     return with_overrides(LocalizerConfig(), {'dense.iters': 4, 'dense.stop_step_m': 0.0,
                                               'dense.stop_step_deg': 0.0,
                                               'dense.stop_no_gain': False,
-                                              'dense.coarse.first_radius': 0})
+                                              'dense.coarse.first_radius': 0,
+                                              'dense.final_downsample': 0})
 
 
 #: Named presets: name -> factory of a fresh :class:`LocalizerConfig`.
-confs: Dict[str, Callable[[], LocalizerConfig]] = {'default': _default, 'fixed4': _fixed4}
+confs: Dict[str, Callable[[], LocalizerConfig]] = {'default': _default, 'fine': _fine,
+                                                   'fixed4': _fixed4}
 
 
 def get_conf(name: str) -> LocalizerConfig:

@@ -52,7 +52,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .config import LocalizerConfig, with_overrides
+from .config import confs, get_conf, LocalizerConfig, with_overrides
 from .covariance import consistency, pose_error_vector
 from .localizer import Localizer, TIME_KEYS
 from .plots import error_cdf, trajectory_top_view
@@ -298,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--limit', type=int, default=None, help='localize the first N queries')
     p.add_argument('--device', default='cpu', help="torch device ('cpu' or 'cuda')")
     p.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    p.add_argument('--conf', default='default', choices=sorted(confs),
+                   help="localizer preset ('fine': one more, finer dense iteration)")
     p.add_argument('--verbose', '-v', action='store_true', help='debug logging')
     return p
 
@@ -317,7 +319,8 @@ def cli(argv: Optional[Sequence[str]] = None) -> int:
     summary = main(args.map, args.dataset, out=args.out, dataset_format=args.format,
                    split=args.split, dense_iters=args.dense_iters, condense=not args.no_condense,
                    plots=args.plots, limit=args.limit,
-                   config=LocalizerConfig(device=args.device), tracking=args.tracking,
+                   config=with_overrides(get_conf(args.conf), {'device': args.device}),
+                   tracking=args.tracking,
                    fps=args.fps)
     print(json.dumps(summary, indent=1))
     return 0

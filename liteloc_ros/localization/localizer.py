@@ -22,14 +22,17 @@ sub-config of :class:`~liteloc_ros.localization.config.LocalizerConfig` named in
    descriptor input size; everything below works in that pinhole "working" camera, and the
    pose, being independent of the image scale, is reported for the caller's camera.
 2. Sparse stage [``sparse``]: scene detector keypoints on the query descriptor map,
-   descriptors sampled there, cosine top-1 against the map's landmarks, PnP-RANSAC -> coarse
-   pose.
+   descriptors sampled there, cosine top-k against the map's landmarks, PnP-RANSAC -> up to
+   ``sparse.hypotheses`` coarse poses (each next one from the matches the previous ones did
+   not explain), tried in turn by the dense stage; a weak pose (inlier ratio below
+   ``sparse.min_inlier_ratio``) becomes a result only through a dense confirmation.
 3. Dense stage [``dense``], at most ``dense.iters`` times from the sparse pose (or the prior,
    [``prior``]): render features, depth and alpha at the current pose, coarse dual-softmax MNN
    on the 1/8 grids [``dense.coarse``], fine MNN in the windows under the coarse matches
    [``dense.fine``], rendered pixels lifted to 3D with the rendered depth, K-means condensing
    [``dense.condense``], PnP-RANSAC, acceptance of the step; it stops early once a step is
-   negligible or no longer gains inliers.
+   negligible or no longer gains inliers; with ``dense.final_downsample``, one more iteration
+   from the converged pose renders at that finer resolution.
 4. Covariance of the final pose from its inliers
    (:func:`liteloc_ros.localization.covariance.pose_covariance`).
 
@@ -51,7 +54,7 @@ import logging
 from pathlib import Path
 import sys
 import time
-from typing import Dict, NamedTuple, Optional, Tuple
+from typing import Dict, List, NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -346,6 +349,21 @@ class _Trial(NamedTuple):
     centroids: Optional[np.ndarray] = None
 
 
+class _Hypothesis(NamedTuple):
+    """
+    One sparse pose for the dense stage to start from.
+
+    :param estimate: the PnP pose with its inliers
+    :param weak: its inlier ratio is below ``sparse.min_inlier_ratio``: only a dense
+        confirmation makes it a result
+    :param reason: its inlier count, for messages
+    """
+
+    estimate: '_Estimate'
+    weak: bool
+    reason: str
+
+
 class _DenseOutcome(NamedTuple):
     """
     What the dense stage ends with.
@@ -580,41 +598,54 @@ class Localizer:
         px = max(cam_w.width, cam_w.height) / REFERENCE_LONG_SIDE
 
         use_prior = prior is not None and cfg.prior.mode != 'never'
-        start, source, sparse_inl, sparse = None, 'none', 0, None
-        reason = ''
+        hyps, reason, sparse_inl = [], '', 0
         if not (use_prior and cfg.prior.mode == 'always'):
-            sparse, reason, sparse_inl = self._sparse(desc, cam_w, px, times)
-            if sparse is not None:
-                start, source = sparse.T_cw, 'sparse'
-                if use_prior:
-                    dt, dr = _pose_step(start, prior)
-                    if dt > cfg.prior.max_translation_m or dr > cfg.prior.max_rotation_deg:
-                        logger.debug('sparse pose %.2f m / %.1f deg from the prior: using the '
-                                     'prior', dt, dr)
-                        start, source = None, 'none'
-                        reason = f'sparse pose {dt:.2f} m / {dr:.1f} deg from the prior'
-        if start is None and use_prior:
-            start, source = prior, 'prior'
-        if start is None:
+            hyps, reason, sparse_inl = self._sparse(desc, cam_w, px, times)
+            if use_prior:
+                kept = [h for h in hyps if self._near_prior(h.estimate.T_cw, prior)]
+                if hyps and not kept:
+                    dt, dr = _pose_step(hyps[0].estimate.T_cw, prior)
+                    reason = f'sparse pose {dt:.2f} m / {dr:.1f} deg from the prior'
+                hyps = kept
+        if not hyps and not use_prior:
             return self._failure(reason or 'no pose', sparse_inl)
         if cfg.dense.iters == 0:
-            if source == 'prior':
+            if not hyps:
                 return self._failure('dense.iters is 0: nothing refines the prior', sparse_inl)
-            return self._finish(sparse, cam_w, 'sparse', sparse_inl)
+            if hyps[0].weak:
+                return self._failure(f'dense.iters is 0: nothing confirms the weak sparse pose '
+                                     f'({hyps[0].reason})', sparse_inl)
+            return self._finish(hyps[0].estimate, cam_w, 'sparse', sparse_inl)
 
-        out = self._dense(desc, cam_w, start, px, times)
-        if out.best is None:
-            if source == 'sparse' and not cfg.dense.require:
-                result = self._finish(sparse, cam_w, 'sparse', sparse_inl)
-            else:
-                result = self._failure(f'dense stage did not confirm the {source} pose '
-                                       f'({out.reason})', sparse_inl)
+        starts = [(h.estimate.T_cw, 'sparse') for h in hyps] or [(prior, 'prior')]
+        iterations, outcomes = 0, []
+        for T_start, source in starts:
+            out = self._dense(desc, cam_w, T_start, px, times)
+            iterations += out.iterations
+            outcomes.append(out)
+            if out.best is not None:
+                result = self._finish(out.best, cam_w, 'dense' if source == 'sparse' else 'prior',
+                                      sparse_inl)
+                break
         else:
-            result = self._finish(out.best, cam_w, 'dense' if source == 'sparse' else 'prior',
-                                  sparse_inl)
-        result.dense_iterations = out.iterations
-        result.view = out.view
+            first, source = outcomes[0], starts[0][1]
+            if source == 'sparse' and not cfg.dense.require and not hyps[0].weak:
+                result = self._finish(hyps[0].estimate, cam_w, 'sparse', sparse_inl)
+            else:
+                what = f'{len(starts)} {source} poses' if len(starts) > 1 else f'the {source} pose'
+                result = self._failure(f'dense stage did not confirm {what} ({first.reason})',
+                                       sparse_inl)
+        result.dense_iterations = iterations
+        result.view = outcomes[-1].view
         return result
+
+    def _near_prior(self, T_cw: np.ndarray, prior: np.ndarray) -> bool:
+        """Whether a sparse pose is within the prior's gates (``prior.max_*``)."""
+        dt, dr = _pose_step(T_cw, prior)
+        ok = dt <= self.config.prior.max_translation_m and dr <= self.config.prior.max_rotation_deg
+        if not ok:
+            logger.debug('sparse pose %.2f m / %.1f deg from the prior: not used', dt, dr)
+        return ok
 
     def _finish(self, est: _Estimate, cam_w: Camera, source: str,
                 sparse_inliers: int) -> LocalizationResult:
@@ -646,27 +677,48 @@ class Localizer:
     # ------------------------------------------------------------------ sparse stage
 
     def _sparse(self, desc: torch.Tensor, cam_w: Camera, px: float,
-                times: Dict[str, float]) -> Tuple[Optional[_Estimate], str, int]:
-        """Sparse stage: ``(estimate or None, reason of a failure, PnP inliers)``."""
+                times: Dict[str, float]) -> Tuple[List['_Hypothesis'], str, int]:
+        """Sparse stage: ``(pose hypotheses, best first; why none; inliers of the first)``."""
         cfg = self.config.sparse
         with _Timer(times, 'detection'):
             nms = int(round(cfg.nms_radius_px / self.detector.stride))
             uv, _, _ = self.detector.detect(desc, nms_radius=nms, top_k=cfg.top_k)
         with _Timer(times, 'sparse_matching'):
             qdesc = matching.sample_descriptors(desc, uv, self.stride)
-            m = matching.sparse_match(qdesc, self.landmark_desc, cfg.min_similarity, cfg.ratio)
+            m = matching.sparse_match(qdesc, self.landmark_desc, cfg.min_similarity, cfg.ratio,
+                                      candidates=cfg.candidates, mutual=cfg.mutual)
         if len(m) < cfg.min_inliers:
-            return None, f'{len(m)} sparse matches, fewer than {cfg.min_inliers}', 0
+            return [], f'{len(m)} sparse matches, fewer than {cfg.min_inliers}', 0
         p2d = uv[m.query_idx].double().cpu().numpy()
         p3d = self.landmark_xyz[m.landmark_idx.cpu().numpy()]
-        with _Timer(times, 'sparse_pnp'):
-            res = self._pnp(p2d, p3d, cam_w, cfg.threshold_px * px, cfg.min_inliers,
-                            cfg.min_inlier_ratio)
-        if not res.success:
-            return None, f'sparse PnP: {res.reason}', int(res.num_inliers)
-        n_inl = int(res.num_inliers)
-        return (_Estimate(res.T_cw, p2d[res.inliers], p3d[res.inliers], n_inl, len(p2d),
-                          len(p2d)), '', n_inl)
+        n = len(p2d)
+        floor = min(cfg.weak_inlier_ratio, cfg.min_inlier_ratio)
+        pnp = self.config.pnp
+        hyps, reason, first_inl = [], '', 0
+        left = np.arange(n)
+        for h in range(cfg.hypotheses):
+            if len(left) < cfg.min_inliers:
+                break
+            with _Timer(times, 'sparse_pnp'):
+                res = estimate_pose(p2d[left], p3d[left], cam_w,
+                                    threshold_px=cfg.threshold_px * px, max_iters=pnp.max_iters,
+                                    min_iters=pnp.min_iters, min_inliers=cfg.min_inliers,
+                                    backend=pnp.backend)
+            n_inl = int(res.num_inliers)
+            if h == 0:
+                first_inl = n_inl
+            if not res.success or n_inl < floor * n:
+                if h == 0:
+                    reason = (f'sparse PnP: {res.reason}' if not res.success else
+                              f'sparse PnP: {n_inl} inliers of {n} matches, below the ratio '
+                              f'{floor}')
+                break
+            inl = left[res.inliers]
+            weak = n_inl < cfg.min_inlier_ratio * n
+            hyps.append(_Hypothesis(_Estimate(res.T_cw, p2d[inl], p3d[inl], n_inl, n, n), weak,
+                                    f'{n_inl} inliers of {n} matches'))
+            left = left[~res.inliers]
+        return hyps, reason, first_inl
 
     # ------------------------------------------------------------------ dense stage
 
@@ -749,11 +801,42 @@ class Localizer:
                 view = None                           # render at the new pose next
             if step_m < cfg.stop_step_m and step_deg < cfg.stop_step_deg:
                 logger.debug('dense iteration %d: step below the stop thresholds', it - 1)
-                return _DenseOutcome(best, n_run, '', last_render)
+                why = ''
+                break
             if cfg.stop_no_gain and not gained:
                 logger.debug('dense iteration %d: no inlier gain', it - 1)
-                return _DenseOutcome(best, n_run, '', last_render)
+                why = ''
+                break
+        if best is not None and cfg.final_downsample:
+            best, n_run = self._final_iteration(query_coarse, best, cam_w, px, times), n_run + 1
         return _DenseOutcome(best, n_run, why, last_render)
+
+    def _final_iteration(self, query_coarse: torch.Tensor, best: '_Estimate', cam_w: Camera,
+                         px: float, times: Dict[str, float]) -> '_Estimate':
+        """
+        One more iteration from the converged pose at ``dense.final_downsample``.
+
+        Finer renders place the fine matches and their depth reads more precisely; rendering
+        only the last iteration that way keeps the cost of the iterations that travel.
+        """
+        cfg = self.config.dense
+        grid = _DenseGrid.of(cam_w, self.stride, cfg.final_downsample, cfg.fine.full_res)
+        with _Timer(times, 'render'):
+            view = self._render_view(best.T_cw, grid)
+        query_fine = None
+        if grid.window > 1:
+            with _Timer(times, 'fine_match'):
+                query_fine = matching.upsample_map(query_coarse, grid.h * grid.window,
+                                                   grid.w * grid.window)
+        trial = self._match_and_solve(query_coarse, query_fine, view, grid, cfg.coarse.radius,
+                                      (0, 0), None, cam_w, px, times)
+        why = trial.reason or self._rejection(trial.pnp, best.T_cw, -1, len(trial.selected))
+        if why:
+            logger.debug('final dense iteration not kept: %s', why)
+            return best
+        res, sel = trial.pnp, trial.selected
+        return _Estimate(res.T_cw, trial.q_uv[sel][res.inliers], trial.X[sel][res.inliers],
+                         int(res.num_inliers), len(trial.q_uv), len(sel))
 
     def _render_view(self, T_cw: np.ndarray, grid: _DenseGrid) -> DenseView:
         """Render features, alpha and depth at ``T_cw`` at the render resolution."""

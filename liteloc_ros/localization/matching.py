@@ -15,8 +15,8 @@
 """
 Descriptor matching for localization: sparse (keypoints to landmarks) and dense (query to render).
 
-- :func:`sparse_match`: cosine top-1 landmark per query keypoint, with a similarity floor and
-  an optional ratio test on the descriptor distances.
+- :func:`sparse_match`: cosine top-k landmarks per query keypoint, with a similarity floor, an
+  optional ratio test on the descriptor distances and an optional mutual check.
 - :func:`coarse_match`: all-vs-all matching of two coarse feature grids (the query descriptor
   map and the rendered feature map at the same 1/8 grid): dual-softmax of the correlation with a
   temperature, mutual nearest neighbours, a confidence floor.
@@ -106,29 +106,38 @@ def _check_map(name: str, x: Tensor) -> None:
 
 
 def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: float = 0.0,
-                 ratio: float = 1.0, chunk: int = 256) -> SparseMatches:
+                 ratio: float = 1.0, chunk: int = 256, candidates: int = 1,
+                 mutual: bool = False) -> SparseMatches:
     """
-    Cosine top-1 landmark for every query descriptor.
+    Cosine top-``candidates`` landmarks for every query descriptor.
 
     :param query_desc: L2-normalised query descriptors [K, D]
     :param landmark_desc: L2-normalised landmark descriptors [L, D]
     :param min_similarity: matches below this cosine similarity are dropped
-    :param ratio: keep a match only when ``d1 < ratio * d2`` for the L2 distances of the best
-        and the second best landmark (1.0 disables the test)
+    :param ratio: keep a keypoint's matches only when ``d1 < ratio * d2`` for the L2 distances
+        of its best and its second best landmark (1.0 disables the test)
     :param chunk: query rows per block of the similarity matrix (blocks that stay in cache
         were 2.5x faster on CPU than one ``K x L`` product)
-    :return: the matches, in query order
+    :param candidates: landmarks kept per keypoint, best first: on views far from the mapping
+        views the right landmark is often the second or third most similar one
+    :param mutual: keep a pair only when the keypoint is also the landmark's most similar
+        keypoint
+    :return: the matches, by query index, then by rank
     """
     if query_desc.dim() != 2 or landmark_desc.dim() != 2 or \
             query_desc.shape[1] != landmark_desc.shape[1]:
         raise ValueError(f'descriptor shapes {tuple(query_desc.shape)} and '
                          f'{tuple(landmark_desc.shape)} do not match')
+    if candidates < 1:
+        raise ValueError(f'candidates must be >= 1, got {candidates}')
     empty = torch.zeros(0, dtype=torch.long, device=query_desc.device)
     if query_desc.shape[0] == 0 or landmark_desc.shape[0] == 0:
         return SparseMatches(empty, empty, torch.zeros(0, device=query_desc.device))
-    k = 2 if (ratio < 1.0 and landmark_desc.shape[0] > 1) else 1
+    k = min(max(candidates, 2 if ratio < 1.0 else 1), landmark_desc.shape[0])
     lt = landmark_desc.T.contiguous()
     tops, idxs = [], []
+    col_best = torch.full((landmark_desc.shape[0],), -2.0, device=query_desc.device)
+    col_arg = torch.zeros(landmark_desc.shape[0], dtype=torch.long, device=query_desc.device)
     for a in range(0, query_desc.shape[0], chunk):
         sim = query_desc[a:a + chunk] @ lt
         if k == 1:
@@ -139,13 +148,22 @@ def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: floa
             t, i = torch.topk(sim, k, dim=1)
             tops.append(t)
             idxs.append(i)
+        if mutual:
+            cb, ca = sim.max(dim=0)
+            better = cb > col_best
+            col_best = torch.where(better, cb, col_best)
+            col_arg = torch.where(better, ca + a, col_arg)
     top, idx = torch.cat(tops), torch.cat(idxs)
-    keep = top[:, 0] >= min_similarity
-    if k == 2:
+    n_keep = min(candidates, k)
+    keep = top[:, :n_keep] >= min_similarity
+    if ratio < 1.0 and k >= 2:
         d = torch.sqrt(torch.clamp(2.0 - 2.0 * top, min=0.0))
-        keep &= d[:, 0] < ratio * d[:, 1]
-    q = torch.nonzero(keep, as_tuple=False).reshape(-1)
-    return SparseMatches(q, idx[q, 0], top[q, 0])
+        keep &= (d[:, 0] < ratio * d[:, 1])[:, None]
+    if mutual:
+        rows = torch.arange(len(top), device=top.device)[:, None]
+        keep &= col_arg[idx[:, :n_keep]] == rows
+    q, r = torch.nonzero(keep, as_tuple=True)
+    return SparseMatches(q, idx[q, r], top[q, r])
 
 
 def sample_descriptors(desc: Tensor, uv: Tensor, stride: float) -> Tensor:
