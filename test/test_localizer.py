@@ -265,7 +265,7 @@ def test_weak_sparse_pose_is_a_result_only_after_dense_confirmation(synthetic_ma
     path, scene = synthetic_map
     fr = load_dataset(scene).split('test')[0]
     image = read_image(fr.image_path)
-    weak = {'sparse.min_inlier_ratio': 1.0, 'sparse.weak_inlier_ratio': 0.0}
+    weak = {'sparse.min_inlier_ratio': 0.99, 'sparse.weak_inlier_ratio': 0.0}
     res = Localizer(path, with_overrides(LocalizerConfig(), weak)).localize(image, fr.camera)
     assert res.success and res.source == 'dense', res.reason
     assert pose_error(res.T_cw, fr.T_cw)[0] < 2 * MAX_T_CM
@@ -293,12 +293,16 @@ def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
     loc = Localizer(path, cfg)
     query = loc.describe(read_image(fr.image_path), fr.camera)
     px = max(query.camera.width, query.camera.height) / 640.0
-    hyps, _, _ = loc._sparse(query.desc, query.camera, px, {k: 0.0 for k in TIME_KEYS})
+    hyps = list(loc._sparse(query.desc, query.camera, px, {k: 0.0 for k in TIME_KEYS})[0])
     assert 2 <= len(hyps) <= 3
     seen = [set(map(tuple, np.hstack([h.estimate.inliers_2d, h.estimate.inliers_3d]).tolist()))
             for h in hyps]
     # each PnP ran on the matches its predecessors did not explain
     assert all(not (a & b) for i, a in enumerate(seen) for b in seen[i + 1:])
+    # the next hypothesis is only computed when the dense stage rejects one
+    calls, pnp = [], loc._sparse_pnp
+    loc._sparse_pnp = lambda *a: calls.append(1) or pnp(*a)
+    assert loc.localize_features(query).source == 'dense' and len(calls) == 1
     starts, real = [], loc._dense
 
     def first_fails(desc, cam, T_start, *a, **kw):

@@ -50,11 +50,12 @@ OpenMP pools of torch and numba starve each other.
 
 import ctypes
 from dataclasses import dataclass, field
+import itertools
 import logging
 from pathlib import Path
 import sys
 import time
-from typing import Dict, List, NamedTuple, Optional, Tuple
+from typing import Dict, Iterator, NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -598,28 +599,32 @@ class Localizer:
         px = max(cam_w.width, cam_w.height) / REFERENCE_LONG_SIDE
 
         use_prior = prior is not None and cfg.prior.mode != 'never'
-        hyps, reason, sparse_inl = [], '', 0
+        hyps, reason, sparse_inl = iter(()), '', 0
+        first = None
         if not (use_prior and cfg.prior.mode == 'always'):
             hyps, reason, sparse_inl = self._sparse(desc, cam_w, px, times)
-            if use_prior:
-                kept = [h for h in hyps if self._near_prior(h.estimate.T_cw, prior)]
-                if hyps and not kept:
-                    dt, dr = _pose_step(hyps[0].estimate.T_cw, prior)
-                    reason = f'sparse pose {dt:.2f} m / {dr:.1f} deg from the prior'
-                hyps = kept
-        if not hyps and not use_prior:
+            first = next(hyps, None)
+            if use_prior and first is not None and \
+                    not self._near_prior(first.estimate.T_cw, prior):
+                dt, dr = _pose_step(first.estimate.T_cw, prior)
+                reason = f'sparse pose {dt:.2f} m / {dr:.1f} deg from the prior'
+                first = None
+        if first is None and not use_prior:
             return self._failure(reason or 'no pose', sparse_inl)
         if cfg.dense.iters == 0:
-            if not hyps:
+            if first is None:
                 return self._failure('dense.iters is 0: nothing refines the prior', sparse_inl)
-            if hyps[0].weak:
+            if first.weak:
                 return self._failure(f'dense.iters is 0: nothing confirms the weak sparse pose '
-                                     f'({hyps[0].reason})', sparse_inl)
-            return self._finish(hyps[0].estimate, cam_w, 'sparse', sparse_inl)
+                                     f'({first.reason})', sparse_inl)
+            return self._finish(first.estimate, cam_w, 'sparse', sparse_inl)
 
-        starts = [(h.estimate.T_cw, 'sparse') for h in hyps] or [(prior, 'prior')]
-        iterations, outcomes = 0, []
-        for T_start, source in starts:
+        if first is None:
+            starts = iter([(prior, 'prior')])
+        else:   # the next hypotheses are computed only when the dense stage rejects one
+            starts = ((h.estimate.T_cw, 'sparse') for h in itertools.chain([first], hyps))
+        iterations, outcomes, source = 0, [], 'prior' if first is None else 'sparse'
+        for T_start, _ in starts:
             out = self._dense(desc, cam_w, T_start, px, times)
             iterations += out.iterations
             outcomes.append(out)
@@ -628,13 +633,13 @@ class Localizer:
                                       sparse_inl)
                 break
         else:
-            first, source = outcomes[0], starts[0][1]
-            if source == 'sparse' and not cfg.dense.require and not hyps[0].weak:
-                result = self._finish(hyps[0].estimate, cam_w, 'sparse', sparse_inl)
+            if source == 'sparse' and not cfg.dense.require and not first.weak:
+                result = self._finish(first.estimate, cam_w, 'sparse', sparse_inl)
             else:
-                what = f'{len(starts)} {source} poses' if len(starts) > 1 else f'the {source} pose'
-                result = self._failure(f'dense stage did not confirm {what} ({first.reason})',
-                                       sparse_inl)
+                n = len(outcomes)
+                what = f'{n} {source} poses' if n > 1 else f'the {source} pose'
+                result = self._failure(f'dense stage did not confirm {what} '
+                                       f'({outcomes[0].reason})', sparse_inl)
         result.dense_iterations = iterations
         result.view = outcomes[-1].view
         return result
@@ -676,9 +681,13 @@ class Localizer:
 
     # ------------------------------------------------------------------ sparse stage
 
-    def _sparse(self, desc: torch.Tensor, cam_w: Camera, px: float,
-                times: Dict[str, float]) -> Tuple[List['_Hypothesis'], str, int]:
-        """Sparse stage: ``(pose hypotheses, best first; why none; inliers of the first)``."""
+    def _sparse(self, desc: torch.Tensor, cam_w: Camera, px: float, times: Dict[str, float]
+                ) -> Tuple[Iterator['_Hypothesis'], str, int]:
+        """
+        Sparse stage: ``(pose hypotheses, best first; why there is none; first PnP inliers)``.
+
+        The first hypothesis is computed here; each next one only when it is asked for.
+        """
         cfg = self.config.sparse
         with _Timer(times, 'detection'):
             nms = int(round(cfg.nms_radius_px / self.detector.stride))
@@ -688,37 +697,52 @@ class Localizer:
             m = matching.sparse_match(qdesc, self.landmark_desc, cfg.min_similarity, cfg.ratio,
                                       candidates=cfg.candidates, mutual=cfg.mutual)
         if len(m) < cfg.min_inliers:
-            return [], f'{len(m)} sparse matches, fewer than {cfg.min_inliers}', 0
+            return iter(()), f'{len(m)} sparse matches, fewer than {cfg.min_inliers}', 0
         p2d = uv[m.query_idx].double().cpu().numpy()
         p3d = self.landmark_xyz[m.landmark_idx.cpu().numpy()]
+        first, reason, left, n_inl = self._sparse_pnp(p2d, p3d, np.arange(len(p2d)), cam_w, px,
+                                                      times)
+        if first is None:
+            return iter(()), reason, n_inl
+
+        def more():
+            nonlocal left
+            yield first
+            for _ in range(cfg.hypotheses - 1):
+                h, _, left, _ = self._sparse_pnp(p2d, p3d, left, cam_w, px, times)
+                if h is None:
+                    return
+                yield h
+        return more(), '', n_inl
+
+    def _sparse_pnp(self, p2d: np.ndarray, p3d: np.ndarray, left: np.ndarray, cam_w: Camera,
+                    px: float, times: Dict[str, float]
+                    ) -> Tuple[Optional['_Hypothesis'], str, np.ndarray, int]:
+        """
+        PnP-RANSAC on the matches ``left``: ``(hypothesis, why none, left after it, inliers)``.
+
+        The inlier ratio is taken over all matches, so later hypotheses meet the same gates.
+        """
+        cfg, pnp = self.config.sparse, self.config.pnp
         n = len(p2d)
+        if len(left) < cfg.min_inliers:
+            return None, f'{len(left)} sparse matches left', left, 0
         floor = min(cfg.weak_inlier_ratio, cfg.min_inlier_ratio)
-        pnp = self.config.pnp
-        hyps, reason, first_inl = [], '', 0
-        left = np.arange(n)
-        for h in range(cfg.hypotheses):
-            if len(left) < cfg.min_inliers:
-                break
-            with _Timer(times, 'sparse_pnp'):
-                res = estimate_pose(p2d[left], p3d[left], cam_w,
-                                    threshold_px=cfg.threshold_px * px, max_iters=pnp.max_iters,
-                                    min_iters=pnp.min_iters, min_inliers=cfg.min_inliers,
-                                    backend=pnp.backend)
-            n_inl = int(res.num_inliers)
-            if h == 0:
-                first_inl = n_inl
-            if not res.success or n_inl < floor * n:
-                if h == 0:
-                    reason = (f'sparse PnP: {res.reason}' if not res.success else
-                              f'sparse PnP: {n_inl} inliers of {n} matches, below the ratio '
-                              f'{floor}')
-                break
-            inl = left[res.inliers]
-            weak = n_inl < cfg.min_inlier_ratio * n
-            hyps.append(_Hypothesis(_Estimate(res.T_cw, p2d[inl], p3d[inl], n_inl, n, n), weak,
-                                    f'{n_inl} inliers of {n} matches'))
-            left = left[~res.inliers]
-        return hyps, reason, first_inl
+        with _Timer(times, 'sparse_pnp'):
+            res = estimate_pose(p2d[left], p3d[left], cam_w, threshold_px=cfg.threshold_px * px,
+                                max_iters=pnp.max_iters, min_iters=pnp.min_iters,
+                                min_inliers=cfg.min_inliers, backend=pnp.backend)
+        n_inl = int(res.num_inliers)
+        if not res.success:
+            return None, f'sparse PnP: {res.reason}', left, n_inl
+        if n_inl < floor * n:
+            return (None, f'sparse PnP: {n_inl} inliers of {n} matches, below the ratio {floor}',
+                    left, n_inl)
+        inl = left[res.inliers]
+        est = _Estimate(res.T_cw, p2d[inl], p3d[inl], n_inl, n, n)
+        weak = n_inl < cfg.min_inlier_ratio * n
+        return (_Hypothesis(est, weak, f'{n_inl} inliers of {n} matches'), '', left[~res.inliers],
+                n_inl)
 
     # ------------------------------------------------------------------ dense stage
 
