@@ -349,6 +349,12 @@ class _Trial(NamedTuple):
     selected: Optional[np.ndarray] = None
     centroids: Optional[np.ndarray] = None
 
+    def estimate(self) -> '_Estimate':
+        """Return the trial's PnP pose with its inlier matches."""
+        res, sel = self.pnp, self.selected
+        return _Estimate(res.T_cw, self.q_uv[sel][res.inliers], self.X[sel][res.inliers],
+                         int(res.num_inliers), len(self.q_uv), len(sel))
+
 
 class _Hypothesis(NamedTuple):
     """
@@ -604,11 +610,13 @@ class Localizer:
         if not (use_prior and cfg.prior.mode == 'always'):
             hyps, reason, sparse_inl = self._sparse(desc, cam_w, px, times)
             first = next(hyps, None)
-            if use_prior and first is not None and \
-                    not self._near_prior(first.estimate.T_cw, prior):
+            if use_prior and first is not None:
                 dt, dr = _pose_step(first.estimate.T_cw, prior)
-                reason = f'sparse pose {dt:.2f} m / {dr:.1f} deg from the prior'
-                first = None
+                if dt > cfg.prior.max_translation_m or dr > cfg.prior.max_rotation_deg:
+                    logger.debug('sparse pose %.2f m / %.1f deg from the prior: using the '
+                                 'prior', dt, dr)
+                    reason = f'sparse pose {dt:.2f} m / {dr:.1f} deg from the prior'
+                    first = None
         if first is None and not use_prior:
             return self._failure(reason or 'no pose', sparse_inl)
         if cfg.dense.iters == 0:
@@ -620,11 +628,12 @@ class Localizer:
             return self._finish(first.estimate, cam_w, 'sparse', sparse_inl)
 
         if first is None:
-            starts = iter([(prior, 'prior')])
+            source, starts = 'prior', iter([prior])
         else:   # the next hypotheses are computed only when the dense stage rejects one
-            starts = ((h.estimate.T_cw, 'sparse') for h in itertools.chain([first], hyps))
-        iterations, outcomes, source = 0, [], 'prior' if first is None else 'sparse'
-        for T_start, _ in starts:
+            source = 'sparse'
+            starts = (h.estimate.T_cw for h in itertools.chain([first], hyps))
+        iterations, outcomes = 0, []
+        for T_start in starts:
             out = self._dense(desc, cam_w, T_start, px, times)
             iterations += out.iterations
             outcomes.append(out)
@@ -643,14 +652,6 @@ class Localizer:
         result.dense_iterations = iterations
         result.view = outcomes[-1].view
         return result
-
-    def _near_prior(self, T_cw: np.ndarray, prior: np.ndarray) -> bool:
-        """Whether a sparse pose is within the prior's gates (``prior.max_*``)."""
-        dt, dr = _pose_step(T_cw, prior)
-        ok = dt <= self.config.prior.max_translation_m and dr <= self.config.prior.max_rotation_deg
-        if not ok:
-            logger.debug('sparse pose %.2f m / %.1f deg from the prior: not used', dt, dr)
-        return ok
 
     def _finish(self, est: _Estimate, cam_w: Camera, source: str,
                 sparse_inliers: int) -> LocalizationResult:
@@ -723,15 +724,14 @@ class Localizer:
 
         The inlier ratio is taken over all matches, so later hypotheses meet the same gates.
         """
-        cfg, pnp = self.config.sparse, self.config.pnp
+        cfg = self.config.sparse
         n = len(p2d)
         if len(left) < cfg.min_inliers:
             return None, f'{len(left)} sparse matches left', left, 0
         floor = min(cfg.weak_inlier_ratio, cfg.min_inlier_ratio)
-        with _Timer(times, 'sparse_pnp'):
-            res = estimate_pose(p2d[left], p3d[left], cam_w, threshold_px=cfg.threshold_px * px,
-                                max_iters=pnp.max_iters, min_iters=pnp.min_iters,
-                                min_inliers=cfg.min_inliers, backend=pnp.backend)
+        with _Timer(times, 'sparse_pnp'):    # the ratio gates below count every match
+            res = self._pnp(p2d[left], p3d[left], cam_w, cfg.threshold_px * px,
+                            cfg.min_inliers, 0.0)
         n_inl = int(res.num_inliers)
         if not res.success:
             return None, f'sparse PnP: {res.reason}', left, n_inl
@@ -815,10 +815,7 @@ class Localizer:
             ratio = res.num_inliers / len(sel)
             gained = best is None or ratio > best_ratio
             if best is None or not cfg.keep_best or ratio >= best_ratio:
-                inl = res.inliers
-                best = _Estimate(T, trial.q_uv[sel][inl], trial.X[sel][inl],
-                                 int(res.num_inliers), len(trial.q_uv), len(sel))
-                best_ratio = ratio
+                best, best_ratio = trial.estimate(), ratio
             it += 1
             radius, offset = cfg.coarse.radius, (0, 0)
             if view is first_view:
@@ -858,9 +855,7 @@ class Localizer:
         if why:
             logger.debug('final dense iteration not kept: %s', why)
             return best
-        res, sel = trial.pnp, trial.selected
-        return _Estimate(res.T_cw, trial.q_uv[sel][res.inliers], trial.X[sel][res.inliers],
-                         int(res.num_inliers), len(trial.q_uv), len(sel))
+        return trial.estimate()
 
     def _render_view(self, T_cw: np.ndarray, grid: _DenseGrid) -> DenseView:
         """Render features, alpha and depth at ``T_cw`` at the render resolution."""

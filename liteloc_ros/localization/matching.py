@@ -136,8 +136,9 @@ def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: floa
     k = min(max(candidates, 2 if ratio < 1.0 else 1), landmark_desc.shape[0])
     lt = landmark_desc.T.contiguous()
     tops, idxs = [], []
-    col_best = torch.full((landmark_desc.shape[0],), -2.0, device=query_desc.device)
-    col_arg = torch.zeros(landmark_desc.shape[0], dtype=torch.long, device=query_desc.device)
+    if mutual:      # each landmark's most similar keypoint, kept across the blocks
+        col_best = torch.full((landmark_desc.shape[0],), -2.0, device=query_desc.device)
+        col_arg = torch.zeros(landmark_desc.shape[0], dtype=torch.long, device=query_desc.device)
     for a in range(0, query_desc.shape[0], chunk):
         sim = query_desc[a:a + chunk] @ lt
         if k == 1:

@@ -370,8 +370,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
     t_load = time.perf_counter() - t0
     cap = gaussian_cap(conf, views)
     if cap < conf.max_gaussians:
-        logger.info('train: %d supervised cells cap the field at %d Gaussians',
-                    sum(v.camera.width * v.camera.height for v in views), cap)
+        logger.info('train: max_gaussians_per_cell caps the field at %d Gaussians', cap)
         conf = replace(conf, max_gaussians=cap)
     field = GaussianField.from_points(means, feats.shape[1], init_opacity=conf.init_opacity,
                                       features=feats, seed=conf.seed)
