@@ -59,6 +59,8 @@ class Frame:
     :param depth_camera: intrinsics of the depth image when it is not registered to colour;
         ``None`` means the depth image shares :attr:`camera` (registered).
     :param depth_scale: metres per stored depth unit.
+    :param T_color_depth: 4x4 transform from the depth camera into the colour camera when
+        they are apart (a robot's separate depth sensor); ``None``: the same optical frame.
     """
 
     name: str
@@ -69,6 +71,7 @@ class Frame:
     depth_path: Optional[Path] = None
     depth_camera: Optional[Camera] = None
     depth_scale: float = 0.001
+    T_color_depth: Optional[np.ndarray] = None
 
     def __post_init__(self):
         self.image_path = Path(self.image_path)
@@ -77,6 +80,10 @@ class Frame:
         self.T_cw = np.asarray(self.T_cw, dtype=np.float64)
         if self.T_cw.shape != (4, 4) or not np.all(np.isfinite(self.T_cw)):
             raise ValueError(f'frame {self.name}: T_cw must be a finite 4x4 matrix')
+        if self.T_color_depth is not None:
+            self.T_color_depth = np.asarray(self.T_color_depth, dtype=np.float64)
+            if self.T_color_depth.shape != (4, 4) or not np.all(np.isfinite(self.T_color_depth)):
+                raise ValueError(f'frame {self.name}: T_color_depth must be a finite 4x4 matrix')
         if self.split not in SPLITS:
             raise ValueError(f'frame {self.name}: split {self.split!r} is not one of {SPLITS}')
 
@@ -87,7 +94,8 @@ class Dataset:
     A scene: its frames and, when the model has them, SfM points.
 
     :param root: directory the dataset was read from.
-    :param format: one of :data:`liteloc_ros.datasets.FORMATS`.
+    :param format: one of :data:`liteloc_ros.datasets.FORMATS`, or ``'rosbag'`` for frames
+        read from a bag (:mod:`.rosbag`).
     :param frames: all frames, in file order.
     :param points3d: ``[N, 3]`` float64 SfM points, or ``None``.
     """

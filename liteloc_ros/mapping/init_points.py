@@ -20,7 +20,8 @@ Sources, in order of preference (``conf.source = 'auto'``):
 1. ``'sfm'``: the dataset's SfM points (``Dataset.points3d``), when it has some.
 2. ``'depth'``: back-projected depth images of the training frames (every ``depth_frame_step``
    th frame, every ``depth_pixel_step`` th pixel), with the depth camera's intrinsics when the
-   depth is not registered to colour (7-Scenes).
+   depth is not registered to colour (7-Scenes) and its extrinsic ``Frame.T_color_depth`` when
+   it is a separate camera (a robot bag's depth sensor).
 3. ``'triangulate'``: SIFT matches between neighbouring posed training images, filtered by the
    epipolar geometry of the known poses, triangulated (``cv2.triangulatePoints``) and kept when
    in front of both cameras, reprojecting within ``reproj_px`` and with a triangulation angle of
@@ -190,6 +191,8 @@ def from_depth(frames: List[Frame], cache: DescriptorCache,
         uv = np.stack([jj * s + s // 2 + 0.5, ii * s + s // 2 + 0.5], 1)
         Xc = dcam.unproject(uv, d[ii, jj])
         T_wc = invert_pose(frame.T_cw)
+        if frame.T_color_depth is not None:     # a depth camera apart from the colour one
+            T_wc = T_wc @ frame.T_color_depth
         Xw = Xc @ T_wc[:3, :3].T + T_wc[:3, 3]
         f, valid = _sample(cache, frame, Xw)
         pts.append(Xw[valid])

@@ -29,9 +29,13 @@ reuses its output there unless ``overwrite``) and writes the map with
 Without ``--conf`` the preset follows the dataset format (:func:`preset_for_format`). The
 measurements behind the presets are in ``docs/decisions/mapping-and-rendering.md``.
 
+With ``--bag`` the frames come from a robot's rosbag2 recording instead
+(:mod:`liteloc_ros.datasets.rosbag`; preset ``indoor`` unless ``--conf``).
+
 Example::
 
     liteloc-map --dataset /data/7scenes/redkitchen --out /maps/redkitchen.liteloc
+    liteloc-map --bag /bags/floor2 --image-topic /camera/image_raw --out /maps/floor2.liteloc
 """
 
 import argparse
@@ -54,7 +58,8 @@ from .train import TrainConf
 from .train_detector import DetectorConf
 from .. import mapfile
 from ..camera import camera_record
-from ..datasets import detect_format, FORMATS, load_dataset
+from ..datasets import Dataset, detect_format, FORMATS, load_dataset
+from ..datasets import rosbag
 from ..gaussians.gaussian_field import load_field
 
 logger = logging.getLogger(__name__)
@@ -164,29 +169,36 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
+def work_dir_for(out_path: PathLike, work_dir: Optional[PathLike] = None) -> Path:
+    """Work directory of a map: ``work_dir`` if given, else ``<out_path>.work``."""
+    out_path = Path(out_path)
+    return Path(work_dir) if work_dir is not None else out_path.with_name(out_path.name + '.work')
+
+
+def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLike,
          dataset_format: str = 'auto', work_dir: Optional[PathLike] = None,
-         overwrite: bool = False) -> Path:
+         overwrite: bool = False, source_meta: Optional[Dict] = None) -> Path:
     """
     Build a map file.
 
     :param conf: settings (e.g. ``get_conf('indoor')``).
-    :param dataset_path: dataset root.
+    :param dataset_path: dataset root, or a dataset already read (e.g. from a bag).
     :param out_path: map file to write.
     :param dataset_format: dataset format or ``'auto'``.
     :param work_dir: intermediate results (default ``<out_path>.work``).
     :param overwrite: recompute every stage and replace an existing map file.
+    :param source_meta: entries added to the map's metadata (e.g. ``{'bag': ...}``).
     :return: ``out_path``.
     """
     out_path = Path(out_path)
     if out_path.exists() and not overwrite:
         logger.info('map %s exists; pass overwrite to rebuild it', out_path)
         return out_path
-    work = Path(work_dir) if work_dir is not None else out_path.with_name(out_path.name + '.work')
+    work = work_dir_for(out_path, work_dir)
     work.mkdir(parents=True, exist_ok=True)
-    logger.info('mapping %s -> %s (preset %s, work dir %s)', dataset_path, out_path, conf.name,
-                work)
-    ds = load_dataset(dataset_path, dataset_format)
+    ds = (dataset_path if isinstance(dataset_path, Dataset)
+          else load_dataset(dataset_path, dataset_format))
+    logger.info('mapping %s -> %s (preset %s, work dir %s)', ds.root, out_path, conf.name, work)
     times = {}
     t = time.perf_counter()
     desc_dir = descriptors.main(conf.descriptors, ds, work / 'descriptors', overwrite)
@@ -215,7 +227,7 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
         'bounds': _bounds(field.means.numpy()),
         'preset': conf.name,
         'conf': dataclasses.asdict(conf),
-        'dataset': {'path': str(Path(dataset_path).resolve()), 'format': ds.format,
+        'dataset': {'path': str(Path(ds.root).resolve()), 'format': ds.format,
                     'train_frames': len(ds.split('train'))},
         'cameras': camera_record(f.camera for f in ds.split('train')),
         'detector': {'upsample': conf.detector.upsample,
@@ -224,6 +236,7 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
                          num_landmarks=int(landmarks.load(lm_path).numel()),
                          phase_s=times),
     }
+    meta.update(source_meta or {})
     m = mapfile.LiteLocMap(field=field, landmark_ids=landmarks.load(lm_path).long(),
                            detector_state=train_detector.load(det_path), meta=meta)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -239,7 +252,7 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
 def build_parser() -> argparse.ArgumentParser:
     """Argument parser of ``liteloc-map``."""
     p = argparse.ArgumentParser(prog='liteloc-map', description='Build a LiteLoc map file.')
-    p.add_argument('--dataset', type=Path, required=True, help='dataset root directory')
+    p.add_argument('--dataset', type=Path, default=None, help='dataset root directory')
     p.add_argument('--format', default='auto', choices=('auto',) + FORMATS)
     p.add_argument('--out', type=Path, required=True, help='map file to write')
     p.add_argument('--conf', default=None, choices=sorted(confs),
@@ -251,14 +264,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--work-dir', type=Path, default=None, help='intermediate results')
     p.add_argument('--overwrite', action='store_true', help='recompute every stage')
     p.add_argument('--log-level', default='INFO')
+    rosbag.add_arguments(p)
     return p
 
 
 def cli(argv: Optional[List[str]] = None) -> int:
     """Entry point of ``liteloc-map``."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
+    if (args.bag is None) == (args.dataset is None):
+        parser.error('give one of --dataset or --bag')
+    if args.bag is not None:
+        return map_bag(args)
     name = args.conf
     if name is None:
         fmt = args.format if args.format != 'auto' else detect_format(args.dataset)
@@ -268,6 +287,33 @@ def cli(argv: Optional[List[str]] = None) -> int:
         raise SystemExit('liteloc-map: --device cuda but CUDA is not available')
     main(conf, args.dataset, args.out, dataset_format=args.format, work_dir=args.work_dir,
          overwrite=args.overwrite)
+    return 0
+
+
+def map_bag(args: argparse.Namespace) -> int:
+    """
+    ``liteloc-map --bag``: read the bag's kept frames into the work dir, then map them.
+
+    :param args: parsed ``liteloc-map`` arguments.
+    :return: 0, or 2 after logging one line for bad input (no traceback).
+    """
+    name = args.conf or 'indoor'
+    if args.conf is None:
+        logger.info('preset indoor (the default for bags; --conf picks another)')
+    conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps, args.device)
+    if conf.train.device == 'cuda' and not torch.cuda.is_available():
+        raise SystemExit('liteloc-map: --device cuda but CUDA is not available')
+    if args.out.exists() and not args.overwrite:
+        logger.info('map %s exists; pass --overwrite to rebuild it', args.out)
+        return 0
+    try:
+        ds, bag_meta = rosbag.read_bag(rosbag.conf_from_args(args),
+                                       work_dir_for(args.out, args.work_dir) / 'bag')
+    except rosbag.BagError as e:
+        logger.error('liteloc-map: %s', e)
+        return 2
+    main(conf, ds, args.out, work_dir=args.work_dir, overwrite=args.overwrite,
+         source_meta={'bag': bag_meta})
     return 0
 
 
