@@ -342,7 +342,7 @@ class _Image:
 
 
 def _keyframes(poses: List[np.ndarray], distance: float, angle: float) -> List[int]:
-    """Indices kept by the distance / angle rule (``T_map_cam`` poses, first always kept)."""
+    """Return the indices the distance / angle rule keeps (``T_map_cam`` poses; the first)."""
     kept: List[int] = []
     for i, T in enumerate(poses):
         if kept:

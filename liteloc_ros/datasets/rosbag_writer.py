@@ -82,8 +82,8 @@ class _Bag:
         K[:2, 2] -= 0.5         # core (+0.5) pixel centres -> OpenCV/ROS convention
         d = np.concatenate([cam.dist, np.zeros(max(0, 5 - cam.dist.size))])
         t = self.ts.types
-        roi = t['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0,
-                                                   do_rectify=False)
+        roi = t['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
+                                                    width=0, do_rectify=False)
         return t['sensor_msgs/msg/CameraInfo'](
             header=self.header(stamp, frame_id), height=cam.height, width=cam.width,
             distortion_model='plumb_bob' if d.size == 5 else 'rational_polynomial',
@@ -100,6 +100,22 @@ class _Bag:
                 translation=t['geometry_msgs/msg/Vector3'](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
                 rotation=t['geometry_msgs/msg/Quaternion'](x=x, y=y, z=z, w=w)))
 
+    def odometry(self, stamp: int, T_odom_base: np.ndarray):
+        t = self.ts.types
+        w, x, y, z = rotmat_to_quat(T_odom_base[:3, :3])
+        p = T_odom_base[:3, 3]
+        pose = t['geometry_msgs/msg/Pose'](
+            position=t['geometry_msgs/msg/Point'](x=p[0], y=p[1], z=p[2]),
+            orientation=t['geometry_msgs/msg/Quaternion'](x=x, y=y, z=z, w=w))
+        zero = t['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0)
+        return t['nav_msgs/msg/Odometry'](
+            header=self.header(stamp, 'odom'), child_frame_id='base_link',
+            pose=t['geometry_msgs/msg/PoseWithCovariance'](pose=pose,
+                                                           covariance=np.zeros(36)),
+            twist=t['geometry_msgs/msg/TwistWithCovariance'](
+                twist=t['geometry_msgs/msg/Twist'](linear=zero, angular=zero),
+                covariance=np.zeros(36)))
+
     def tf(self, topic: str, stamp: int, transforms: List) -> None:
         msg = self.ts.types['tf2_msgs/msg/TFMessage'](transforms=transforms)
         self.write(topic, 'tf2_msgs/msg/TFMessage', stamp, msg)
@@ -114,6 +130,7 @@ def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
                     start_ns: int = 1_700_000_000_000_000_000, storage: str = 'mcap',
                     depth: bool = False, jpeg_quality: int = 95,
                     tf_gaps: Iterable[int] = (), blur: Iterable[int] = (),
+                    drop_edges: Iterable[str] = (), odometry: bool = False,
                     depth_frame: str = 'camera_optical_frame',
                     T_color_depth: Optional[np.ndarray] = None,
                     progress: Optional[Callable] = None) -> Path:
@@ -130,6 +147,10 @@ def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
     :param tf_gaps: image indices around which no ``/tf`` sample is written (so they have no
         pose within a tolerance below a quarter period).
     :param blur: image indices written Gaussian-blurred (sigma 3 px).
+    :param drop_edges: child frames (``'odom'``, ``'base_link'``) whose ``/tf`` edge is left
+        out, to make a broken TF tree.
+    :param odometry: also write ``nav_msgs/Odometry`` on ``/odom`` (``odom -> base_link``,
+        at the ``/tf`` stamps).
     :param depth_frame: ``frame_id`` of the depth images.
     :param T_color_depth: ``/tf_static`` edge ``camera_optical_frame -> depth_frame`` when
         ``depth_frame`` is another frame (the depth pixels are written unchanged).
@@ -146,7 +167,7 @@ def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
     T_map_base = [invert_pose(f.T_cw) @ invert_pose(T_base_cam) for f in frames]
     T_map_odom = [drift((s - start_ns) * 1e-9) for s in stamps]
     T_odom_base = [invert_pose(M) @ B for M, B in zip(T_map_odom, T_map_base)]
-    gaps, blurred = set(tf_gaps), set(blur)
+    gaps, blurred, dropped = set(tf_gaps), set(blur), set(drop_edges)
     items = list(enumerate(frames))
     with Writer(Path(out), version=9, storage_plugin=STORAGES[storage]) as writer:
         bag = _Bag(writer)
@@ -161,12 +182,13 @@ def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
             if i not in gaps:
                 for sign in (-1, 1):
                     stamp = stamps[i] + sign * quarter
-                    bag.tf('/tf', stamp, [
-                        bag.transform('map', 'odom', stamp,
-                                      interpolate_pose(T_map_odom[i], T_map_odom[j], sign * s)),
-                        bag.transform('odom', 'base_link', stamp,
-                                      interpolate_pose(T_odom_base[i], T_odom_base[j],
-                                                       sign * s))])
+                    M = interpolate_pose(T_map_odom[i], T_map_odom[j], sign * s)
+                    B = interpolate_pose(T_odom_base[i], T_odom_base[j], sign * s)
+                    edges = [bag.transform('map', 'odom', stamp, M),
+                             bag.transform('odom', 'base_link', stamp, B)]
+                    bag.tf('/tf', stamp, [e for e in edges if e.child_frame_id not in dropped])
+                    if odometry:
+                        bag.write('/odom', 'nav_msgs/msg/Odometry', stamp, bag.odometry(stamp, B))
             stamp = stamps[i]
             rgb = read_image(frame.image_path)
             if i in blurred:
