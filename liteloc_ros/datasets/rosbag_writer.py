@@ -16,7 +16,7 @@
 Posed frames written as a robot's rosbag2 recording, to check ``liteloc-map --bag`` against.
 
 :func:`write_robot_bag` writes what a robot records, with plain rosbags messages (no ROS):
-JPEG ``CompressedImage`` on ``/camera/image_raw/compressed``, ``CameraInfo`` on
+JPEG (or PNG) ``CompressedImage`` on ``/camera/image_raw/compressed``, ``CameraInfo`` on
 ``/camera/camera_info``, optional ``16UC1`` depth on ``/camera/depth/image_raw`` (registered,
 in the colour optical frame) with its ``CameraInfo``, ``map -> odom -> base_link`` on ``/tf``
 and the mounting ``base_link -> camera_link -> camera_optical_frame`` on ``/tf_static``
@@ -128,7 +128,7 @@ def image_stamps(n: int, rate: float, start_ns: int) -> List[int]:
 
 def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
                     start_ns: int = 1_700_000_000_000_000_000, storage: str = 'mcap',
-                    depth: bool = False, jpeg_quality: int = 95,
+                    depth: bool = False, codec: str = 'jpeg', jpeg_quality: int = 95,
                     tf_gaps: Iterable[int] = (), blur: Iterable[int] = (),
                     drop_edges: Iterable[str] = (), odometry: bool = False,
                     depth_frame: str = 'camera_optical_frame',
@@ -143,6 +143,7 @@ def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
     :param start_ns: stamp of the first image.
     :param storage: ``'mcap'`` or ``'sqlite3'``.
     :param depth: also write each frame's (registered) depth image as ``16UC1``.
+    :param codec: ``'jpeg'`` or ``'png'`` (lossless: the decoded pixels equal the inputs).
     :param jpeg_quality: JPEG quality of the compressed images.
     :param tf_gaps: image indices around which no ``/tf`` sample is written (so they have no
         pose within a tolerance below a quarter period).
@@ -159,6 +160,8 @@ def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
     """
     if storage not in STORAGES:
         raise ValueError(f"unknown storage '{storage}', expected one of {', '.join(STORAGES)}")
+    if codec not in ('jpeg', 'png'):
+        raise ValueError(f"unknown codec '{codec}', expected jpeg or png")
     if Path(out).exists():
         raise FileExistsError(f'{out} exists already; not overwriting it')
     stamps = image_stamps(len(frames), rate, start_ns)
@@ -193,15 +196,16 @@ def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
             rgb = read_image(frame.image_path)
             if i in blurred:
                 rgb = cv2.GaussianBlur(rgb, (0, 0), 3.0)
-            ok, buf = cv2.imencode('.jpg', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                                   [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+            params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if codec == 'jpeg' else []
+            ok, buf = cv2.imencode('.jpg' if codec == 'jpeg' else '.png',
+                                   cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
             if not ok:
-                raise ValueError(f'{frame.image_path}: cannot encode as JPEG')
+                raise ValueError(f'{frame.image_path}: cannot encode as {codec}')
             t = bag.ts.types
             bag.write(IMAGE_TOPIC + '/compressed', 'sensor_msgs/msg/CompressedImage', stamp,
                       t['sensor_msgs/msg/CompressedImage'](
                           header=bag.header(stamp, 'camera_optical_frame'),
-                          format='rgb8; jpeg compressed bgr8', data=buf.reshape(-1)))
+                          format=f'rgb8; {codec} compressed bgr8', data=buf.reshape(-1)))
             bag.write('/camera/camera_info', 'sensor_msgs/msg/CameraInfo', stamp,
                       bag.camera_info(frame, stamp, 'camera_optical_frame'))
             if depth:
