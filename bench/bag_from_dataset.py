@@ -65,8 +65,8 @@ def write_colmap(frames: List[Frame], out: Path, codec: str, jpeg_quality: int) 
     model, images = out / 'sparse' / '0', out / 'images'
     model.mkdir(parents=True)
     images.mkdir()
-    cams, ims = ['# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]'], ['# IMAGE_ID QW QX QY QZ TX TY TZ '
-                                                          'CAMERA_ID NAME']
+    cams = ['# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]']
+    ims = ['# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME']
     ext = '.jpg' if codec == 'jpeg' else '.png'
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if codec == 'jpeg' else []
     for i, f in enumerate(tqdm(frames, desc='colmap model', unit='frame'), 1):
