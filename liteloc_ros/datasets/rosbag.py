@@ -281,7 +281,7 @@ class _Poses:
                 except TransformError as e:
                     raise BagError(f"{stream_name} gives poses in '{stream_frame}', not in "
                                    f"--map-frame '{map_frame}', and TF does not connect them "
-                                   f"({e}); pass --map-frame {stream_frame}?") from None
+                                   f'({e}); pass --map-frame {stream_frame}?') from None
 
     def chain(self, frame: str) -> List[str]:
         """TF frames the pose of ``frame`` goes through; BagError for a broken TF tree."""
