@@ -370,6 +370,7 @@ def test_numba_inference_compositing_equals_the_backward_kernel(dtype, tile_size
     # pixel must see the same contributions as in the pixel-major kernel behind the gradients,
     # saturated (early-terminated) pixels included
     from liteloc_ros.gaussians import _backend_numba as nb
+    from liteloc_ros.gaussians._tile_pipeline import blend_colors
     field = make_field(400, 6, seed=13, dtype=dtype, log_scale=(-2.5, -1.2))
     field.opacity_logits += 3.0
     K, T = make_camera(45, 37), look_pose(2.0)
@@ -377,7 +378,7 @@ def test_numba_inference_compositing_equals_the_backward_kernel(dtype, tile_size
         Kt, Tt = (torch.as_tensor(x, dtype=dtype) for x in (K, T))
         proj = nb.project(field, Kt, Tt, 45, 37, 0.01, 1000.0, 0.3)
         ids, off = nb.bin_tiles(proj['means2d'], proj['ext'], 45, 37, tile_size)
-        colors = nb.blend_colors(field.features, proj['ids'], proj['depths'])
+        colors = blend_colors(field.features, proj['ids'], proj['depths'])
         args = (proj['means2d'], proj['conics'], proj['opac'], colors, ids, off, 45, 37,
                 tile_size)
         a = nb.rasterize(*args)

@@ -29,11 +29,12 @@ import numba
 import numpy as np
 import torch
 from torch import Tensor
+from torch.utils.weak import WeakIdKeyDictionary
 
-from ._tile_pipeline import render_tiles, Steps
+from ._tile_pipeline import _empty_output, render_tiles
 from .constants import ALPHA_MAX, ALPHA_MIN, T_MIN
 from .gaussian_field import GaussianField
-from .render_types import RenderOutput
+from .render_types import RenderInfo, RenderOutput
 
 # Rows of [intersections, channels] gradient buffers processed per backward chunk (memory cap).
 _BWD_CHUNK_ELEMS = 1 << 24
@@ -105,87 +106,138 @@ def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, he
                 last[i, j] = end
 
 
+#: Side (pixels) of the blocks a tile is composited in by :func:`_forward_splat_kernel`: an
+#: 8 x 8 block of 64-channel float32 sums (16 KiB) stays in L1, a whole 16 px tile does not.
+_BLOCK = 8
+
+
 @numba.njit(parallel=True, cache=True, fastmath={'contract'})
-def _forward_splat_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
-                          order, out):  # pragma: no cover - compiled
+def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids, offsets,
+                          width, height, ts, order, normalise, out, zsum, wsum
+                          ):  # pragma: no cover - compiled
     """
     Composite like :func:`_forward_kernel` (no backward state), Gaussian by Gaussian.
 
-    Each tile walks its depth-sorted run once and visits, row by row, only the pixels inside a
-    Gaussian's alpha >= 1/255 ellipse (its exact span plus a little slack; the per-pixel test
-    is the pixel-major kernel's), instead of testing every Gaussian of the run at every pixel
-    of the tile. A pixel sees the same Gaussians in the same order; the arithmetic is done in
-    the channels' dtype (float64 in the pixel-major kernel) with fused multiply-adds, so the
-    results agree to that dtype's round-off. A tile stops once all its pixels are saturated.
-    Tiles are processed in the given ``order`` (interleaved, so that the threads' static
-    shares of the image cost about the same).
+    Each tile's depth-sorted run is gathered once, then composited into each ``_BLOCK`` x
+    ``_BLOCK`` pixel block of the tile in turn, so that the block's sums stay in L1. Within a
+    block a Gaussian visits, row by row, only the pixels inside its alpha >= 1/255 ellipse (its
+    exact span plus a little slack; the per-pixel test is the pixel-major kernel's). A pixel
+    sees the same Gaussians in the same order as in the pixel-major kernel; the arithmetic is
+    done in the channels' dtype with fused multiply-adds, so the results agree to that dtype's
+    round-off. A block stops once all its pixels are saturated. Visible Gaussian ``m`` blends
+    ``colors[rows[m]]`` and ``depths[m]``; ``out`` [H, W, C] receives the channel sums, ``zsum``
+    and ``wsum`` [H, W] the depth and weight sums, or, with ``normalise``, ``out`` the
+    L2-normalised sums, ``zsum`` the expected depth (zero where nothing is hit) and ``wsum``
+    the alpha. Tiles are processed in the given ``order`` (interleaved, so that the threads'
+    static shares of the image cost about the same).
     """
     tiles_x = (width + ts - 1) // ts
     n_ch = colors.shape[1]
     ft = colors.dtype.type
     a_min, a_max, t_min = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(T_MIN)
-    half, one, two = ft(0.5), ft(1.0), ft(2.0)
+    half, one, two, zero = ft(0.5), ft(1.0), ft(2.0), ft(0.0)
+    nb = _BLOCK * _BLOCK
     for q in numba.prange(order.shape[0]):
         t = order[q]
         s, e = offsets[t], offsets[t + 1]
-        if s == e:
-            continue
         i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
         th, tw = min(ts, height - i0), min(ts, width - j0)
-        acc = np.zeros((th * tw, n_ch), dtype=colors.dtype)
-        trans = np.ones(th * tw, dtype=colors.dtype)
-        alive = np.ones(th * tw, dtype=np.bool_)
-        n_alive = th * tw
+        # the run's Gaussians: centre, conic, opacity, power bound and row half-extent (< 0:
+        # contributes nowhere)
+        loc = np.empty((e - s, 8), dtype=ft)
         for k in range(s, e):
             g = isect_ids[k]
-            u, v = means2d[g, 0], means2d[g, 1]
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opac[g]
             pmax = ft(np.log(max(o / a_min, ft(1e-30))) + ft(1e-6))
             det = ca * cc - cb * cb
-            if not (pmax > 0 and det > 0 and ca > 0):
-                continue
-            # rows of d^T conic d <= 2 pmax (half height sqrt(2 pmax cov_yy)), with slack
-            ey = np.sqrt(two * pmax * ca / det) * ft(1 + 1e-4) + ft(1e-3)
-            ia = max(int(np.ceil(v - ey - half)), i0)
-            ib = min(int(np.floor(v + ey - half)), i0 + th - 1)
-            col = colors[g]
-            for i in range(ia, ib + 1):
-                dy = ft(i) + half - v
-                # span of this row: a dx^2 + 2 b dy dx + c dy^2 - 2 pmax <= 0
-                disc = dy * dy * (cb * cb - det) + two * ca * pmax
-                if disc < 0:
-                    continue
-                root = np.sqrt(disc) * ft(1 + 1e-4) + ft(1e-3) * ca
-                ja = max(int(np.ceil(u - half + (-cb * dy - root) / ca)), j0)
-                jb = min(int(np.floor(u - half + (-cb * dy + root) / ca)), j0 + tw - 1)
-                for j in range(ja, jb + 1):
-                    p = (i - i0) * tw + (j - j0)
-                    if not alive[p]:
+            ey = ft(-1.0)
+            if pmax > 0 and det > 0 and ca > 0:
+                # rows of d^T conic d <= 2 pmax (half height sqrt(2 pmax cov_yy)), with slack
+                ey = np.sqrt(two * pmax * ca / det) * ft(1 + 1e-4) + ft(1e-3)
+            r = loc[k - s]
+            r[0], r[1], r[2], r[3], r[4] = means2d[g, 0], means2d[g, 1], ca, cb, cc
+            r[5], r[6], r[7] = o, pmax, ey
+        acc = np.empty((nb, n_ch), dtype=ft)
+        trans = np.empty(nb, dtype=ft)
+        zs = np.empty(nb, dtype=ft)
+        ws = np.empty(nb, dtype=ft)
+        alive = np.empty(nb, dtype=np.bool_)
+        for bi in range(i0, i0 + th, _BLOCK):
+            for bj in range(j0, j0 + tw, _BLOCK):
+                bh, bw = min(_BLOCK, i0 + th - bi), min(_BLOCK, j0 + tw - bj)
+                n_px = bh * bw
+                acc[:n_px] = zero
+                trans[:n_px] = one
+                zs[:n_px] = zero
+                ws[:n_px] = zero
+                alive[:n_px] = True
+                n_alive = n_px
+                for k in range(s, e):
+                    r = loc[k - s]
+                    ey = r[7]
+                    v = r[1]
+                    ia = max(int(np.ceil(v - ey - half)), bi)
+                    ib = min(int(np.floor(v + ey - half)), bi + bh - 1)
+                    if ey < 0 or ia > ib:
                         continue
-                    dx = ft(j) + half - u
-                    power = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if power < 0 or power > pmax:
-                        continue
-                    a = o * np.exp(-power)
-                    if a < a_min:
-                        continue
-                    a = min(a, a_max)
-                    test_t = trans[p] * (one - a)
-                    if test_t < t_min:
-                        alive[p] = False
-                        n_alive -= 1
-                        continue
-                    w = a * trans[p]
+                    u, ca, cb, cc, o, pmax = r[0], r[2], r[3], r[4], r[5], r[6]
+                    det = ca * cc - cb * cb
+                    g = isect_ids[k]
+                    col = colors[rows[g]]
+                    z = depths[g]
+                    for i in range(ia, ib + 1):
+                        dy = ft(i) + half - v
+                        # span of this row: a dx^2 + 2 b dy dx + c dy^2 - 2 pmax <= 0
+                        disc = dy * dy * (cb * cb - det) + two * ca * pmax
+                        if disc < 0:
+                            continue
+                        root = np.sqrt(disc) * ft(1 + 1e-4) + ft(1e-3) * ca
+                        ja = max(int(np.ceil(u - half + (-cb * dy - root) / ca)), bj)
+                        jb = min(int(np.floor(u - half + (-cb * dy + root) / ca)), bj + bw - 1)
+                        for j in range(ja, jb + 1):
+                            p = (i - bi) * bw + (j - bj)
+                            if not alive[p]:
+                                continue
+                            dx = ft(j) + half - u
+                            power = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                            if power < 0 or power > pmax:
+                                continue
+                            a = o * np.exp(-power)
+                            if a < a_min:
+                                continue
+                            a = min(a, a_max)
+                            test_t = trans[p] * (one - a)
+                            if test_t < t_min:
+                                alive[p] = False
+                                n_alive -= 1
+                                continue
+                            w = a * trans[p]
+                            row = acc[p]
+                            for c in range(n_ch):
+                                row[c] += w * col[c]
+                            zs[p] += w * z
+                            ws[p] += w
+                            trans[p] = test_t
+                    if n_alive == 0:
+                        break
+                for p in range(n_px):
+                    i, j = bi + p // bw, bj + p % bw
                     row = acc[p]
-                    for c in range(n_ch):
-                        row[c] += w * col[c]
-                    trans[p] = test_t
-            if n_alive == 0:
-                break
-        for p in range(th * tw):
-            for c in range(n_ch):
-                out[i0 + p // tw, j0 + p % tw, c] = acc[p, c]
+                    if normalise:
+                        sq = zero
+                        for c in range(n_ch):
+                            sq += row[c] * row[c]
+                        inv = one / max(np.sqrt(sq), ft(1e-12))
+                        for c in range(n_ch):
+                            out[i, j, c] = row[c] * inv
+                        wsum[i, j] = ws[p]
+                        zsum[i, j] = zs[p] / ws[p] if ws[p] > 0 else zero
+                    else:
+                        for c in range(n_ch):
+                            out[i, j, c] = row[c]
+                        wsum[i, j] = ws[p]
+                        zsum[i, j] = zs[p]
 
 
 @numba.njit(parallel=True, cache=True)
@@ -245,6 +297,15 @@ def _backward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, h
 _SUPPORT = 2.0 * np.sqrt(2.0 * np.log(255.0))
 
 
+@numba.njit(inline='always', cache=True)
+def _project_axis(R, j00, j02, j11, j12, r0, r1, r2, sc):  # pragma: no cover - compiled
+    """Image-plane column ``J R (r sc)`` of one scaled local axis ``r`` of a Gaussian."""
+    w0 = (R[0, 0] * r0 + R[0, 1] * r1 + R[0, 2] * r2) * sc
+    w1 = (R[1, 0] * r0 + R[1, 1] * r1 + R[1, 2] * r2) * sc
+    w2 = (R[2, 0] * r0 + R[2, 1] * r1 + R[2, 2] * r2) * sc
+    return j00 * w0 + j02 * w2, j11 * w1 + j12 * w2
+
+
 @numba.njit(parallel=True, cache=True)
 def _project_kernel(means, quats, log_scales, logits, R, t, intr, width, height, near, far,
                     eps2d, m2d, con, op, depth, ext, keep):  # pragma: no cover - compiled
@@ -257,10 +318,10 @@ def _project_kernel(means, quats, log_scales, logits, R, t, intr, width, height,
     nb = np.sqrt(fy * fy + (height - cy) ** 2)
     for n in numba.prange(means.shape[0]):
         keep[n] = False
-        p = np.empty(3)
-        for r in range(3):
-            p[r] = R[r, 0] * means[n, 0] + R[r, 1] * means[n, 1] + R[r, 2] * means[n, 2] + t[r]
-        x, y, z = p[0], p[1], p[2]
+        mx, my, mz = means[n, 0], means[n, 1], means[n, 2]
+        x = R[0, 0] * mx + R[0, 1] * my + R[0, 2] * mz + t[0]
+        y = R[1, 0] * mx + R[1, 1] * my + R[1, 2] * mz + t[1]
+        z = R[2, 0] * mx + R[2, 1] * my + R[2, 2] * mz + t[2]
         if not (z > near and z < far):
             continue
         smax = max(log_scales[n, 0], max(log_scales[n, 1], log_scales[n, 2]))
@@ -271,33 +332,21 @@ def _project_kernel(means, quats, log_scales, logits, R, t, intr, width, height,
         qn = np.sqrt(quats[n, 0] ** 2 + quats[n, 1] ** 2 + quats[n, 2] ** 2 + quats[n, 3] ** 2)
         qn = max(qn, 1e-12)
         qw, qx, qy, qz = quats[n, 0] / qn, quats[n, 1] / qn, quats[n, 2] / qn, quats[n, 3] / qn
-        rq = np.empty((3, 3))
-        rq[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-        rq[0, 1] = 2 * (qx * qy - qw * qz)
-        rq[0, 2] = 2 * (qx * qz + qw * qy)
-        rq[1, 0] = 2 * (qx * qy + qw * qz)
-        rq[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-        rq[1, 2] = 2 * (qy * qz - qw * qx)
-        rq[2, 0] = 2 * (qx * qz - qw * qy)
-        rq[2, 1] = 2 * (qy * qz + qw * qx)
-        rq[2, 2] = 1 - 2 * (qx * qx + qy * qy)
         tx = z * min(max(x / z, -lxn), lxp)
         ty = z * min(max(y / z, -lyn), lyp)
         j00, j02 = fx / z, -fx * tx / (z * z)
         j11, j12 = fy / z, -fy * ty / (z * z)
-        b0 = np.empty(3)
-        b1 = np.empty(3)
-        for c in range(3):
-            sc = np.exp(log_scales[n, c])
-            # column c of R @ Rq @ diag(s), then the two rows of J times it
-            w0 = (R[0, 0] * rq[0, c] + R[0, 1] * rq[1, c] + R[0, 2] * rq[2, c]) * sc
-            w1 = (R[1, 0] * rq[0, c] + R[1, 1] * rq[1, c] + R[1, 2] * rq[2, c]) * sc
-            w2 = (R[2, 0] * rq[0, c] + R[2, 1] * rq[1, c] + R[2, 2] * rq[2, c]) * sc
-            b0[c] = j00 * w0 + j02 * w2
-            b1[c] = j11 * w1 + j12 * w2
-        cxx = b0[0] * b0[0] + b0[1] * b0[1] + b0[2] * b0[2] + eps2d
-        cxy = b0[0] * b1[0] + b0[1] * b1[1] + b0[2] * b1[2]
-        cyy = b1[0] * b1[0] + b1[1] * b1[1] + b1[2] * b1[2] + eps2d
+        # B = J R Rq diag(s), one column per local axis (scalars, no per-Gaussian arrays)
+        s0, s1, s2 = np.exp(log_scales[n, 0]), np.exp(log_scales[n, 1]), np.exp(log_scales[n, 2])
+        b00, b10 = _project_axis(R, j00, j02, j11, j12, 1 - 2 * (qy * qy + qz * qz),
+                                 2 * (qx * qy + qw * qz), 2 * (qx * qz - qw * qy), s0)
+        b01, b11 = _project_axis(R, j00, j02, j11, j12, 2 * (qx * qy - qw * qz),
+                                 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz + qw * qx), s1)
+        b02, b12 = _project_axis(R, j00, j02, j11, j12, 2 * (qx * qz + qw * qy),
+                                 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy), s2)
+        cxx = b00 * b00 + b01 * b01 + b02 * b02 + eps2d
+        cxy = b00 * b10 + b01 * b11 + b02 * b12
+        cyy = b10 * b10 + b11 * b11 + b12 * b12 + eps2d
         det = cxx * cyy - cxy * cxy
         o = 1.0 / (1.0 + np.exp(-logits[n]))
         thr = 2.0 * np.log(max(255.0 * o, 1e-30))
@@ -322,7 +371,8 @@ def project(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: i
     Cull and EWA-project Gaussians without autograd (the inference path).
 
     Same computation and contract as :func:`liteloc_ros.gaussians._tile_pipeline.project`,
-    fused into one pass over the Gaussians (float64 inside).
+    fused into one pass over the Gaussians (float64 inside); equal depths keep the field's
+    order.
 
     :return: dict of ids, means2d, conics, opac, depths, ext, in depth order, in the dtype of
         the field's means
@@ -332,79 +382,32 @@ def project(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: i
     intr = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
     n = means.shape[0]
     dt = _np(means).dtype
-    m2d, con, ext = np.zeros((n, 2), dt), np.zeros((n, 3), dt), np.zeros((n, 2))
-    op, depth, keep = np.zeros(n, dt), np.zeros(n, dt), np.zeros(n, dtype=np.bool_)
+    m2d, con, ext = np.empty((n, 2), dt), np.empty((n, 3), dt), np.empty((n, 2))
+    op, depth, keep = np.empty(n, dt), np.empty(n, dt), np.empty(n, dtype=np.bool_)
     _project_kernel(_np(means), _np(field.quats), _np(field.log_scales),
                     _np(field.opacity_logits), _np(R.double()), _np(t.double()),
                     np.asarray(intr, dtype=np.float64), width, height, near, far, eps2d,
                     m2d, con, op, depth, ext, keep)
-    ids = np.nonzero(keep)[0]
-    ids = ids[np.argsort(depth[ids], kind='stable')]
+    ids = _depth_order(np.nonzero(keep)[0], depth)
     return {'ids': torch.from_numpy(ids), 'means2d': torch.from_numpy(m2d[ids]),
             'conics': torch.from_numpy(con[ids]), 'opac': torch.from_numpy(op[ids]),
             'depths': torch.from_numpy(depth[ids]), 'ext': torch.from_numpy(ext[ids])}
 
 
-@numba.njit(parallel=True, cache=True)
-def _colors_kernel(features, ids, depths, out):  # pragma: no cover - compiled
-    d = features.shape[1]
-    for m in numba.prange(ids.shape[0]):
-        g = ids[m]
-        sq = 0.0
-        for c in range(d):
-            sq += features[g, c] * features[g, c]
-        inv = 1.0 / max(np.sqrt(sq), 1e-12)
-        for c in range(d):
-            out[m, c] = features[g, c] * inv
-        out[m, d] = depths[m]
-        out[m, d + 1] = 1.0
-
-
-def blend_colors(features: Tensor, ids: Tensor, depths: Tensor) -> Tensor:
+def _depth_order(ids: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """
-    Channels to composite without autograd: normalised features, depth and one.
+    Sort ``ids`` by ``depth[ids]``, ties by id (the order of a stable argsort).
 
-    :param features: raw features of the whole field [N, D]
-    :param ids: visible Gaussians [M]
-    :param depths: their camera z [M]
-    :return: [M, D + 2]
+    For float32 depths, which are positive here, the depth's bits and the id form one int64
+    key that the default (unstable, much faster) sort orders the same way; float64 depths take
+    the stable argsort.
     """
-    f = _np(features)
-    out = np.empty((ids.shape[0], f.shape[1] + 2), dtype=f.dtype)
-    _colors_kernel(f, _np(ids), _np(depths.to(features.dtype)), out)
-    return torch.from_numpy(out)
-
-
-@numba.njit(parallel=True, cache=True)
-def _finish_kernel(out, feats, depth, alpha):  # pragma: no cover - compiled
-    d = feats.shape[2]
-    for i in numba.prange(out.shape[0]):
-        for j in range(out.shape[1]):
-            a = out[i, j, d + 1]
-            alpha[i, j] = a
-            depth[i, j] = out[i, j, d] / a if a > 0 else 0.0
-            sq = 0.0
-            for c in range(d):
-                sq += out[i, j, c] * out[i, j, c]
-            inv = 1.0 / max(np.sqrt(sq), 1e-12)
-            for c in range(d):
-                feats[i, j, c] = out[i, j, c] * inv
-
-
-def finish(out: Tensor, d: int):
-    """
-    Split a composite into normalised features, expected depth and alpha (no autograd).
-
-    :param out: composited channels [H, W, D + 2]
-    :param d: feature dimension D
-    :return: (features [H, W, D], depth [H, W], alpha [H, W])
-    """
-    o = _np(out)
-    h, w = o.shape[:2]
-    feats, depth, alpha = (np.empty((h, w, d), o.dtype), np.empty((h, w), o.dtype),
-                           np.empty((h, w), o.dtype))
-    _finish_kernel(o, feats, depth, alpha)
-    return torch.from_numpy(feats), torch.from_numpy(depth), torch.from_numpy(alpha)
+    if depth.dtype != np.float32 or ids.shape[0] >= 1 << 32:
+        return ids[np.argsort(depth[ids], kind='stable')]
+    key = depth[ids].view(np.int32).astype(np.int64) << 32
+    key |= ids
+    key.sort()
+    return key & 0xFFFFFFFF
 
 
 @numba.njit(cache=True)
@@ -517,25 +520,85 @@ def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
                                 width, height, tile_size)
 
 
+def _tile_order(n_tiles: int) -> np.ndarray:
+    """
+    Tile order for the splat kernel's static thread shares.
+
+    Tile q of thread k's share is tile k + q * threads: neighbouring tiles, which cost about
+    the same, go to different threads.
+    """
+    return np.argsort(np.arange(n_tiles) % numba.get_num_threads(), kind='stable')
+
+
 def rasterize_inference(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
                         isect_ids: Tensor, offsets: Tensor, width: int, height: int,
                         tile_size: int) -> Tensor:
     """
     :func:`rasterize` without autograd, Gaussian by Gaussian (:func:`_forward_splat_kernel`).
 
-    Same contract as :func:`rasterize` and the same values up to round-off, 1.5-2x faster on
-    a 160x120 render of a 70k-Gaussian map; for the inference path.
+    Same contract as :func:`rasterize` and the same values up to round-off.
     """
-    dtype = colors.dtype
-    out = np.zeros((height, width, colors.shape[1]), dtype=_np(colors).dtype)
-    args = tuple(_np(x.to(dtype)) for x in (means2d, conics, opac)) + \
-        (_np(colors), _np(isect_ids), _np(offsets))
-    n_tiles = offsets.shape[0] - 1
-    # tile q of thread k's static share is tile k + q * threads: neighbouring tiles, which
-    # cost about the same, go to different threads
-    order = np.argsort(np.arange(n_tiles) % numba.get_num_threads(), kind='stable')
-    _forward_splat_kernel(*args, width, height, tile_size, order, out)
+    c = _np(colors)
+    m = c.shape[0]
+    out = np.empty((height, width, c.shape[1]), dtype=c.dtype)
+    zsum, wsum = np.empty((height, width), c.dtype), np.empty((height, width), c.dtype)
+    args = tuple(_np(x.to(colors.dtype)) for x in (means2d, conics, opac))
+    _forward_splat_kernel(*args, c, np.arange(m), np.zeros(m, c.dtype), _np(isect_ids),
+                          _np(offsets), width, height, tile_size,
+                          _tile_order(offsets.shape[0] - 1), False, out, zsum, wsum)
     return torch.from_numpy(out)
+
+
+class _NormalisedFeatures:
+    """
+    The L2-normalised features of a field's feature tensor, computed once per version of it.
+
+    They depend only on the map, so the inference path reuses them across renders; a new
+    tensor, or any in-place change of it (its version counter), recomputes them.
+    """
+
+    def __init__(self):
+        self._cache = WeakIdKeyDictionary()
+
+    def __call__(self, features: Tensor) -> np.ndarray:
+        """:return: ``features / |features|`` rows as a contiguous array [N, D]"""
+        key = (features._version, features.data_ptr(), tuple(features.shape), features.dtype)
+        hit = self._cache.get(features)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        f = features.detach()
+        value = (f / f.norm(dim=-1, keepdim=True).clamp_min(1e-12)).contiguous().numpy()
+        self._cache[features] = (key, value)
+        return value
+
+
+_normalised_features = _NormalisedFeatures()
+
+
+def _render_inference(field: GaussianField, K: Tensor, T_cw: Tensor, width: int,
+                      height: int, near: float, far: float, eps2d: float,
+                      tile_size: int) -> RenderOutput:
+    """Render one view without autograd: compiled projection, binning and compositing."""
+    proj = project(field, K, T_cw, width, height, near, far, eps2d)
+    if proj['ids'].shape[0] == 0:
+        return _empty_output(field, width, height, 'numba', tile_size)
+    m2d, con, op = (_np(proj[k]) for k in ('means2d', 'conics', 'opac'))
+    isect_ids, offsets = _bin_kernel(m2d.astype(np.float64), _np(proj['ext']), width, height,
+                                     tile_size)
+    colors = _normalised_features(field.features)
+    dt = colors.dtype
+    feats = np.empty((height, width, colors.shape[1]), dt)
+    depth, alpha = np.empty((height, width), dt), np.empty((height, width), dt)
+    _forward_splat_kernel(m2d.astype(dt, copy=False), con.astype(dt, copy=False),
+                          op.astype(dt, copy=False), colors, _np(proj['ids']),
+                          _np(proj['depths']).astype(dt, copy=False), isect_ids, offsets,
+                          width, height, tile_size, _tile_order(offsets.shape[0] - 1), True,
+                          feats, depth, alpha)
+    info = RenderInfo(width, height, 'numba', field.num, proj['ids'], proj['means2d'],
+                      torch.ceil(proj['ext']).int(), proj['depths'], proj['conics'],
+                      proj['opac'], int(isect_ids.shape[0]), tile_size)
+    return RenderOutput(torch.from_numpy(feats), torch.from_numpy(depth),
+                        torch.from_numpy(alpha), info)
 
 
 def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
@@ -543,10 +606,14 @@ def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, heigh
     """
     Render one view; same contract as :func:`._backend_torch.render_view` (CPU tensors).
 
-    With autograd the projection, colours and normalisation are torch's (differentiable);
-    binning and compositing are compiled either way (without autograd, compositing walks
-    each tile Gaussian by Gaussian).
+    With autograd the projection, colours and normalisation are torch's (differentiable) and
+    the compositing is the pixel-major kernel pair; without, every step is compiled and
+    compositing walks each tile Gaussian by Gaussian (:func:`_forward_splat_kernel`), reading
+    the field's normalised features from a cache.
     """
+    needs_grad = torch.is_grad_enabled() and (
+        T_cw.requires_grad or any(v.requires_grad for v in field.tensors().values()))
+    if not needs_grad:
+        return _render_inference(field, K, T_cw, width, height, near, far, eps2d, tile_size)
     return render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'numba',
-                        bin_tiles=bin_tiles, rasterize=rasterize,
-                        inference=Steps(project, blend_colors, finish, rasterize_inference))
+                        bin_tiles=bin_tiles, rasterize=rasterize)
