@@ -386,3 +386,76 @@ def test_numba_inference_compositing_equals_the_backward_kernel(dtype, tile_size
     assert float(a[..., -1].max()) > 0.999          # some pixels saturate
     tol = 1e-12 if dtype == torch.float64 else 1e-5
     torch.testing.assert_close(a, b, atol=tol, rtol=tol)
+
+
+def _inference_cases():
+    """Seeded fields and views for the no-autograd path: (name, field, K, T, W, H, near)."""
+    base = make_field(400, 64, seed=31, log_scale=(-2.6, -1.4))
+    border = make_field(200, 8, seed=32, spread=2.0, log_scale=(-2.5, -1.5))
+    behind = make_field(120, 8, seed=33, z=(-3.0, 3.0), spread=1.0, log_scale=(-2.5, -0.8))
+    opaque = make_field(300, 16, seed=34, log_scale=(-2.0, -1.2))
+    opaque.opacity_logits[::2] = 6.0
+    sparse = make_field(6, 8, seed=35, log_scale=(-4.0, -3.5))
+    return [('d64', base, make_camera(40, 30), look_pose(3.0), 40, 30, 0.01),
+            ('image border', border, make_camera(36, 20), look_pose(-5.0), 36, 20, 0.01),
+            ('behind camera', behind, make_camera(24, 18), look_pose(), 24, 18, 0.2),
+            ('early termination', opaque, make_camera(32, 24), look_pose(), 32, 24, 0.01),
+            ('empty tiles', sparse, make_camera(48, 40), look_pose(), 48, 40, 0.01),
+            ('one pixel wide', base, make_camera(1, 30), look_pose(1.0), 1, 30, 0.01),
+            ('one pixel high', base, make_camera(40, 1), look_pose(1.0), 40, 1, 0.01)]
+
+
+@pytest.mark.skipif(not has_numba(), reason='numba not installed')
+@pytest.mark.parametrize('dtype', [torch.float64, torch.float32])
+@pytest.mark.parametrize('case', range(len(_inference_cases())),
+                         ids=[c[0] for c in _inference_cases()])
+def test_numba_inference_render_matches_reference(case, dtype):
+    # the no-autograd path (compiled projection, depth order, cached normalised features,
+    # fused normalisation) against the brute-force float64 reference: round-off in float64,
+    # 1e-5 in float32 (features, depth, alpha)
+    name, field, K, T, w, h, near = _inference_cases()[case]
+    with torch.no_grad():
+        rf, rd, ra = reference(field, K, T, w, h, near=near)
+        out = render(field.to(dtype=dtype), K, T, w, h, backend='numba', near=near)
+    assert out.features.dtype == dtype
+    tol = 1e-9 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(out.alpha.double(), ra, rtol=tol, atol=tol)
+    torch.testing.assert_close(out.depth.double(), rd, rtol=tol, atol=10 * tol)
+    torch.testing.assert_close(out.features.double(), rf, rtol=tol, atol=tol)
+    assert torch.all(out.info.depths[1:] >= out.info.depths[:-1])
+    if name == 'early termination':
+        assert float((ra > 0.999).float().mean()) > 0.2
+    if name == 'empty tiles':
+        assert float((ra == 0).float().mean()) > 0.5 and float(ra.max()) > 0.1
+    if name == 'behind camera':
+        assert bool((field.means[out.info.visible_ids, 2] > near).all())
+
+
+@pytest.mark.skipif(not has_numba(), reason='numba not installed')
+def test_numba_inference_depth_ties_keep_field_order():
+    # Gaussians at exactly the same depth composite in field order, as a stable sort gives
+    from liteloc_ros.gaussians import _backend_numba as nb
+    depth = np.array([2.0, 1.0, 2.0, 1.0, 3.0, 2.0], dtype=np.float32)
+    ids = np.array([0, 1, 2, 3, 4, 5])
+    np.testing.assert_array_equal(nb._depth_order(ids, depth), [1, 3, 0, 2, 5, 4])
+    np.testing.assert_array_equal(nb._depth_order(ids[[5, 2, 0]], depth), [0, 2, 5])
+    np.testing.assert_array_equal(nb._depth_order(ids, depth.astype(np.float64)),
+                                  [1, 3, 0, 2, 5, 4])
+
+
+@pytest.mark.skipif(not has_numba(), reason='numba not installed')
+def test_numba_inference_feature_cache_follows_the_field():
+    # the normalised features are cached per feature tensor; an in-place edit or a new
+    # tensor must show in the next render
+    field = make_field(150, 8, seed=36, dtype=torch.float32)
+    K, T = make_camera(24, 18), look_pose()
+    with torch.no_grad():
+        first = render(field, K, T, 24, 18, backend='numba').features.clone()
+        field.features[:, 0] += 3.0
+        edited = render(field, K, T, 24, 18, backend='numba').features
+        ref = render(field, K, T, 24, 18, backend='torch').features
+        torch.testing.assert_close(edited, ref, rtol=1e-5, atol=1e-5)
+        assert float((edited - first).abs().max()) > 0.1
+        field.features = -field.features
+        flipped = render(field, K, T, 24, 18, backend='numba').features
+        torch.testing.assert_close(flipped, -edited, rtol=1e-5, atol=1e-5)

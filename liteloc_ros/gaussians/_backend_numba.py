@@ -106,11 +106,6 @@ def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, he
                 last[i, j] = end
 
 
-#: Side (pixels) of the blocks a tile is composited in by :func:`_forward_splat_kernel`: an
-#: 8 x 8 block of 64-channel float32 sums (16 KiB) stays in L1, a whole 16 px tile does not.
-_BLOCK = 8
-
-
 @numba.njit(parallel=True, cache=True, fastmath={'contract'})
 def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids, offsets,
                           width, height, ts, order, normalise, out, zsum, wsum
@@ -118,126 +113,106 @@ def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids
     """
     Composite like :func:`_forward_kernel` (no backward state), Gaussian by Gaussian.
 
-    Each tile's depth-sorted run is gathered once, then composited into each ``_BLOCK`` x
-    ``_BLOCK`` pixel block of the tile in turn, so that the block's sums stay in L1. Within a
-    block a Gaussian visits, row by row, only the pixels inside its alpha >= 1/255 ellipse (its
-    exact span plus a little slack; the per-pixel test is the pixel-major kernel's). A pixel
-    sees the same Gaussians in the same order as in the pixel-major kernel; the arithmetic is
-    done in the channels' dtype with fused multiply-adds, so the results agree to that dtype's
-    round-off. A block stops once all its pixels are saturated. Visible Gaussian ``m`` blends
-    ``colors[rows[m]]`` and ``depths[m]``; ``out`` [H, W, C] receives the channel sums, ``zsum``
-    and ``wsum`` [H, W] the depth and weight sums, or, with ``normalise``, ``out`` the
-    L2-normalised sums, ``zsum`` the expected depth (zero where nothing is hit) and ``wsum``
-    the alpha. Tiles are processed in the given ``order`` (interleaved, so that the threads'
-    static shares of the image cost about the same).
+    Each tile walks its depth-sorted run once and visits, row by row, only the pixels inside a
+    Gaussian's alpha >= 1/255 ellipse (its exact span plus a little slack; the per-pixel test
+    is the pixel-major kernel's) and only rows with unsaturated pixels, instead of testing
+    every Gaussian of the run at every pixel of the tile. A pixel sees the same Gaussians in
+    the same order; the arithmetic is done in the channels' dtype with fused multiply-adds, so
+    the results agree to that dtype's round-off. A tile stops once all its pixels are
+    saturated. Visible Gaussian ``m`` blends ``colors[rows[m]]`` and ``depths[m]`` (so the
+    field's normalised features are read in place, not gathered per render); ``out`` [H, W, C]
+    receives the channel sums, ``zsum`` and ``wsum`` [H, W] the depth and weight sums, or, with
+    ``normalise``, ``out`` the L2-normalised sums, ``zsum`` the expected depth (zero where
+    nothing is hit) and ``wsum`` the alpha. Tiles are processed in the given ``order``
+    (interleaved, so that the threads' static shares of the image cost about the same).
     """
     tiles_x = (width + ts - 1) // ts
     n_ch = colors.shape[1]
     ft = colors.dtype.type
     a_min, a_max, t_min = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(T_MIN)
     half, one, two, zero = ft(0.5), ft(1.0), ft(2.0), ft(0.0)
-    nb = _BLOCK * _BLOCK
     for q in numba.prange(order.shape[0]):
         t = order[q]
         s, e = offsets[t], offsets[t + 1]
         i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
         th, tw = min(ts, height - i0), min(ts, width - j0)
-        # the run's Gaussians: centre, conic, opacity, power bound and row half-extent (< 0:
-        # contributes nowhere)
-        loc = np.empty((e - s, 8), dtype=ft)
+        acc = np.zeros((th * tw, n_ch), dtype=ft)
+        trans = np.ones(th * tw, dtype=ft)
+        zs = np.zeros(th * tw, dtype=ft)
+        ws = np.zeros(th * tw, dtype=ft)
+        alive = np.ones(th * tw, dtype=np.bool_)
+        row_alive = np.full(th, tw, dtype=np.int64)
+        n_alive = th * tw
         for k in range(s, e):
             g = isect_ids[k]
+            u, v = means2d[g, 0], means2d[g, 1]
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opac[g]
             pmax = ft(np.log(max(o / a_min, ft(1e-30))) + ft(1e-6))
             det = ca * cc - cb * cb
-            ey = ft(-1.0)
-            if pmax > 0 and det > 0 and ca > 0:
-                # rows of d^T conic d <= 2 pmax (half height sqrt(2 pmax cov_yy)), with slack
-                ey = np.sqrt(two * pmax * ca / det) * ft(1 + 1e-4) + ft(1e-3)
-            r = loc[k - s]
-            r[0], r[1], r[2], r[3], r[4] = means2d[g, 0], means2d[g, 1], ca, cb, cc
-            r[5], r[6], r[7] = o, pmax, ey
-        acc = np.empty((nb, n_ch), dtype=ft)
-        trans = np.empty(nb, dtype=ft)
-        zs = np.empty(nb, dtype=ft)
-        ws = np.empty(nb, dtype=ft)
-        alive = np.empty(nb, dtype=np.bool_)
-        for bi in range(i0, i0 + th, _BLOCK):
-            for bj in range(j0, j0 + tw, _BLOCK):
-                bh, bw = min(_BLOCK, i0 + th - bi), min(_BLOCK, j0 + tw - bj)
-                n_px = bh * bw
-                acc[:n_px] = zero
-                trans[:n_px] = one
-                zs[:n_px] = zero
-                ws[:n_px] = zero
-                alive[:n_px] = True
-                n_alive = n_px
-                for k in range(s, e):
-                    r = loc[k - s]
-                    ey = r[7]
-                    v = r[1]
-                    ia = max(int(np.ceil(v - ey - half)), bi)
-                    ib = min(int(np.floor(v + ey - half)), bi + bh - 1)
-                    if ey < 0 or ia > ib:
+            if not (pmax > 0 and det > 0 and ca > 0):
+                continue
+            # rows of d^T conic d <= 2 pmax (half height sqrt(2 pmax cov_yy)), with slack
+            ey = np.sqrt(two * pmax * ca / det) * ft(1 + 1e-4) + ft(1e-3)
+            ia = max(int(np.ceil(v - ey - half)), i0)
+            ib = min(int(np.floor(v + ey - half)), i0 + th - 1)
+            inv_a, k1, k2 = one / ca, cb * cb - det, two * ca * pmax
+            col = colors[rows[g]]
+            z = depths[g]
+            for i in range(ia, ib + 1):
+                if row_alive[i - i0] == 0:
+                    continue
+                dy = ft(i) + half - v
+                # span of this row: a dx^2 + 2 b dy dx + c dy^2 - 2 pmax <= 0
+                disc = dy * dy * k1 + k2
+                if disc < 0:
+                    continue
+                root = np.sqrt(disc) * ft(1 + 1e-4) + ft(1e-3) * ca
+                ja = max(int(np.ceil(u - half + (-cb * dy - root) * inv_a)), j0)
+                jb = min(int(np.floor(u - half + (-cb * dy + root) * inv_a)), j0 + tw - 1)
+                for j in range(ja, jb + 1):
+                    p = (i - i0) * tw + (j - j0)
+                    if not alive[p]:
                         continue
-                    u, ca, cb, cc, o, pmax = r[0], r[2], r[3], r[4], r[5], r[6]
-                    det = ca * cc - cb * cb
-                    g = isect_ids[k]
-                    col = colors[rows[g]]
-                    z = depths[g]
-                    for i in range(ia, ib + 1):
-                        dy = ft(i) + half - v
-                        # span of this row: a dx^2 + 2 b dy dx + c dy^2 - 2 pmax <= 0
-                        disc = dy * dy * (cb * cb - det) + two * ca * pmax
-                        if disc < 0:
-                            continue
-                        root = np.sqrt(disc) * ft(1 + 1e-4) + ft(1e-3) * ca
-                        ja = max(int(np.ceil(u - half + (-cb * dy - root) / ca)), bj)
-                        jb = min(int(np.floor(u - half + (-cb * dy + root) / ca)), bj + bw - 1)
-                        for j in range(ja, jb + 1):
-                            p = (i - bi) * bw + (j - bj)
-                            if not alive[p]:
-                                continue
-                            dx = ft(j) + half - u
-                            power = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                            if power < 0 or power > pmax:
-                                continue
-                            a = o * np.exp(-power)
-                            if a < a_min:
-                                continue
-                            a = min(a, a_max)
-                            test_t = trans[p] * (one - a)
-                            if test_t < t_min:
-                                alive[p] = False
-                                n_alive -= 1
-                                continue
-                            w = a * trans[p]
-                            row = acc[p]
-                            for c in range(n_ch):
-                                row[c] += w * col[c]
-                            zs[p] += w * z
-                            ws[p] += w
-                            trans[p] = test_t
-                    if n_alive == 0:
-                        break
-                for p in range(n_px):
-                    i, j = bi + p // bw, bj + p % bw
+                    dx = ft(j) + half - u
+                    power = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if power < 0 or power > pmax:
+                        continue
+                    a = o * np.exp(-power)
+                    if a < a_min:
+                        continue
+                    a = min(a, a_max)
+                    test_t = trans[p] * (one - a)
+                    if test_t < t_min:
+                        alive[p] = False
+                        n_alive -= 1
+                        row_alive[i - i0] -= 1
+                        continue
+                    w = a * trans[p]
                     row = acc[p]
-                    if normalise:
-                        sq = zero
-                        for c in range(n_ch):
-                            sq += row[c] * row[c]
-                        inv = one / max(np.sqrt(sq), ft(1e-12))
-                        for c in range(n_ch):
-                            out[i, j, c] = row[c] * inv
-                        wsum[i, j] = ws[p]
-                        zsum[i, j] = zs[p] / ws[p] if ws[p] > 0 else zero
-                    else:
-                        for c in range(n_ch):
-                            out[i, j, c] = row[c]
-                        wsum[i, j] = ws[p]
-                        zsum[i, j] = zs[p]
+                    for c in range(n_ch):
+                        row[c] += w * col[c]
+                    zs[p] += w * z
+                    ws[p] += w
+                    trans[p] = test_t
+            if n_alive == 0:
+                break
+        for p in range(th * tw):
+            i, j = i0 + p // tw, j0 + p % tw
+            row = acc[p]
+            wsum[i, j] = ws[p]
+            if normalise:
+                sq = zero
+                for c in range(n_ch):
+                    sq += row[c] * row[c]
+                inv = one / max(np.sqrt(sq), ft(1e-12))
+                for c in range(n_ch):
+                    out[i, j, c] = row[c] * inv
+                zsum[i, j] = zs[p] / ws[p] if ws[p] > 0 else zero
+            else:
+                for c in range(n_ch):
+                    out[i, j, c] = row[c]
+                zsum[i, j] = zs[p]
 
 
 @numba.njit(parallel=True, cache=True)
@@ -561,7 +536,12 @@ class _NormalisedFeatures:
         self._cache = WeakIdKeyDictionary()
 
     def __call__(self, features: Tensor) -> np.ndarray:
-        """:return: ``features / |features|`` rows as a contiguous array [N, D]"""
+        """
+        Return the rows of ``features`` divided by their norms.
+
+        :param features: a field's raw features [N, D]
+        :return: the normalised rows as a contiguous array [N, D]
+        """
         key = (features._version, features.data_ptr(), tuple(features.shape), features.dtype)
         hit = self._cache.get(features)
         if hit is not None and hit[0] == key:
