@@ -459,3 +459,9 @@ def test_numba_inference_feature_cache_follows_the_field():
         field.features = -field.features
         flipped = render(field, K, T, 24, 18, backend='numba').features
         torch.testing.assert_close(flipped, -edited, rtol=1e-5, atol=1e-5)
+    with torch.inference_mode():
+        made = make_field(150, 8, seed=36, dtype=torch.float32)
+        a = render(made, K, T, 24, 18, backend='numba').features.clone()
+        made.features.mul_(-1.0)
+        b = render(made, K, T, 24, 18, backend='numba').features
+    torch.testing.assert_close(b, -a, rtol=1e-5, atol=1e-5)

@@ -529,7 +529,8 @@ class _NormalisedFeatures:
     The L2-normalised features of a field's feature tensor, computed once per version of it.
 
     They depend only on the map, so the inference path reuses them across renders; a new
-    tensor, or any in-place change of it (its version counter), recomputes them.
+    tensor, or any in-place change of it (its version counter), recomputes them. Tensors made
+    under ``torch.inference_mode()`` have no version counter and are never cached.
     """
 
     def __init__(self):
@@ -542,14 +543,22 @@ class _NormalisedFeatures:
         :param features: a field's raw features [N, D]
         :return: the normalised rows as a contiguous array [N, D]
         """
+        f = features.detach()
+        if features.is_inference():
+            # made under torch.inference_mode(): no version counter, so edits are invisible
+            return _normalise_rows(f)
         key = (features._version, features.data_ptr(), tuple(features.shape), features.dtype)
         hit = self._cache.get(features)
         if hit is not None and hit[0] == key:
             return hit[1]
-        f = features.detach()
-        value = (f / f.norm(dim=-1, keepdim=True).clamp_min(1e-12)).contiguous().numpy()
+        value = _normalise_rows(f)
         self._cache[features] = (key, value)
         return value
+
+
+def _normalise_rows(f: Tensor) -> np.ndarray:
+    """Rows of ``f`` divided by their norms (at least 1e-12), as a contiguous array."""
+    return (f / f.norm(dim=-1, keepdim=True).clamp_min(1e-12)).contiguous().numpy()
 
 
 _normalised_features = _NormalisedFeatures()
