@@ -18,12 +18,11 @@ The tile-rasterization pipeline that the torch and numba backends share.
 :func:`render_tiles` projects the Gaussians with the EWA approximation (torch autograd,
 vectorised over Gaussians), bins them into screen tiles, composites them front to back with
 the backend's rasterizer and normalises the result. A backend supplies its binning and
-rasterizer, and may supply compiled no-autograd :class:`Steps` that replace the autograd ones
-when no gradient is needed.
+rasterizer (a backend's no-autograd path, such as the numba backend's, is its own).
 """
 
 import math
-from typing import Callable, Dict, NamedTuple, Optional, Tuple
+from typing import Callable, Dict, Tuple
 
 import torch
 from torch import Tensor
@@ -37,20 +36,6 @@ from ..geometry import quat_to_rotmat
 BinTiles = Callable[[Tensor, Tensor, int, int, int], Tuple[Tensor, Tensor]]
 #: (means2d, conics, opac, colors, isect ids, offsets, width, height, tile_size) -> [H, W, C]
 Rasterize = Callable[..., Tensor]
-
-
-class Steps(NamedTuple):
-    """
-    The per-Gaussian steps around binning and compositing (see :data:`AUTOGRAD_STEPS`).
-
-    ``rasterize``, when given, replaces the backend's autograd compositing on the inference
-    path (same contract, no backward state).
-    """
-
-    project: Callable[..., Dict[str, Tensor]]
-    blend_colors: Callable[[Tensor, Tensor, Tensor], Tensor]
-    finish: Callable[[Tensor, int], Tuple[Tensor, Tensor, Tensor]]
-    rasterize: Optional[Rasterize] = None
 
 
 def _precull(p_cam: Tensor, log_scales: Tensor, intr: Tuple[float, float, float, float],
@@ -159,10 +144,6 @@ def finish(out: Tensor, d: int) -> Tuple[Tensor, Tensor, Tensor]:
     return F.normalize(out[..., :d], dim=-1), depth, alpha
 
 
-#: The differentiable steps, used whenever a gradient is needed.
-AUTOGRAD_STEPS = Steps(project, blend_colors, finish)
-
-
 def _empty_output(field: GaussianField, width: int, height: int, backend: str,
                   tile_size: int) -> RenderOutput:
     """Render of a view where no Gaussian is visible (still connected to the graph)."""
@@ -180,8 +161,7 @@ def _empty_output(field: GaussianField, width: int, height: int, backend: str,
 
 def render_tiles(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
                  near: float, far: float, eps2d: float, tile_size: int, backend: str, *,
-                 bin_tiles: BinTiles, rasterize: Rasterize,
-                 inference: Optional[Steps] = None) -> RenderOutput:
+                 bin_tiles: BinTiles, rasterize: Rasterize) -> RenderOutput:
     """
     Render one view through the tile pipeline with a backend's binning and rasterizer.
 
@@ -197,27 +177,19 @@ def render_tiles(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, heig
     :param backend: backend name recorded in :class:`RenderInfo`
     :param bin_tiles: the backend's binning (same contract as the torch backend's)
     :param rasterize: the backend's compositing, an autograd function
-    :param inference: compiled steps used instead of the autograd ones when no gradient is
-        needed (None: the autograd steps serve both)
     :return: the render
     """
-    needs_grad = torch.is_grad_enabled() and (
-        T_cw.requires_grad or any(v.requires_grad for v in field.tensors().values()))
-    fast = inference is not None and not needs_grad
-    steps = inference if fast else AUTOGRAD_STEPS
-    proj = steps.project(field, K, T_cw, width, height, near, far, eps2d)
+    proj = project(field, K, T_cw, width, height, near, far, eps2d)
     if proj['ids'].shape[0] == 0:
         return _empty_output(field, width, height, backend, tile_size)
     means2d = proj['means2d']
     if means2d.requires_grad:
         means2d.retain_grad()
     isect_ids, offsets = bin_tiles(means2d, proj['ext'], width, height, tile_size)
-    colors = steps.blend_colors(field.features, proj['ids'], proj['depths'])
-    if fast and steps.rasterize is not None:
-        rasterize = steps.rasterize
+    colors = blend_colors(field.features, proj['ids'], proj['depths'])
     out = rasterize(means2d, proj['conics'], proj['opac'], colors, isect_ids, offsets,
                     width, height, tile_size)
-    feats, depth, alpha = steps.finish(out, field.dim)
+    feats, depth, alpha = finish(out, field.dim)
     info = RenderInfo(width, height, backend, field.num, proj['ids'], means2d,
                       torch.ceil(proj['ext']).int(), proj['depths'].detach(),
                       proj['conics'].detach(), proj['opac'].detach(), int(isect_ids.shape[0]),
