@@ -20,7 +20,9 @@ CPU. The forward composites each pixel of a tile front to back and remembers its
 transmittance and the end of its contributing run; the backward walks the run back to front
 (3DGS), recovering transmittances by division, and writes one gradient row per (tile, Gaussian)
 intersection, so threads never write the same memory; the rows are then summed per Gaussian with
-``index_add_``. Without autograd, projection, colours and normalisation run compiled too.
+``index_add_``. Without autograd every step runs compiled: projection, binning, and a splat
+kernel that composites the field's normalised features (cached per feature tensor) and
+normalises its result.
 Kernels are cached on disk (``cache=True``), so numba compiles them once per machine (per float
 type).
 """
