@@ -385,3 +385,50 @@ def test_numba_inference_compositing_equals_the_backward_kernel(dtype, tile_size
     assert float(a[..., -1].max()) > 0.999          # some pixels saturate
     tol = 1e-12 if dtype == torch.float64 else 1e-5
     torch.testing.assert_close(a, b, atol=tol, rtol=tol)
+
+
+def _edge_case_field(dtype):
+    """Gaussians on and beyond the image border, opaque ones, and a region left empty."""
+    field = make_field(500, 6, seed=17, dtype=torch.float64, log_scale=(-3.2, -2.2))
+    m = field.means
+    # no centre left of x = -0.1 z (u = 18 px), none reaching the first 8 columns: the tiles
+    # there are empty
+    keep = m[:, 0] > -0.1 * m[:, 2]
+    field = field.subset(keep)
+    # some centres just outside the right and bottom borders, reaching in
+    field.means[:40, 0] = 0.62 * field.means[:40, 2]
+    field.means[40:80, 1] = 0.4 * field.means[40:80, 2]
+    field.opacity_logits[::3] = 6.0               # clamped alphas, saturated pixels
+    return field.to(dtype=dtype)
+
+
+@pytest.mark.skipif(not has_numba(), reason='numba not installed')
+@pytest.mark.parametrize('dtype, tol', [(torch.float64, 1e-9), (torch.float32, 2e-4)])
+@pytest.mark.parametrize('tile_size', [8, 16])
+def test_numba_training_kernels_match_torch_backend_at_edges(dtype, tol, tile_size):
+    # The numba training kernels composite Gaussian by Gaussian over ellipse spans; outputs and
+    # gradients must equal the torch backend's (a per-pixel loop) with partial border tiles,
+    # Gaussians centred outside the image, empty tiles and early-terminated pixels. Tolerance:
+    # float64 round-off, and for float32 2e-4 relative to each tensor's largest value.
+    field = _edge_case_field(dtype)
+    w, h = 45, 37
+    K, T = make_camera(w, h), look_pose(1.0)
+    res = {}
+    for backend in ('torch', 'numba'):
+        def run(f, backend=backend):
+            out = render(f, K, T, w, h, backend=backend, tile_size=tile_size)
+            return out.features, out.depth, out.alpha, out
+        res[backend] = grads(field, run)
+    (tf, td, ta, tout), tg = res['torch']
+    (nf, nd, na, nout), ng = res['numba']
+    assert nout.info.n_isect == tout.info.n_isect
+    assert float(ta.detach()[:, :8].max()) == 0.0, 'left tiles should be empty'
+    assert float((ta.detach() > 0.999).float().mean()) > 0.01, 'no early termination'
+    for a, b in ((nf, tf), (nd, td), (na, ta)):
+        torch.testing.assert_close(a.detach(), b.detach(), rtol=tol, atol=tol * 10)
+    for k in tg:
+        scale = max(float(tg[k].abs().max()), 1e-12)
+        torch.testing.assert_close(ng[k], tg[k], rtol=tol, atol=tol * scale,
+                                   msg=lambda m, k=k: f'gradient of {k}: {m}')
+    torch.testing.assert_close(nout.info.means2d.grad, tout.info.means2d.grad, rtol=tol,
+                               atol=tol * float(tout.info.means2d.grad.abs().max()))

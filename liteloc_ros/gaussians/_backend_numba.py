@@ -16,13 +16,13 @@
 CPU tile rasterizer compiled with numba: forward and backward kernels, parallel over tiles.
 
 Private backend of :mod:`liteloc_ros.gaussians.rendering` (:func:`render_view`), the default on
-CPU. The forward composites each pixel of a tile front to back and remembers its final
-transmittance and the end of its contributing run; the backward walks the run back to front
-(3DGS), recovering transmittances by division, and writes one gradient row per (tile, Gaussian)
-intersection, so threads never write the same memory; the rows are then summed per Gaussian with
-``index_add_``. Without autograd, projection, colours and normalisation run compiled too.
-Kernels are cached on disk (``cache=True``), so numba compiles them once per machine (per float
-type).
+CPU. The forward composites each tile front to back, Gaussian by Gaussian over the pixels of
+its ellipse, and remembers each pixel's final transmittance and the end of its contributing run;
+the backward walks the run back to front over the same pixels (3DGS), recovering transmittances
+by division, and writes one gradient row per (tile, Gaussian) intersection, so threads never
+write the same memory; the rows are then summed per Gaussian with ``index_add_``. Without
+autograd, projection, colours and normalisation run compiled too. Kernels are cached on disk
+(``cache=True``), so numba compiles them once per machine (per float type).
 """
 
 import numba
@@ -39,70 +39,109 @@ from .render_types import RenderOutput
 _BWD_CHUNK_ELEMS = 1 << 24
 
 
-@numba.njit(cache=True)
-def _gather_tile(means2d, conics, opac, isect_ids, s, n):  # pragma: no cover - compiled
+@numba.njit(cache=True, fastmath={'contract'})
+def _ellipse_rows(v, ca, cb, cc, pmax, i0, i1):  # pragma: no cover - compiled
     """
-    Gather the ``n`` Gaussians of a tile's run starting at ``s`` into one local array.
+    Rows ``[ia, ib]`` of ``i0..i1`` whose pixel centres may lie in ``d^T conic d <= 2 pmax``.
 
-    Columns: centre (u, v), conic (a, b, c), and the power beyond which alpha < 1/255 (a cheap
-    reject before the exact test, with slack for round-off).
+    Also returns ``det``; ``ia > ib`` when the Gaussian reaches no pixel (or is degenerate).
+    The half height ``sqrt(2 pmax cov_yy)`` gets a little slack for round-off; the exact
+    per-pixel test is done by the caller.
     """
-    loc = np.empty((n, 6))
-    for k in range(n):
-        g = isect_ids[s + k]
-        loc[k, 0] = means2d[g, 0]
-        loc[k, 1] = means2d[g, 1]
-        loc[k, 2] = conics[g, 0]
-        loc[k, 3] = conics[g, 1]
-        loc[k, 4] = conics[g, 2]
-        loc[k, 5] = np.log(max(opac[g] / ALPHA_MIN, 1e-30)) + 1e-6
-    return loc
+    det = ca * cc - cb * cb
+    if not (pmax > 0 and det > 0 and ca > 0):
+        return 1, 0, det
+    ey = np.sqrt(2.0 * pmax * ca / det) * (1 + 1e-4) + 1e-3
+    return max(int(np.ceil(v - ey - 0.5)), i0), min(int(np.floor(v + ey - 0.5)), i1), det
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(cache=True, fastmath={'contract'})
+def _row_span(u, dy, ca, cb, det, pmax, j0, j1):  # pragma: no cover - compiled
+    """
+    Columns ``[ja, jb]`` of ``j0..j1`` where row offset ``dy`` may meet the ellipse.
+
+    Solves ``a dx^2 + 2 b dy dx + c dy^2 = 2 pmax`` for dx, with slack; ``ja > jb`` when the
+    row misses it.
+    """
+    disc = dy * dy * (cb * cb - det) + 2.0 * ca * pmax
+    if disc < 0:
+        return 1, 0
+    root = np.sqrt(disc) * (1 + 1e-4) + 1e-3 * ca
+    return (max(int(np.ceil(u - 0.5 + (-cb * dy - root) / ca)), j0),
+            min(int(np.floor(u - 0.5 + (-cb * dy + root) / ca)), j1))
+
+
+@numba.njit(parallel=True, cache=True, fastmath={'contract'})
 def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
-                    out, t_final, last):  # pragma: no cover - compiled
+                    order, out, t_final, last):  # pragma: no cover - compiled
+    """
+    Composite every tile front to back and keep each pixel's backward state.
+
+    Gaussian by Gaussian over the rows and column spans of its alpha >= 1/255 ellipse, with
+    each pixel's channel sums in a tile-local block: a pixel sees the same Gaussians in the
+    same order as in a per-pixel loop over the tile's run. Per pixel it writes the composite,
+    the final transmittance and ``last``, one past the index (into ``isect_ids``) of its last
+    contribution (the tile's start when nothing contributes). Arithmetic in the channels'
+    dtype; tiles in the given ``order``.
+    """
     tiles_x = (width + ts - 1) // ts
     n_ch = colors.shape[1]
-    for t in numba.prange(offsets.shape[0] - 1):
+    ft = colors.dtype.type
+    a_min, a_max, t_min, one = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(T_MIN), ft(1.0)
+    for q in numba.prange(order.shape[0]):
+        t = order[q]
         s, e = offsets[t], offsets[t + 1]
         if s == e:
             continue
-        n = e - s
-        loc = _gather_tile(means2d, conics, opac, isect_ids, s, n)
-        acc = np.empty(n_ch)
         i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
-        for i in range(i0, min(i0 + ts, height)):
-            py = i + 0.5
-            for j in range(j0, min(j0 + ts, width)):
-                px = j + 0.5
-                acc[:] = 0.0
-                T = 1.0
-                end = s
-                for k in range(n):
-                    dx = px - loc[k, 0]
-                    dy = py - loc[k, 1]
-                    power = 0.5 * (loc[k, 2] * dx * dx + loc[k, 4] * dy * dy) \
-                        + loc[k, 3] * dx * dy
-                    if power < 0.0 or power > loc[k, 5]:
+        th, tw = min(ts, height - i0), min(ts, width - j0)
+        acc = np.zeros((th * tw, n_ch), dtype=colors.dtype)
+        trans = np.ones(th * tw, dtype=colors.dtype)
+        end = np.full(th * tw, s, dtype=np.int64)
+        alive = np.ones(th * tw, dtype=np.bool_)
+        n_alive = th * tw
+        for k in range(s, e):
+            g = isect_ids[k]
+            u, v = means2d[g, 0], means2d[g, 1]
+            ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
+            o = opac[g]
+            pmax = ft(np.log(max(o / a_min, ft(1e-30))) + ft(1e-6))
+            ia, ib, det = _ellipse_rows(v, ca, cb, cc, pmax, i0, i0 + th - 1)
+            col = colors[g]
+            for i in range(ia, ib + 1):
+                dy = ft(i + 0.5) - v
+                ja, jb = _row_span(u, dy, ca, cb, det, pmax, j0, j0 + tw - 1)
+                for j in range(ja, jb + 1):
+                    p = (i - i0) * tw + (j - j0)
+                    if not alive[p]:
                         continue
-                    g = isect_ids[s + k]
-                    a = opac[g] * np.exp(-power)
-                    if a < ALPHA_MIN:
+                    dx = ft(j + 0.5) - u
+                    power = ft(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if power < 0 or power > pmax:
                         continue
-                    a = min(a, ALPHA_MAX)
-                    test_t = T * (1.0 - a)
-                    if test_t < T_MIN:
-                        break
-                    w = a * T
+                    a = o * np.exp(-power)
+                    if a < a_min:
+                        continue
+                    a = min(a, a_max)
+                    test_t = trans[p] * (one - a)
+                    if test_t < t_min:
+                        alive[p] = False
+                        n_alive -= 1
+                        continue
+                    w = a * trans[p]
+                    row = acc[p]
                     for c in range(n_ch):
-                        acc[c] += w * colors[g, c]
-                    T = test_t
-                    end = s + k + 1
-                for c in range(n_ch):
-                    out[i, j, c] = acc[c]
-                t_final[i, j] = T
-                last[i, j] = end
+                        row[c] += w * col[c]
+                    trans[p] = test_t
+                    end[p] = k + 1
+            if n_alive == 0:
+                break
+        for p in range(th * tw):
+            i, j = i0 + p // tw, j0 + p % tw
+            for c in range(n_ch):
+                out[i, j, c] = acc[p, c]
+            t_final[i, j] = trans[p]
+            last[i, j] = end[p]
 
 
 @numba.njit(parallel=True, cache=True, fastmath={'contract'})
@@ -188,58 +227,86 @@ def _forward_splat_kernel(means2d, conics, opac, colors, isect_ids, offsets, wid
                 out[i0 + p // tw, j0 + p % tw, c] = acc[p, c]
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, fastmath={'contract'})
 def _backward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
-                     t_final, last, grad_out, tile0, tile1, base,
+                     t_final, last, grad_out, order, base,
                      d_means, d_conics, d_opac, d_colors):  # pragma: no cover - compiled
+    """
+    Gradients of :func:`_forward_kernel`'s composite, one row per intersection.
+
+    Walks each tile's run back to front, Gaussian by Gaussian over the same pixels as the
+    forward, and gives each pixel its contributions in reverse order (3DGS: the transmittance
+    recovered by division, the sum of the later contributions carried per pixel). Row
+    ``k - base`` of the outputs belongs to intersection ``k``, so threads never write the same
+    memory. Tiles in the given ``order`` (those of one chunk).
+    """
     tiles_x = (width + ts - 1) // ts
     n_ch = colors.shape[1]
-    for t in numba.prange(tile0, tile1):
-        s = offsets[t]
-        n = offsets[t + 1] - s
-        if n == 0:
+    ft = colors.dtype.type
+    a_min, a_max, one, half = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(1.0), ft(0.5)
+    for q in numba.prange(order.shape[0]):
+        t = order[q]
+        s, e = offsets[t], offsets[t + 1]
+        if s == e:
             continue
-        loc = _gather_tile(means2d, conics, opac, isect_ids, s, n)
-        gpix = np.empty(n_ch)
         i0, j0 = (t // tiles_x) * ts, (t % tiles_x) * ts
-        for i in range(i0, min(i0 + ts, height)):
-            py = i + 0.5
-            for j in range(j0, min(j0 + ts, width)):
-                px = j + 0.5
-                T = t_final[i, j]
-                acc = 0.0
-                for c in range(n_ch):
-                    gpix[c] = grad_out[i, j, c]
-                for k in range(last[i, j] - 1 - s, -1, -1):
-                    dx = px - loc[k, 0]
-                    dy = py - loc[k, 1]
-                    ca, cb, cc = loc[k, 2], loc[k, 3], loc[k, 4]
-                    power = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if power < 0.0 or power > loc[k, 5]:
+        th, tw = min(ts, height - i0), min(ts, width - j0)
+        trans = np.empty(th * tw, dtype=colors.dtype)
+        later = np.zeros(th * tw, dtype=colors.dtype)
+        end = np.empty(th * tw, dtype=np.int64)
+        k_max = s
+        for p in range(th * tw):
+            trans[p] = t_final[i0 + p // tw, j0 + p % tw]
+            end[p] = last[i0 + p // tw, j0 + p % tw]
+            k_max = max(k_max, end[p])
+        for k in range(k_max - 1, s - 1, -1):
+            g = isect_ids[k]
+            u, v = means2d[g, 0], means2d[g, 1]
+            ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
+            o = opac[g]
+            pmax = ft(np.log(max(o / a_min, ft(1e-30))) + ft(1e-6))
+            ia, ib, det = _ellipse_rows(v, ca, cb, cc, pmax, i0, i0 + th - 1)
+            col = colors[g]
+            r = k - base
+            dcol = d_colors[r]
+            g_op, g_a, g_b, g_c, g_u, g_v = ft(0), ft(0), ft(0), ft(0), ft(0), ft(0)
+            for i in range(ia, ib + 1):
+                dy = ft(i + 0.5) - v
+                ja, jb = _row_span(u, dy, ca, cb, det, pmax, j0, j0 + tw - 1)
+                for j in range(ja, jb + 1):
+                    p = (i - i0) * tw + (j - j0)
+                    if k >= end[p]:
                         continue
-                    g = isect_ids[s + k]
+                    dx = ft(j + 0.5) - u
+                    power = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if power < 0 or power > pmax:
+                        continue
                     gauss = np.exp(-power)
-                    raw = opac[g] * gauss
-                    if raw < ALPHA_MIN:
+                    raw = o * gauss
+                    if raw < a_min:
                         continue
-                    a = min(raw, ALPHA_MAX)
-                    T = T / (1.0 - a)
+                    a = min(raw, a_max)
+                    T = trans[p] / (one - a)
+                    trans[p] = T
                     w = a * T
-                    r = s + k - base
-                    gc = 0.0
+                    gpix = grad_out[i, j]
+                    gc = ft(0)
                     for c in range(n_ch):
-                        gc += gpix[c] * colors[g, c]
-                        d_colors[r, c] += w * gpix[c]
-                    if raw <= ALPHA_MAX:
-                        d_a = gc * T - acc / (1.0 - a)
-                        d_opac[r] += d_a * gauss
+                        gc += gpix[c] * col[c]
+                        dcol[c] += w * gpix[c]
+                    if raw <= a_max:
+                        d_a = gc * T - later[p] / (one - a)
+                        g_op += d_a * gauss
                         d_pow = -d_a * a
-                        d_conics[r, 0] += 0.5 * d_pow * dx * dx
-                        d_conics[r, 1] += d_pow * dx * dy
-                        d_conics[r, 2] += 0.5 * d_pow * dy * dy
-                        d_means[r, 0] -= d_pow * (ca * dx + cb * dy)
-                        d_means[r, 1] -= d_pow * (cb * dx + cc * dy)
-                    acc += gc * w
+                        g_a += half * d_pow * dx * dx
+                        g_b += d_pow * dx * dy
+                        g_c += half * d_pow * dy * dy
+                        g_u -= d_pow * (ca * dx + cb * dy)
+                        g_v -= d_pow * (cb * dx + cc * dy)
+                    later[p] += gc * w
+            d_opac[r] = g_op
+            d_conics[r, 0], d_conics[r, 1], d_conics[r, 2] = g_a, g_b, g_c
+            d_means[r, 0], d_means[r, 1] = g_u, g_v
 
 
 _SUPPORT = 2.0 * np.sqrt(2.0 * np.log(255.0))
@@ -451,6 +518,17 @@ def _np(t: Tensor) -> np.ndarray:
     return t.detach().contiguous().numpy()
 
 
+def _tile_order(t0: int, t1: int) -> np.ndarray:
+    """
+    Tiles ``t0..t1-1`` in the order that gives each thread an interleaved share.
+
+    numba splits a ``prange`` into contiguous blocks, one per thread; neighbouring tiles cost
+    about the same, so thread k gets tiles k, k + threads, ... instead.
+    """
+    n = t1 - t0
+    return t0 + np.argsort(np.arange(n) % numba.get_num_threads(), kind='stable')
+
+
 class RasterizeNumba(torch.autograd.Function):
     """Front-to-back compositing of binned Gaussians; see :func:`rasterize`."""
 
@@ -464,7 +542,8 @@ class RasterizeNumba(torch.autograd.Function):
         t_final = np.ones((height, width), dtype=out.dtype)
         last = np.zeros((height, width), dtype=np.int64)
         args = tuple(_np(x) for x in (means2d, conics, opac, colors, isect_ids, offsets))
-        _forward_kernel(*args, width, height, tile_size, out, t_final, last)
+        _forward_kernel(*args, width, height, tile_size, _tile_order(0, offsets.shape[0] - 1),
+                        out, t_final, last)
         ctx.save_for_backward(means2d, conics, opac, colors, isect_ids, offsets,
                               torch.from_numpy(t_final), torch.from_numpy(last))
         ctx.dims = (width, height, tile_size)
@@ -494,8 +573,8 @@ class RasterizeNumba(torch.autograd.Function):
                 dc = np.zeros((n, 3), dtype=dm.dtype)
                 do = np.zeros(n, dtype=dm.dtype)
                 dcol = np.zeros((n, n_ch), dtype=dm.dtype)
-                _backward_kernel(*arrs, width, height, ts, tf, la, g, t0, t1, base,
-                                 dm, dc, do, dcol)
+                _backward_kernel(*arrs, width, height, ts, tf, la, g, _tile_order(t0, t1),
+                                 base, dm, dc, do, dcol)
                 ids = isect_ids[base:base + n]
                 d_means.index_add_(0, ids, torch.from_numpy(dm))
                 d_conics.index_add_(0, ids, torch.from_numpy(dc))
