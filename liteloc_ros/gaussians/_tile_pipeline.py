@@ -103,13 +103,15 @@ def project(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: i
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
     tx = z * torch.clamp(x / z, -(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x)
     ty = z * torch.clamp(y / z, -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
-    zero = torch.zeros_like(z)
-    J = torch.stack([fx / z, zero, -fx * tx / (z * z),
-                     zero, fy / z, -fy * ty / (z * z)], dim=-1).reshape(-1, 2, 3)
-    M = quat_to_rotmat(field.quats[ids]) * torch.exp(field.log_scales[ids])[:, None, :]
-    B = J @ (R @ M)                                           # [M, 2, 3]
-    cov = B @ B.transpose(1, 2)
-    cxx, cxy, cyy = cov[:, 0, 0] + eps2d, cov[:, 0, 1], cov[:, 1, 1] + eps2d
+    # cov2d = J W W^T J^T with W = R Rq diag(s) [M, 3, 3] and the two rows of the Jacobian
+    # J = [[fx/z, 0, -fx tx/z^2], [0, fy/z, -fy ty/z^2]], written out row by row: batched
+    # 2x3 and 3x3 products cost more in autograd than the elementwise arithmetic
+    W = torch.matmul(R, quat_to_rotmat(field.quats[ids])) \
+        * torch.exp(field.log_scales[ids])[:, None, :]
+    iz = 1.0 / z
+    b0 = (fx * iz)[:, None] * W[:, 0] - (fx * tx * iz * iz)[:, None] * W[:, 2]     # [M, 3]
+    b1 = (fy * iz)[:, None] * W[:, 1] - (fy * ty * iz * iz)[:, None] * W[:, 2]
+    cxx, cxy, cyy = (b0 * b0).sum(-1) + eps2d, (b0 * b1).sum(-1), (b1 * b1).sum(-1) + eps2d
     det = cxx * cyy - cxy * cxy
     conics = torch.stack([cyy / det, -cxy / det, cxx / det], dim=-1)
     means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], dim=-1)
@@ -131,16 +133,45 @@ def project(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: i
             'ext': torch.stack([ex, ey], -1)[sel].detach()}
 
 
+class _GatherNormalize(torch.autograd.Function):
+    """
+    ``F.normalize(features[ids], dim=-1)`` for distinct ``ids``, with a fused backward.
+
+    The same values and gradient as the two autograd steps, in about a third of their passes
+    over the [M, D] block: the normalisation's gradient ``(g - y (y . g)) / |x|`` in one
+    expression and the scatter back to [N, D] as a copy (the ids are distinct).
+    """
+
+    @staticmethod
+    def forward(ctx, features: Tensor, ids: Tensor) -> Tensor:
+        x = features[ids]
+        norm = x.norm(dim=-1, keepdim=True)
+        inv = 1.0 / norm.clamp_min(1e-12)
+        y = x * inv
+        ctx.save_for_backward(y, inv, norm >= 1e-12, ids)
+        ctx.num = features.shape[0]
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        y, inv, unclamped, ids = ctx.saved_tensors
+        # below the clamp the norm is a constant, so only the 1 / eps scaling is left
+        dot = ((y * grad).sum(-1, keepdim=True) * unclamped).to(grad.dtype)
+        gx = (grad - y * dot) * inv
+        out = grad.new_zeros((ctx.num, grad.shape[1]))
+        return out.index_copy_(0, ids, gx), None
+
+
 def blend_colors(features: Tensor, ids: Tensor, depths: Tensor) -> Tensor:
     """
     Channels to composite: normalised features, depth and one (autograd).
 
     :param features: raw features of the whole field [N, D]
-    :param ids: visible Gaussians [M]
+    :param ids: visible Gaussians, distinct [M]
     :param depths: their camera z [M]
     :return: [M, D + 2]
     """
-    return torch.cat([F.normalize(features[ids], dim=-1), depths[:, None],
+    return torch.cat([_GatherNormalize.apply(features, ids), depths[:, None],
                       torch.ones_like(depths)[:, None]], -1)
 
 

@@ -232,8 +232,10 @@ class Trainer:
             k: torch.nn.Parameter(v.detach().to(self.device, torch.float32).contiguous())
             for k, v in field.tensors().items()})
         lrs = self.base_lrs()
+        # fused: one pass per tensor instead of about ten elementwise ops (same update)
+        fused = self.device.type in ('cpu', 'cuda')
         self.optimizers = {k: torch.optim.Adam([{'params': [p], 'lr': lrs[k], 'name': k}],
-                                               eps=1e-15)
+                                               eps=1e-15, fused=fused)
                            for k, p in self.field.tensors().items()}
         self.strategy, self.strategy_state = self._make_strategy()
         self.step = 0
