@@ -432,3 +432,27 @@ def test_numba_training_kernels_match_torch_backend_at_edges(dtype, tol, tile_si
                                    msg=lambda m, k=k: f'gradient of {k}: {m}')
     torch.testing.assert_close(nout.info.means2d.grad, tout.info.means2d.grad, rtol=tol,
                                atol=tol * float(tout.info.means2d.grad.abs().max()))
+
+
+def test_gather_normalize_matches_autograd_of_normalize():
+    # the fused gather-and-normalise of the tile pipeline (training path) against the two
+    # autograd steps it replaces, a zero feature row (the norm's clamp) included
+    from liteloc_ros.gaussians._tile_pipeline import blend_colors
+    g = torch.Generator().manual_seed(4)
+    feats = torch.randn(30, 7, generator=g, dtype=torch.float64)
+    feats[5] = 0.0
+    ids = torch.tensor([5, 2, 29, 11, 0, 17])
+    depths = torch.rand(6, generator=g, dtype=torch.float64)
+    w = torch.randn(6, 9, generator=g, dtype=torch.float64)
+    grads_ = []
+    for fn in (blend_colors, lambda f, i, d: torch.cat(
+            [torch.nn.functional.normalize(f[i], dim=-1), d[:, None],
+             torch.ones_like(d)[:, None]], -1)):
+        f = feats.clone().requires_grad_(True)
+        d = depths.clone().requires_grad_(True)
+        out = fn(f, ids, d)
+        (out * w).sum().backward()
+        grads_.append((out.detach(), f.grad, d.grad))
+    for a, b in zip(*grads_):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    assert float(grads_[0][1][5].abs().max()) > 0     # the clamped row still gets 1 / eps

@@ -227,7 +227,7 @@ def _forward_splat_kernel(means2d, conics, opac, colors, isect_ids, offsets, wid
                 out[i0 + p // tw, j0 + p % tw, c] = acc[p, c]
 
 
-@numba.njit(parallel=True, cache=True, fastmath={'contract'})
+@numba.njit(parallel=True, cache=True, fastmath={'contract', 'reassoc'})
 def _backward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
                      t_final, last, grad_out, order, base,
                      d_means, d_conics, d_opac, d_colors):  # pragma: no cover - compiled
@@ -293,6 +293,7 @@ def _backward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, h
                     gc = ft(0)
                     for c in range(n_ch):
                         gc += gpix[c] * col[c]
+                    for c in range(n_ch):
                         dcol[c] += w * gpix[c]
                     if raw <= a_max:
                         d_a = gc * T - later[p] / (one - a)
