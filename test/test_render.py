@@ -366,9 +366,9 @@ def test_bad_inputs():
 @pytest.mark.parametrize('dtype', [torch.float64, torch.float32])
 @pytest.mark.parametrize('tile_size', [8, 16])
 def test_numba_inference_compositing_equals_the_backward_kernel(dtype, tile_size):
-    # the inference path composites Gaussian by Gaussian over their exact row spans; every
-    # pixel must see the same contributions as in the pixel-major kernel behind the gradients,
-    # saturated (early-terminated) pixels included
+    # the inference path composites without the backward state; every pixel must see the
+    # same contributions as in the training kernel behind the gradients, saturated
+    # (early-terminated) pixels included
     from liteloc_ros.gaussians import _backend_numba as nb
     field = make_field(400, 6, seed=13, dtype=dtype, log_scale=(-2.5, -1.2))
     field.opacity_logits += 3.0
