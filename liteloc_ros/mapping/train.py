@@ -232,8 +232,10 @@ class Trainer:
             k: torch.nn.Parameter(v.detach().to(self.device, torch.float32).contiguous())
             for k, v in field.tensors().items()})
         lrs = self.base_lrs()
-        # fused: one pass per tensor instead of about ten elementwise ops (same update)
-        fused = self.device.type in ('cpu', 'cuda')
+        # fused: one pass per tensor instead of about ten elementwise ops (same update); CPU
+        # only, since a resumed checkpoint puts Adam's step counts on the CPU (fused CUDA
+        # Adam wants them on the GPU)
+        fused = self.device.type == 'cpu'
         self.optimizers = {k: torch.optim.Adam([{'params': [p], 'lr': lrs[k], 'name': k}],
                                                eps=1e-15, fused=fused)
                            for k, p in self.field.tensors().items()}
