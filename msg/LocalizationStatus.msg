@@ -6,6 +6,7 @@ uint8 LOST = 1            # the localizer ran but found no trustworthy pose
 uint8 NO_CAMERA_INFO = 2  # no CameraInfo received yet for this image
 uint8 BAD_INPUT = 3       # malformed image, wrong encoding, size mismatch, bad prior, ...
 uint8 NO_MAP = 4          # no valid map loaded
+uint8 WAITING_FOR_TRANSFORM = 5  # the camera mount (base_frame -> image frame) is not on TF yet
 
 # pose_source values
 uint8 SOURCE_NONE = 0
@@ -28,6 +29,7 @@ uint32 sparse_inliers
 uint32 dense_inliers
 uint32 dense_matches      # dense matches before condensing (last iteration)
 uint32 condensed_matches  # matches kept by K-means condensing (last iteration)
+uint32 dense_iterations   # dense iterations run on this frame (kept or not)
 
 # per-stage wall-clock times, seconds
 float32 time_descriptors

@@ -146,7 +146,9 @@ def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
 
     :param records: records of :func:`evaluate_frames`
     :return: counts, median errors (None when more than half failed), recalls (fractions),
-        median and mean per-stage times (s), ``covariance``: :func:`covariance_report`
+        median and mean per-stage times (s), ``covariance``: :func:`covariance_report`,
+        ``mean_dense_iterations`` and ``tracked`` over the records that carry
+        ``dense_iterations`` / ``mode`` (None when none does)
     """
     t = np.array([r['t_err_cm'] for r in records], dtype=np.float64)
     rd = np.array([r['r_err_deg'] for r in records], dtype=np.float64)
@@ -162,9 +164,12 @@ def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
     out['median_times_s'] = {k: float(np.median(v)) if v else 0.0 for k, v in times.items()}
     out['mean_times_s'] = {k: float(np.mean(v)) if v else 0.0 for k, v in times.items()}
     out['covariance'] = covariance_report(records)
-    out['mean_dense_iterations'] = float(np.mean([r.get('dense_iterations', 0)
-                                                  for r in records])) if n else 0.0
-    out['tracked'] = int(sum(r.get('mode') == 'tracking' for r in records))
+    # only what was measured: records without the count or the mode (a frame whose status
+    # never came back) are left out, and with none left the value is None
+    iters = [r['dense_iterations'] for r in records if r.get('dense_iterations') is not None]
+    out['mean_dense_iterations'] = float(np.mean(iters)) if iters else None
+    modes = [r['mode'] for r in records if r.get('mode') is not None]
+    out['tracked'] = int(sum(m == 'tracking' for m in modes)) if modes else None
     return out
 
 
@@ -213,7 +218,7 @@ def write_plots(records: Sequence[Dict[str, Any]], plot_dir: PathLike, title: st
     est = np.array([camera_center(np.asarray(r['T_cw'])) if r['T_cw'] is not None
                     else np.full(3, np.nan) for r in records]).reshape(-1, 3)
     trajectory_top_view(gt, est, plot_dir / 'trajectory.png', [r['success'] for r in records],
-                        title)
+                        title, errors_cm=[r['t_err_cm'] for r in records])
 
 
 def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
@@ -272,20 +277,32 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
                'queries': [_json_record(r) for r in records]}
         out.write_text(json.dumps(doc, indent=1))
     if plots is not None:
-        write_plots(records, plots, title=Path(str(map_path)).stem)
+        write_plots(records, plots, title=f'map {Path(str(map_path)).name}, {split} split of '
+                    f'{Path(str(dataset)).name}')
     return summary
+
+
+class _DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Append ``(default: ...)`` to an option's help once: not when it says its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ''
+        if ('(default' in text or action.default in (None, False, argparse.SUPPRESS)
+                or not action.option_strings):
+            return text
+        return text + ' (default: %(default)s)'
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Argument parser of ``liteloc-eval``."""
     p = argparse.ArgumentParser(prog='liteloc-eval', description=__doc__.split('\n\n')[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=_DefaultsHelpFormatter)
     p.add_argument('--map', required=True, type=Path, help='LiteLoc map file')
     p.add_argument('--dataset', required=True, type=Path, help='dataset directory')
     p.add_argument('--format', default='auto', choices=('auto',) + FORMATS,
                    help='dataset format')
     p.add_argument('--split', default='test', choices=['test', 'train'], help='split to use')
-    p.add_argument('--out', type=Path, default=None, help='results JSON file')
+    p.add_argument('--out', type=Path, default=None, help='results JSON file (default: none written)')
     p.add_argument('--dense-iters', type=int, default=None,
                    help='dense iterations, dense.iters (default: the localizer default)')
     p.add_argument('--no-condense', action='store_true',
@@ -294,10 +311,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='localize the split in order with the frame-to-frame tracker')
     p.add_argument('--fps', type=float, default=30.0,
                    help='frame rate of the source video (tracking: frame stamps)')
-    p.add_argument('--plots', type=Path, default=None, help='directory for PNG plots')
-    p.add_argument('--limit', type=int, default=None, help='localize the first N queries')
+    p.add_argument('--plots', type=Path, default=None, help='directory for PNG plots (default: no plots)')
+    p.add_argument('--limit', type=int, default=None, help='localize the first N queries (default: all)')
     p.add_argument('--device', default='cpu', help="torch device ('cpu' or 'cuda')")
-    p.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    p.add_argument('--threads', type=int, default=None, help="torch CPU threads (default: torch's own)")
     p.add_argument('--conf', default='default', choices=sorted(confs),
                    help="localizer preset ('fine': one more, finer dense iteration)")
     p.add_argument('--verbose', '-v', action='store_true', help='debug logging')

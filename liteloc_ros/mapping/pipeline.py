@@ -54,7 +54,7 @@ from .train import TrainConf
 from .train_detector import DetectorConf
 from .. import mapfile
 from ..camera import camera_record
-from ..datasets import detect_format, FORMATS, load_dataset
+from ..datasets import DatasetError, detect_format, FORMATS, load_dataset
 from ..gaussians.gaussian_field import load_field
 
 logger = logging.getLogger(__name__)
@@ -256,18 +256,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cli(argv: Optional[List[str]] = None) -> int:
     """Entry point of ``liteloc-map``."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
-    name = args.conf
-    if name is None:
-        fmt = args.format if args.format != 'auto' else detect_format(args.dataset)
-        name = preset_for_format(fmt)
-    conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps, args.device)
-    if conf.train.device == 'cuda' and not torch.cuda.is_available():
-        raise SystemExit('liteloc-map: --device cuda but CUDA is not available')
-    main(conf, args.dataset, args.out, dataset_format=args.format, work_dir=args.work_dir,
-         overwrite=args.overwrite)
+    try:        # a --dataset it cannot read: one line and exit status 2, no traceback
+        name = args.conf
+        if name is None:
+            fmt = args.format if args.format != 'auto' else detect_format(args.dataset)
+            name = preset_for_format(fmt)
+        conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps,
+                              args.device)
+        if conf.train.device == 'cuda' and not torch.cuda.is_available():
+            raise SystemExit('liteloc-map: --device cuda but CUDA is not available')
+        main(conf, args.dataset, args.out, dataset_format=args.format, work_dir=args.work_dir,
+             overwrite=args.overwrite)
+    except DatasetError as e:
+        parser.exit(2, f'liteloc-map: {e}\n')
     return 0
 
 

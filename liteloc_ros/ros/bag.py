@@ -90,7 +90,10 @@ HEADER_FIRST = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CameraInfo',
                 'geometry_msgs/msg/PoseWithCovarianceStamped'}
 STATUS_NAMES = {LocalizationStatus.OK: 'OK', LocalizationStatus.LOST: 'LOST',
                 LocalizationStatus.NO_CAMERA_INFO: 'NO_CAMERA_INFO',
-                LocalizationStatus.BAD_INPUT: 'BAD_INPUT', LocalizationStatus.NO_MAP: 'NO_MAP'}
+                LocalizationStatus.BAD_INPUT: 'BAD_INPUT', LocalizationStatus.NO_MAP: 'NO_MAP',
+                LocalizationStatus.WAITING_FOR_TRANSFORM: 'WAITING_FOR_TRANSFORM'}
+MODE_NAMES = {LocalizationStatus.MODE_SINGLE_SHOT: 'single_shot',
+              LocalizationStatus.MODE_TRACKING: 'tracking'}
 SOURCE_NAMES = {LocalizationStatus.SOURCE_NONE: 'none', LocalizationStatus.SOURCE_SPARSE: 'sparse',
                 LocalizationStatus.SOURCE_DENSE: 'dense', LocalizationStatus.SOURCE_PRIOR: 'prior'}
 
@@ -192,6 +195,8 @@ class FrameRecord:
     :param time_total_s: the localizer's own total time.
     :param success: a pose came back (``liteloc-eval``'s record field).
     :param times: the localizer's per-stage times from the status (``liteloc-eval``'s keys).
+    :param dense_iterations: dense iterations the node reported (``None``: no status came).
+    :param mode: ``single_shot`` or ``tracking``, as the node reported it (``None``: no status).
     :param T_cw: the estimated pose (world -> published frame: the camera, or the base with
         ``base_frame``), as a nested list (``None`` without one).
     :param T_cw_gt: the ground-truth pose of the same frame, as a nested list.
@@ -212,6 +217,8 @@ class FrameRecord:
     time_total_s: float = math.nan
     success: bool = False
     times: Dict[str, float] = field(default_factory=dict)
+    dense_iterations: Optional[int] = None
+    mode: Optional[str] = None
     T_cw: Optional[List[List[float]]] = None
     T_cw_gt: Optional[List[List[float]]] = None
     error6: Optional[List[float]] = None
@@ -348,6 +355,8 @@ def _score(sent: List[FrameRecord], gt: Dict[int, np.ndarray],
             rec.node_latency_s, rec.time_total_s = float(msg.latency), float(msg.time_total)
             rec.latency_s = (t_status - rec.stamp_ns) * 1e-9
             rec.times = {key: float(getattr(msg, f)) for key, f in TIME_FIELDS.items()}
+            rec.dense_iterations = int(msg.dense_iterations)
+            rec.mode = MODE_NAMES.get(msg.mode)
         T_gt = gt.get(orig_stamp[rec.stamp_ns])
         if T_gt is not None and T_base_cam is not None:      # ground truth of the base
             T_gt = invert_pose(base_pose(invert_pose(T_gt), T_base_cam))
@@ -554,7 +563,8 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
         logger.info('wrote %s', out)
     if plots is not None and sent:
         write_plots([asdict(r) for r in sent if r.T_cw_gt is not None], plots,
-                    title=f'replay of {Path(bag).name}')
+                    title=f"map {Path(map_path).name if map_path else '(attached node)'}, "
+                    f'bag {Path(bag).name}')
     return summary
 
 

@@ -28,15 +28,16 @@ change); ``config/localizer.yaml`` mirrors it (a test keeps the two equal). Thre
 :class:`~liteloc_ros.localization.config.LocalizerConfig` do so through
 :data:`CONFIG_PARAMETERS` (a test keeps this table equal to it):
 
-================  ======================  =========================================
-node parameter    config path             conversion
-================  ======================  =========================================
-dense_iterations  dense.iters             int
-condense_k        dense.condense.enabled  condense_k > 0
-condense_k        dense.condense.k        condense_k if > 0, else the base value
-prior_mode        prior.mode              str
-device            device                  str
-================  ======================  =========================================
+==================  ======================  =========================================
+node parameter      config path             conversion
+==================  ======================  =========================================
+dense_iterations    dense.iters             int
+condense_k          dense.condense.enabled  condense_k > 0
+condense_k          dense.condense.k        condense_k if > 0, else the base value
+prior_mode          prior.mode              str
+device              device                  str
+tracking_max_gap_s  tracking.max_gap_s      float
+==================  ======================  =========================================
 """
 
 from dataclasses import dataclass
@@ -52,6 +53,8 @@ from ..localization.config import LocalizerConfig, PRIOR_MODES, with_overrides
 IMAGE_QOS = ('sensor_data', 'reliable')
 IMAGE_TRANSPORTS = ('raw', 'compressed')
 DEVICES = ('cpu', 'cuda')
+CAMERA_MOUNTS = ('auto', 'tf', 'parameter')
+PRIOR_FRAMES = ('camera', 'base')
 WHEN = ('start', 'configure', 'runtime')
 #: Largest ``|q| - 1`` accepted for the quaternion of ``base_from_camera``.
 UNIT_QUATERNION_TOL = 1e-3
@@ -106,37 +109,47 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
     ParamSpec('autostart', True,
               'Configure and activate at start-up (false: wait for a lifecycle manager).',
               when='start'),
-    ParamSpec('image_topic', '/camera/image_raw',
-              'Input image topic (base name: image_transport compressed subscribes to '
-              '<image_topic>/compressed).'),
+    ParamSpec('image_topic', 'camera/image_raw',
+              'Input image topic, relative to the node namespace (base name: image_transport '
+              'compressed subscribes to <image_topic>/compressed).'),
     ParamSpec('image_transport', 'raw',
               'raw: sensor_msgs/Image on image_topic; compressed: sensor_msgs/CompressedImage '
               '(JPEG or PNG) on <image_topic>/compressed.', choices=IMAGE_TRANSPORTS),
-    ParamSpec('camera_info_topic', '/camera/camera_info',
+    ParamSpec('camera_info_topic', 'camera/camera_info',
               'Input sensor_msgs/CameraInfo topic (intrinsics and distortion of the images).'),
-    ParamSpec('prior_topic', '/liteloc/prior_pose',
-              'Input geometry_msgs/PoseWithCovarianceStamped prior camera pose in the map '
-              'frame (optional).'),
-    ParamSpec('pose_topic', '/liteloc/pose',
+    ParamSpec('prior_topic', 'liteloc/prior_pose',
+              'Input geometry_msgs/PoseWithCovarianceStamped prior pose in the map frame '
+              '(optional): of the camera, or of base_frame with prior_frame: base.'),
+    ParamSpec('prior_frame', 'camera',
+              'What the prior topic carries: camera (the optical frame) or base (base_frame; '
+              'the camera mount gives the camera). initialpose always carries the base.',
+              choices=PRIOR_FRAMES),
+    ParamSpec('pose_topic', 'liteloc/pose',
               'Output geometry_msgs/PoseWithCovarianceStamped in map_frame: the camera, or '
               'base_frame when that is set.'),
-    ParamSpec('status_topic', '/liteloc/status',
+    ParamSpec('status_topic', 'liteloc/status',
               'Output liteloc_msgs/LocalizationStatus, one per frame, failures included.'),
     ParamSpec('map_frame', 'map', 'frame_id of published poses; priors must use it too.'),
     ParamSpec('base_frame', '',
               'Robot base frame (REP 105, e.g. base_link): publish its pose instead of the '
               "camera's. Empty: publish the camera pose."),
+    ParamSpec('camera_mount', 'auto',
+              "Where base_frame -> the images' frame_id comes from: tf (/tf_static, /tf at "
+              'each image stamp; hops are composed), parameter (base_from_camera), auto '
+              '(parameter when base_from_camera is not the identity, else tf).',
+              choices=CAMERA_MOUNTS),
     ParamSpec('base_from_camera', IDENTITY_POSE,
               "Transform mapping points in the camera optical frame (the images' frame_id, "
               'REP 103 axes) into base_frame: [x, y, z, qx, qy, qz, qw], translation = the '
-              'optical centre in base coordinates (metres).'),
+              'optical centre in base coordinates (metres). Used with camera_mount parameter '
+              '(or auto when not the identity).'),
     ParamSpec('publish_tf', False,
               'Publish map_frame -> odom_frame on /tf (needs base_frame). Leave off when a '
               'map-frame EKF publishes it.'),
     ParamSpec('odom_frame', 'odom', 'Odometry frame of map -> odom (REP 105).'),
-    ParamSpec('odom_topic', '/odom',
+    ParamSpec('odom_topic', 'odom',
               'nav_msgs/Odometry (odom_frame -> base_frame) used for odom -> base when /tf '
-              'carries no direct odom_frame -> base_frame transform.'),
+              'carries no odom_frame -> base_frame chain.'),
     ParamSpec('odom_tolerance_s', 0.1,
               'Odometry must be this close to the image stamp (seconds) for a map -> odom '
               'update.', value_range=(0.0, 10.0)),
@@ -153,6 +166,9 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
               'the dense stage of the next frame; the sparse stage runs only when tracking is '
               'lost or on ~/relocalize; the status says why a frame fell back. false: every '
               'frame single-shot.', when='runtime'),
+    ParamSpec('tracking_max_gap_s', 1.0,
+              'Tracking relocalizes when the last good pose is older than this (seconds).',
+              when='runtime', value_range=(1e-3, 1e6)),
     ParamSpec('dense_iterations', 4, 'Dense refinement iterations (0: sparse stage only).',
               when='runtime', value_range=(0, 50)),
     ParamSpec('condense_k', 1024,
@@ -171,6 +187,9 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
               'reliable.', choices=IMAGE_QOS),
     ParamSpec('num_threads', 0, 'Torch CPU threads (0: keep the torch default).',
               value_range=(0, 1024)),
+    ParamSpec('map_cloud_points', 50000,
+              '~/map_cloud (PointCloud2 of the Gaussian centres, intensity = opacity) holds at '
+              'most this many points (0: not published).', value_range=(0, 1 << 30)),
     ParamSpec('diagnostics_period_s', 1.0, 'Period of /diagnostics messages, seconds.',
               when='start', value_range=(0.05, 3600.0)),
 )
@@ -219,6 +238,7 @@ CONFIG_PARAMETERS: Tuple[ConfigParam, ...] = (
                 'condense_k if > 0, else the base value'),
     ConfigParam('prior_mode', 'prior.mode', str, 'str'),
     ConfigParam('device', 'device', str, 'str'),
+    ConfigParam('tracking_max_gap_s', 'tracking.max_gap_s', float, 'float'),
 )
 
 
@@ -271,13 +291,16 @@ class Settings:
 
     :param params: all parameter values, by name.
     :param config: the localizer configuration they give.
-    :param T_base_cam: ``base_from_camera`` as a 4x4 transform, or None without
-        ``base_frame``.
+    :param T_base_cam: ``base_from_camera`` as a 4x4 transform with the ``parameter`` mount,
+        else None.
+    :param mount: where the camera mount comes from: ``'none'`` (no ``base_frame``),
+        ``'parameter'`` (``base_from_camera``) or ``'tf'`` (``camera_mount`` resolved).
     """
 
     params: Dict[str, Any]
     config: LocalizerConfig
     T_base_cam: Optional[np.ndarray]
+    mount: str = 'none'
 
     def __getitem__(self, name: str) -> Any:
         """Value of the parameter ``name``."""
@@ -306,7 +329,8 @@ def settings_from(params: Dict[str, Any], base: Optional[LocalizerConfig] = None
     :param base: localizer configuration to start from.
     :return: the settings.
     :raises StartupError: an invalid choice, a ``base_from_camera`` that is not rigid,
-        ``publish_tf`` without ``base_frame``, or frames that clash.
+        ``publish_tf`` or ``prior_frame: base`` without ``base_frame``, or frames that
+        clash.
     """
     reason = check_choices(params)
     if reason:
@@ -315,8 +339,11 @@ def settings_from(params: Dict[str, Any], base: Optional[LocalizerConfig] = None
     if not frames['map_frame']:
         raise StartupError("parameter 'map_frame' must not be empty")
     T_base_cam = rigid_from_xyz_quat(params['base_from_camera'])
-    if not frames['base_frame']:
+    mount = camera_mount(params['camera_mount'], T_base_cam) if frames['base_frame'] else 'none'
+    if mount != 'parameter':
         T_base_cam = None
+    if params['prior_frame'] == 'base' and not frames['base_frame']:
+        raise StartupError("prior_frame 'base' needs base_frame (the prior is of the base)")
     if params['publish_tf']:
         if not frames['base_frame']:
             raise StartupError('publish_tf needs base_frame (map -> odom is computed from the '
@@ -333,4 +360,17 @@ def settings_from(params: Dict[str, Any], base: Optional[LocalizerConfig] = None
     except ValueError as e:
         raise StartupError(f'invalid localizer parameters: {e}') from e
     clean = dict(params, **frames)
-    return Settings(clean, config, T_base_cam)
+    return Settings(clean, config, T_base_cam, mount)
+
+
+def camera_mount(choice: str, T_base_cam: np.ndarray) -> str:
+    """
+    The mount source ``camera_mount`` names: ``auto`` is ``parameter`` unless it is the identity.
+
+    :param choice: ``'auto'``, ``'tf'`` or ``'parameter'``.
+    :param T_base_cam: ``base_from_camera`` as a matrix.
+    :return: ``'tf'`` or ``'parameter'``.
+    """
+    if choice == 'auto':
+        return 'tf' if np.array_equal(T_base_cam, np.eye(4)) else 'parameter'
+    return choice
