@@ -120,6 +120,37 @@ def so3_exp(w: Sequence[float]) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * (k @ k)
 
 
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis times angle, radians) of a rotation matrix; inverse of so3_exp."""
+    R = np.asarray(R, dtype=np.float64)
+    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * w
+    if np.pi - angle < 1e-6:         # near pi: axis from the symmetric part
+        M = 0.5 * (R + np.eye(3))
+        axis = M[:, int(np.argmax(np.diag(M)))]
+        return angle * axis / np.linalg.norm(axis)
+    return angle * w / (2.0 * np.sin(angle))
+
+
+def interpolate_pose(T_a: np.ndarray, T_b: np.ndarray, s: float) -> np.ndarray:
+    """
+    Pose a fraction ``s`` of the way from ``T_a`` to ``T_b``.
+
+    Translation is interpolated linearly, rotation along the shortest geodesic (slerp).
+
+    :param T_a: pose at ``s = 0``.
+    :param T_b: pose at ``s = 1``.
+    :param s: fraction (in ``[0, 1]`` for interpolation).
+    :return: the interpolated 4x4 pose.
+    """
+    R_a, R_b = T_a[:3, :3], T_b[:3, :3]
+    R = so3_exp(s * so3_log(R_b @ R_a.T)) @ R_a
+    return make_pose(R, (1.0 - s) * T_a[:3, 3] + s * T_b[:3, 3])
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Rotation angle of ``R`` in degrees, robust near 0 and 180 degrees."""
     c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)

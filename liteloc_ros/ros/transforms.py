@@ -38,8 +38,8 @@ import numpy as np
 from std_msgs.msg import Header
 
 from .convert import stamp_to_ns
-from ..geometry import invert_pose, make_pose, project_to_so3, quat_to_rotmat, rotmat_to_quat
-from ..geometry import so3_exp
+from ..geometry import interpolate_pose, invert_pose, make_pose, project_to_so3, quat_to_rotmat
+from ..geometry import rotmat_to_quat
 
 #: Largest ``| |q| - 1 |`` of a quaternion accepted from odometry or ``/tf``.
 QUAT_NORM_TOL = 1e-3
@@ -65,36 +65,6 @@ def map_to_odom(T_map_base: np.ndarray, T_odom_base: np.ndarray) -> np.ndarray:
     :return: ``T_map_odom``, with ``T_map_odom @ T_odom_base == T_map_base``.
     """
     return T_map_base @ invert_pose(T_odom_base)
-
-
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle) of a rotation matrix."""
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(cos)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * w
-    if np.pi - angle < 1e-6:         # near pi: axis from the symmetric part
-        M = 0.5 * (R + np.eye(3))
-        axis = M[:, int(np.argmax(np.diag(M)))]
-        return angle * axis / np.linalg.norm(axis)
-    return angle * w / (2.0 * np.sin(angle))
-
-
-def interpolate_pose(T_a: np.ndarray, T_b: np.ndarray, s: float) -> np.ndarray:
-    """
-    Pose a fraction ``s`` of the way from ``T_a`` to ``T_b``.
-
-    Translation is interpolated linearly, rotation along the shortest geodesic (slerp).
-
-    :param T_a: pose at ``s = 0``.
-    :param T_b: pose at ``s = 1``.
-    :param s: fraction (in ``[0, 1]`` for interpolation).
-    :return: the interpolated 4x4 pose.
-    """
-    R_a, R_b = T_a[:3, :3], T_b[:3, :3]
-    R = so3_exp(s * _rotvec(R_b @ R_a.T)) @ R_a
-    return make_pose(R, (1.0 - s) * T_a[:3, 3] + s * T_b[:3, 3])
 
 
 def transform_to_matrix(t: Transform) -> np.ndarray:
