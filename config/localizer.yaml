@@ -10,23 +10,34 @@
     # [start] Configure and activate at start-up. false: stay unconfigured for a lifecycle
     # manager (Nav2's: bond_timeout 0.0, rclpy nodes make no bond).
     autostart: true
+    # Topic names are relative: they follow the node's namespace (__ns:=/robot1) and remap as
+    # for any node (-r liteloc/pose:=/visual_pose). /tf, /tf_static, /diagnostics stay absolute.
     # [configure] Input images: raw sensor_msgs/Image on image_topic, or compressed
     # sensor_msgs/CompressedImage (JPEG / PNG) on <image_topic>/compressed.
-    image_topic: /camera/image_raw
+    image_topic: camera/image_raw
     image_transport: raw
     # [configure] Input sensor_msgs/CameraInfo of the images.
-    camera_info_topic: /camera/camera_info
-    # [configure] Optional prior camera pose in the map frame (PoseWithCovarianceStamped).
-    prior_topic: /liteloc/prior_pose
+    camera_info_topic: camera/camera_info
+    # [configure] Optional prior pose in the map frame (PoseWithCovarianceStamped): of the camera
+    # (prior_frame: camera) or of base_frame (prior_frame: base). initialpose (relative, as
+    # AMCL's) always carries the base, needs base_frame and map_frame, and restarts tracking.
+    prior_topic: liteloc/prior_pose
+    prior_frame: camera
     # [configure] Outputs: the pose in map_frame (the camera, or base_frame when set), and one
     # LocalizationStatus per frame.
-    pose_topic: /liteloc/pose
-    status_topic: /liteloc/status
+    pose_topic: liteloc/pose
+    status_topic: liteloc/status
     # [configure] frame_id of published poses; priors must use it (or leave frame_id empty).
     map_frame: map
     # [configure] Robot base frame (REP 105, e.g. base_link); empty: publish the camera pose.
     base_frame: ''
+    # [configure] Where base_frame -> the images' frame_id comes from: tf (/tf_static and /tf at
+    # the image stamp, several hops composed; frames wait with WAITING_FOR_TRANSFORM until it
+    # arrives), parameter (base_from_camera), auto (parameter unless base_from_camera is the
+    # identity, else tf).
+    camera_mount: auto
     # [configure] base_frame <- camera optical frame (REP 103 axes): [x, y, z, qx, qy, qz, qw],
+    # used with camera_mount: parameter (or auto when it is not the identity);
     # translation = the optical centre in base coordinates. A non-unit quaternion or a NaN is a
     # configure error. Floats only: write 0.0, not 0.
     base_from_camera: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
@@ -34,9 +45,9 @@
     # map-frame EKF (robot_localization) publishes map -> odom.
     publish_tf: false
     odom_frame: odom
-    # [configure] nav_msgs/Odometry (odom_frame -> base_frame), used when /tf carries no direct
-    # odom_frame -> base_frame transform.
-    odom_topic: /odom
+    # [configure] nav_msgs/Odometry (odom_frame -> base_frame), used when /tf carries no
+    # odom_frame -> base_frame chain (intermediate frames such as base_footprint are composed).
+    odom_topic: odom
     # [configure] Odometry must be within this many seconds of the image stamp.
     odom_tolerance_s: 0.1
     # [configure] Republish rate of the latest map -> odom (Hz), and its future-dating (s).
@@ -48,6 +59,8 @@
     # [runtime] Frame-to-frame tracking: the last pose seeds the next frame's dense stage; the
     # sparse stage runs only when tracking is lost or on ~/relocalize (false: single-shot).
     tracking: true
+    # [runtime] Tracking relocalizes when the last good pose is older than this (s).
+    tracking_max_gap_s: 1.0
     # [runtime] Dense refinement iterations (0: sparse stage only).
     dense_iterations: 4
     # [runtime] K-means clusters for condensing dense matches (0 disables condensing).
@@ -63,5 +76,8 @@
     image_qos: sensor_data
     # [configure] Torch CPU threads (0: torch's default).
     num_threads: 0
+    # [configure] ~/map_cloud (PointCloud2, transient local) holds at most this many Gaussian
+    # centres, intensity = opacity (0: not published).
+    map_cloud_points: 50000
     # [start] Period of /diagnostics messages, seconds.
     diagnostics_period_s: 1.0

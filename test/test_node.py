@@ -87,7 +87,7 @@ def test_config_table_maps_node_parameters_onto_the_config():
     """Every row of the table names a node parameter and a config field; defaults agree."""
     defaults = {spec.name: spec.default for spec in PARAMETERS}
     assert {row.param for row in CONFIG_PARAMETERS} == \
-        {'dense_iterations', 'condense_k', 'prior_mode', 'device'}
+        {'dense_iterations', 'condense_k', 'prior_mode', 'device', 'tracking_max_gap_s'}
     for row in CONFIG_PARAMETERS:
         assert row.param in defaults
         get_field(LocalizerConfig(), row.path)        # raises on an unknown path

@@ -24,11 +24,11 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import TransformStamped
 from liteloc_msgs.msg import LocalizationStatus
 from liteloc_ros.camera import Camera, camera_record
-from liteloc_ros.geometry import invert_pose, make_pose, pose_to_ros, so3_exp
+from liteloc_ros.geometry import interpolate_pose, invert_pose, make_pose, pose_to_ros, so3_exp
 from liteloc_ros.localization.covariance import attached_frame_covariance
 from liteloc_ros.ros.convert import camera_to_info, make_header, pose_from_msg, rgb_to_compressed
 from liteloc_ros.ros.params import rigid_from_xyz_quat
-from liteloc_ros.ros.transforms import interpolate_pose, matrix_to_transform, transform_to_matrix
+from liteloc_ros.ros.transforms import matrix_to_transform, transform_to_matrix
 from nav_msgs.msg import Odometry
 from node_harness import CAM, next_stamp, RGB, ScriptedLocalizer
 import numpy as np
@@ -135,7 +135,7 @@ def test_map_to_odom_prefers_tf_and_reports_missing_odometry(scripted):
     harness.send(RGB, CAM, stamp)
     status = harness.status_for(stamp, 10.0)
     assert status.status == LocalizationStatus.OK
-    assert 'no map -> odom update' in status.reason and 'within 0.100 s' in status.reason
+    assert 'no map -> odom update' in status.reason and 'tolerance 0.100 s' in status.reason
     diag = harness.diagnostic(lambda s, v: v.get('map_to_odom') == 'published'
                               and v.get('odom_source') == 'tf', 10.0)
     assert 'map_to_odom_note' in {kv.key for kv in diag.values}

@@ -14,16 +14,21 @@
 
 """Frames of ``liteloc_ros.ros.transforms`` and ``params.rigid_from_xyz_quat``: no rclpy."""
 
-from geometry_msgs.msg import Transform
-from liteloc_ros.geometry import invert_pose, make_pose, pose_to_ros, rotation_angle_deg, so3_exp
+import math
+
+from geometry_msgs.msg import Transform, TransformStamped
+from liteloc_ros.geometry import (interpolate_pose, invert_pose, make_pose, pose_to_ros,
+                                  rotation_angle_deg, so3_exp)
 from liteloc_ros.ros.convert import make_header
-from liteloc_ros.ros.params import rigid_from_xyz_quat, StartupError
-from liteloc_ros.ros.transforms import (base_pose, interpolate_pose, map_to_odom,
-                                        matrix_to_transform, odometry_sample, PoseBuffer,
-                                        transform_to_matrix)
+from liteloc_ros.ros.params import camera_mount, rigid_from_xyz_quat, StartupError
+from liteloc_ros.ros.transforms import (base_pose, fill_unknown, gate_widening, GATE_SIGMAS,
+                                        map_to_odom, matrix_to_transform, odometry_sample,
+                                        pose_variances, transform_edges, transform_to_matrix)
 from nav_msgs.msg import Odometry
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+from tf2_msgs.msg import TFMessage
 
 RNG = np.random.default_rng(3)
 
@@ -70,29 +75,6 @@ def test_interpolate_pose():
     assert rotation_angle_deg(half[:3, :3] @ so3_exp([0, 0, np.pi]).T) < 1e-6
 
 
-def test_pose_buffer_lookup():
-    buf = PoseBuffer(horizon_ns=10_000_000_000)
-    assert buf.lookup(0, 100)[1] == 'no odometry received yet'
-    T0 = make_pose(np.eye(3), [0.0, 0.0, 0.0])
-    T1 = make_pose(so3_exp([0.0, 0.0, 0.1]), [1.0, 0.0, 0.0])
-    buf.add(2_000_000_000, T1)                  # out of order on purpose
-    buf.add(1_000_000_000, T0)
-    T, why = buf.lookup(1_250_000_000, tolerance_ns=1_000_000_000)
-    assert why == '' and T[0, 3] == pytest.approx(0.25)
-    T, _ = buf.lookup(2_000_000_000, tolerance_ns=0)
-    np.testing.assert_array_equal(T, T1)                                  # exact sample
-    T, _ = buf.lookup(1_400_000_000, tolerance_ns=500_000_000)           # only T0 near
-    np.testing.assert_array_equal(T, T0)
-    T, _ = buf.lookup(2_050_000_000, tolerance_ns=100_000_000)           # held, not extrapolated
-    np.testing.assert_array_equal(T, T1)
-    T, why = buf.lookup(3_000_000_000, tolerance_ns=100_000_000)
-    assert T is None and 'within 0.100 s' in why and '1.000 s away' in why
-    buf.add(15_000_000_000, T0)                                           # horizon: old ones go
-    assert len(buf) == 1
-    buf.clear()
-    assert len(buf) == 0
-
-
 def _odometry(T_odom_base, frame='odom', child='base_link') -> Odometry:
     msg = Odometry(header=make_header(7, frame), child_frame_id=child)
     p, q = pose_to_ros(invert_pose(T_odom_base))
@@ -122,3 +104,52 @@ def test_odometry_sample_and_transforms():
     t.rotation.w = 0.5
     with pytest.raises(ValueError, match='norm'):
         transform_to_matrix(t)
+
+
+def _rviz_covariance(var_xy=0.25, var_yaw=(math.pi / 12) ** 2):
+    cov = np.zeros((6, 6))
+    cov[0, 0] = cov[1, 1] = var_xy
+    cov[5, 5] = var_yaw
+    return cov.reshape(-1).tolist()
+
+
+def test_initial_pose_unknown_components_come_from_the_reference():
+    """Zero variances (RViz's z, roll, pitch) are taken from the last pose, not forced to 0."""
+    var = pose_variances(_rviz_covariance())
+    np.testing.assert_allclose(var, [0.25, 0.25, 0, 0, 0, (math.pi / 12) ** 2])
+    given = make_pose(Rotation.from_euler('z', 0.7).as_matrix(), [2.0, -1.0, 0.0])
+    ref = make_pose(Rotation.from_euler('ZYX', [-0.2, 0.05, 0.1]).as_matrix(), [9.0, 9.0, 0.3])
+    got = fill_unknown(given, var, ref)
+    np.testing.assert_allclose(got[:3, 3], [2.0, -1.0, 0.3], atol=1e-12)
+    yaw, pitch, roll = Rotation.from_matrix(got[:3, :3]).as_euler('ZYX')
+    np.testing.assert_allclose([roll, pitch, yaw], [0.1, 0.05, 0.7], atol=1e-12)
+    np.testing.assert_array_equal(fill_unknown(given, var, None), given)
+    full = np.full(6, 1e-3)                             # all known: the given pose stays
+    np.testing.assert_allclose(fill_unknown(given, full, ref), given, atol=1e-12)
+    with pytest.raises(ValueError, match='negative'):
+        pose_variances([-1.0] + [0.0] * 35)
+    with pytest.raises(ValueError, match='36'):
+        pose_variances([0.0] * 6)
+
+
+def test_gate_widening_uses_only_the_known_standard_deviations():
+    dt, dr = gate_widening(pose_variances(_rviz_covariance()))
+    assert dt == pytest.approx(GATE_SIGMAS * math.sqrt(0.5))
+    assert dr == pytest.approx(GATE_SIGMAS * 15.0)
+    assert gate_widening(np.zeros(6)) == (0.0, 0.0)      # unknown: today's fixed gates
+
+
+def test_transform_edges_and_camera_mount_choice():
+    T = _random_pose()
+    good = TransformStamped(header=make_header(5, '/base_link'), child_frame_id='camera_link',
+                            transform=matrix_to_transform(T))
+    bad = TransformStamped(header=make_header(6, 'odom'), child_frame_id='base_footprint')
+    bad.transform.rotation.w = 0.5
+    (p, c, stamp, got, err), (_, _, _, none, why) = transform_edges(
+        TFMessage(transforms=[good, bad]))
+    assert (p, c, stamp, err) == ('base_link', 'camera_link', 5, '')
+    np.testing.assert_allclose(got, T, atol=1e-12)
+    assert none is None and 'odom -> base_footprint rejected' in why and 'norm' in why
+    assert camera_mount('auto', np.eye(4)) == 'tf'
+    assert camera_mount('auto', T) == 'parameter'
+    assert camera_mount('tf', T) == 'tf' and camera_mount('parameter', np.eye(4)) == 'parameter'

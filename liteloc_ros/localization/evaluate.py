@@ -302,7 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--format', default='auto', choices=('auto',) + FORMATS,
                    help='dataset format')
     p.add_argument('--split', default='test', choices=['test', 'train'], help='split to use')
-    p.add_argument('--out', type=Path, default=None, help='results JSON file (default: none written)')
+    p.add_argument('--out', type=Path, default=None,
+                   help='results JSON file (default: none written)')
     p.add_argument('--dense-iters', type=int, default=None,
                    help='dense iterations, dense.iters (default: the localizer default)')
     p.add_argument('--no-condense', action='store_true',
@@ -311,10 +312,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help='localize the split in order with the frame-to-frame tracker')
     p.add_argument('--fps', type=float, default=30.0,
                    help='frame rate of the source video (tracking: frame stamps)')
-    p.add_argument('--plots', type=Path, default=None, help='directory for PNG plots (default: no plots)')
-    p.add_argument('--limit', type=int, default=None, help='localize the first N queries (default: all)')
+    p.add_argument('--plots', type=Path, default=None,
+                   help='directory for PNG plots (default: no plots)')
+    p.add_argument('--limit', type=int, default=None,
+                   help='localize the first N queries (default: all)')
     p.add_argument('--device', default='cpu', help="torch device ('cpu' or 'cuda')")
-    p.add_argument('--threads', type=int, default=None, help="torch CPU threads (default: torch's own)")
+    p.add_argument('--threads', type=int, default=None,
+                   help="torch CPU threads (default: torch's own)")
     p.add_argument('--conf', default='default', choices=sorted(confs),
                    help="localizer preset ('fine': one more, finer dense iteration)")
     p.add_argument('--verbose', '-v', action='store_true', help='debug logging')

@@ -32,7 +32,7 @@ import cv2
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
 import numpy as np
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from ..camera import Camera
@@ -403,3 +403,25 @@ def error_status(header: Header, status: int, reason: str, latency: float,
 def make_header(stamp_ns: int, frame_id: str) -> Header:
     """``std_msgs/Header`` of a nanosecond stamp and a frame."""
     return Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
+
+
+def point_cloud(xyz: np.ndarray, intensity: np.ndarray, header: Header) -> PointCloud2:
+    """
+    ``PointCloud2`` of points with an intensity, as RViz's PointCloud2 display reads it.
+
+    :param xyz: positions ``[N, 3]`` (in ``header.frame_id``).
+    :param intensity: one value per point ``[N]``.
+    :param header: stamp and frame.
+    :return: an unordered (``height = 1``), dense cloud of ``float32`` fields x, y, z,
+        intensity, little-endian.
+    """
+    xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
+    intensity = np.asarray(intensity, dtype=np.float32).reshape(-1)
+    if len(intensity) != len(xyz):
+        raise ValueError(f'{len(xyz)} points but {len(intensity)} intensities')
+    data = np.ascontiguousarray(np.concatenate([xyz, intensity[:, None]], axis=1), '<f4')
+    fields = [PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+              for i, name in enumerate(('x', 'y', 'z', 'intensity'))]
+    return PointCloud2(header=header, height=1, width=len(xyz), fields=fields,
+                       is_bigendian=False, point_step=16, row_step=16 * len(xyz),
+                       data=data.tobytes(), is_dense=True)

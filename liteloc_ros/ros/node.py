@@ -61,10 +61,10 @@ import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
 from liteloc_msgs.srv import LoadMap
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import Odometry, Path as NavPath
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
@@ -78,24 +78,26 @@ from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 import torch
 
 from .convert import (camera_from_info, compressed_to_rgb, error_status, image_to_rgb,
-                      pose_from_msg, pose_to_msg, result_to_status, stamp_to_ns)
+                      point_cloud, pose_from_msg, pose_to_msg, result_to_status, stamp_to_ns)
+from .logs import LogRoute
 from .params import (check_choices, CONFIG_PARAMETERS, localizer_config, PARAMETERS, Settings,
                      settings_from, SPECS, StartupError)
-from .transforms import (base_pose, map_to_odom, odometry_sample, PoseBuffer, strip_frame,
-                         transform_stamped, transform_to_matrix)
+from .transforms import (base_pose, fill_unknown, gate_widening, map_to_odom, odometry_sample,
+                         pose_variances, strip_frame, transform_edges, transform_stamped)
 from ..camera import Camera, camera_mismatch
 from ..geometry import camera_center, invert_pose
-from ..localization.config import LocalizerConfig
+from ..localization.config import LocalizerConfig, with_overrides
 from ..localization.covariance import attached_frame_covariance
 from ..localization.localizer import Localizer
 from ..localization.tracking import Tracker
+from ..tf_buffer import TfBuffer, TransformError
 
 __all__ = ['CONFIG_PARAMETERS', 'LatestSlot', 'load_localizer', 'localizer_config',
            'LocalizerNode', 'main', 'PARAMETERS', 'StartupError']
@@ -105,6 +107,10 @@ NODE_NAME = 'localizer'
 ODOM_BUFFER_S = 30.0
 #: A bad-input status about odometry or /tf is sent at most this often per distinct reason.
 BAD_ODOM_REPORT_S = 1.0
+#: ``~/path`` keeps the last this many accepted poses.
+PATH_MAX_POSES = 1000
+#: Seed of the ``~/map_cloud`` subsample (the same map always gives the same cloud).
+MAP_CLOUD_SEED = 0
 
 
 class LatestSlot:
@@ -159,12 +165,24 @@ class LatestSlot:
 
 
 @dataclass
+class _Prior:
+    stamp_ns: int
+    T_map: np.ndarray                 # pose in the map of the camera, or of the base
+    of_base: bool
+    widen: Optional[Tuple[float, float]] = None   # gate widening (m, deg), initialpose only
+    initial: bool = False             # initialpose: seeds the next frame, restarts tracking
+
+
+@dataclass
 class _Job:
     header: Header
     image: np.ndarray
     camera: Camera
     prior_T_cw: Optional[np.ndarray]
     note: str = ''
+    T_base_cam: Optional[np.ndarray] = None
+    widen: Optional[Tuple[float, float]] = None
+    restart: bool = False
 
 
 def load_localizer(path: str, config: LocalizerConfig) -> Localizer:
@@ -237,13 +255,17 @@ class LocalizerNode(LifecycleNode):
         self._camera_error = ''
         self._mismatch = ''
         self._mismatch_logged: set = set()
-        self._prior: Optional[Tuple[int, np.ndarray]] = None
+        self._prior: Optional[_Prior] = None
+        self._initial: Optional[_Prior] = None
+        self._last_published: Optional[np.ndarray] = None   # T_map_<published frame>
+        self._path = NavPath()
+        self._mounts_logged: Dict[str, str] = {}
         self._prior_timeout_ns = int(self._params['prior_timeout_s'] * 1e9)
         self._slot = LatestSlot()
         self._stop = threading.Event()
         self._worker: Optional[threading.Thread] = None
-        self._odom_tf = PoseBuffer(int(ODOM_BUFFER_S * 1e9))
-        self._odom_msgs = PoseBuffer(int(ODOM_BUFFER_S * 1e9))
+        self._tf = TfBuffer(ODOM_BUFFER_S)            # /tf and /tf_static
+        self._odom_msgs = TfBuffer(ODOM_BUFFER_S)     # odom_topic's odom_frame -> base_frame
         self._tf_lock = threading.Lock()
         self._map_odom: Optional[np.ndarray] = None
         self._map_odom_note = ''
@@ -253,6 +275,8 @@ class LocalizerNode(LifecycleNode):
         self._subscriptions_made: List[Any] = []
         self._load_group = MutuallyExclusiveCallbackGroup()
 
+        # the core's Python logging goes to this node's logger (and /rosout) while it lives
+        self._log_route = LogRoute(self.get_logger())
         # not managed: /diagnostics reports an unconfigured node and why configure failed
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_timer(self._params['diagnostics_period_s'], self._publish_diagnostics)
@@ -307,6 +331,10 @@ class LocalizerNode(LifecycleNode):
         if settings['publish_tf']:
             e['tf_pub'] = self.create_lifecycle_publisher(TFMessage, '/tf',
                                                           QoSProfile(depth=100))
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        e['cloud_pub'] = self.create_lifecycle_publisher(PointCloud2, '~/map_cloud', latched)
+        e['path_pub'] = self.create_lifecycle_publisher(NavPath, '~/path', 10)
         e['relocalize_srv'] = self.create_service(Trigger, '~/relocalize', self._on_relocalize)
         e['load_map_srv'] = self.create_service(LoadMap, '~/load_map', self._on_load_map,
                                                 callback_group=self._load_group)
@@ -334,11 +362,20 @@ class LocalizerNode(LifecycleNode):
             subs.append(self.create_subscription(Image, topic, self._on_image, image_qos))
         subs.append(self.create_subscription(PoseWithCovarianceStamped, s['prior_topic'],
                                              self._on_prior, 10))
+        # relative, as AMCL's: RViz's "2D Pose Estimate" publishes /initialpose
+        subs.append(self.create_subscription(PoseWithCovarianceStamped, 'initialpose',
+                                             self._on_initialpose, 10))
+        if s['publish_tf'] or s.mount == 'tf':
+            subs.append(self.create_subscription(TFMessage, '/tf', self._on_tf,
+                                                 QoSProfile(depth=100)))
+            # a mount published before this node started must arrive: transient local
+            subs.append(self.create_subscription(
+                TFMessage, '/tf_static', self._on_tf_static,
+                QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)))
         if s['publish_tf']:
             subs.append(self.create_subscription(Odometry, s['odom_topic'], self._on_odometry,
                                                  qos_profile_sensor_data))
-            subs.append(self.create_subscription(TFMessage, '/tf', self._on_tf,
-                                                 QoSProfile(depth=100)))
             self._entities['tf_timer'] = self.create_timer(1.0 / s['tf_rate'],
                                                            self._publish_tf)
         self._subscriptions_made = subs
@@ -346,10 +383,13 @@ class LocalizerNode(LifecycleNode):
         self._slot.clear()
         self._worker = threading.Thread(target=self._work, name='liteloc-worker', daemon=True)
         self._worker.start()
-        self.get_logger().info(f"localizing images from '{topic}' ({s['image_qos']} QoS) into "
-                               f"'{s['pose_topic']}'" +
-                               (f" as '{s['base_frame']}'" if s['base_frame'] else ''))
-        return super().on_activate(state)
+        self.get_logger().info(
+            f"localizing images from '{self.resolve_topic_name(topic)}' ({s['image_qos']} QoS) "
+            f"into '{self.resolve_topic_name(s['pose_topic'])}'"
+            + (f" as '{s['base_frame']}' (camera mount: {s.mount})" if s['base_frame'] else ''))
+        result = super().on_activate(state)
+        self._publish_map_cloud()
+        return result
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Destroy the subscriptions and the /tf timer, stop the worker."""
@@ -377,7 +417,7 @@ class LocalizerNode(LifecycleNode):
         self.stop_worker()
 
     def _cleanup(self) -> None:
-        for key in ('pose_pub', 'status_pub', 'tf_pub'):
+        for key in ('pose_pub', 'status_pub', 'tf_pub', 'cloud_pub', 'path_pub'):
             pub = self._entities.pop(key, None)
             if pub is not None:
                 self.destroy_lifecycle_publisher(pub)
@@ -389,8 +429,9 @@ class LocalizerNode(LifecycleNode):
             self._localizer, self._tracker = None, None
         self._settings, self._map_record, self._configured = None, None, False
         self._camera, self._camera_msg_key, self._prior, self._mismatch = None, None, None, ''
-        self._odom_tf.clear()
-        self._odom_msgs.clear()
+        self._initial, self._last_published, self._path = None, None, NavPath()
+        self._mounts_logged.clear()
+        self._tf, self._odom_msgs = TfBuffer(ODOM_BUFFER_S), TfBuffer(ODOM_BUFFER_S)
         with self._tf_lock:
             self._map_odom, self._map_odom_note, self._odom_source = None, '', 'none'
 
@@ -403,6 +444,7 @@ class LocalizerNode(LifecycleNode):
         released here.
         """
         self.stop_worker()
+        self._log_route.close()
         super().destroy_node()
         self._state_machine.destroy_when_not_in_use()
 
@@ -456,7 +498,7 @@ class LocalizerNode(LifecycleNode):
     def _on_relocalize(self, request: Trigger.Request,
                        response: Trigger.Response) -> Trigger.Response:
         """Forget the prior and the tracking state: the next frame runs the sparse stage."""
-        self._prior = None
+        self._prior, self._initial = None, None
         self._relocalize.set()
         response.success = True
         response.message = 'tracking state cleared; the next frame runs the sparse stage'
@@ -488,6 +530,8 @@ class LocalizerNode(LifecycleNode):
             self._localizer = new
             self._map_record = _map_camera_record(new)
             self._relocalize.set()
+        if self._worker is not None:          # active: show the new map in RViz
+            self._publish_map_cloud()
         self._camera_msg_key = None           # check the camera against the new map
         self._internal_set = True
         try:
@@ -521,19 +565,50 @@ class LocalizerNode(LifecycleNode):
                 self._publish_diagnostics()
 
     def _on_prior(self, msg: PoseWithCovarianceStamped) -> None:
-        frame = msg.header.frame_id
+        frame = strip_frame(msg.header.frame_id)
+        of_base = self._settings['prior_frame'] == 'base'
         try:
             if frame and frame != self._settings['map_frame']:
                 raise ValueError(f"frame_id '{frame}' is not the map frame "
                                  f"'{self._settings['map_frame']}'")
-            T_cw = pose_from_msg(msg)
+            T_map = invert_pose(pose_from_msg(msg))
         except ValueError as e:
             self._prior = None
             self.get_logger().warning(f'prior pose rejected: {e}')
             self._publish_error(msg.header, LocalizationStatus.BAD_INPUT,
                                 f'prior pose rejected: {e}')
             return
-        self._prior = (stamp_to_ns(msg.header.stamp), T_cw)
+        self._prior = _Prior(stamp_to_ns(msg.header.stamp), T_map, of_base)
+
+    def _on_initialpose(self, msg: PoseWithCovarianceStamped) -> None:
+        """Take RViz's "2D Pose Estimate" (the robot in map_frame) as AMCL does."""
+        s = self._settings
+        frame = strip_frame(msg.header.frame_id)
+        if not s['base_frame']:
+            why = ('base_frame is not set (an initial pose is the pose of the robot base; '
+                   'set base_frame and the camera mount)')
+        elif frame != s['map_frame']:
+            why = (f"its frame_id '{frame}' is not map_frame '{s['map_frame']}' (only poses "
+                   'in the map frame are accepted, as AMCL does)')
+        elif self._params['prior_mode'] == 'never':
+            why = "prior_mode is 'never'"
+        else:
+            why = ''
+        try:
+            if why:
+                raise ValueError(why)
+            variances = pose_variances(msg.pose.covariance)
+            T_map_base = fill_unknown(invert_pose(pose_from_msg(msg)), variances,
+                                      self._last_published)
+        except ValueError as e:
+            self.get_logger().warning(f'initial pose ignored: {e}')
+            return
+        self._initial = _Prior(stamp_to_ns(msg.header.stamp), T_map_base, True,
+                               gate_widening(variances), initial=True)
+        x, y, _ = T_map_base[:3, 3]
+        self.get_logger().info(
+            f'initial pose x={x:.2f} y={y:.2f} in {frame}: the next frame starts from it and '
+            'tracking restarts; prior gate +{:.2f} m / +{:.1f} deg'.format(*self._initial.widen))
 
     def _on_odometry(self, msg: Odometry) -> None:
         s = self._settings
@@ -542,21 +617,24 @@ class LocalizerNode(LifecycleNode):
         except ValueError as e:
             self._report_bad_odometry(msg.header, str(e))
             return
-        self._odom_msgs.add(stamp, T)
+        self._odom_msgs.add(s['odom_frame'], s['base_frame'], stamp, T)
 
     def _on_tf(self, msg: TFMessage) -> None:
-        s = self._settings
-        for t in msg.transforms:
-            if (strip_frame(t.header.frame_id) != s['odom_frame']
-                    or strip_frame(t.child_frame_id) != s['base_frame']):
-                continue
+        self._add_transforms(msg, static=False)
+
+    def _on_tf_static(self, msg: TFMessage) -> None:
+        self._add_transforms(msg, static=True)
+
+    def _add_transforms(self, msg: TFMessage, static: bool) -> None:
+        """Buffer every edge of a TF message; a rejected one is reported (throttled)."""
+        for (parent, child, stamp, T, error), t in zip(transform_edges(msg), msg.transforms):
             try:
-                T = transform_to_matrix(t.transform)
+                if T is None:
+                    raise ValueError(error)
+                self._tf.add(parent, child, stamp, T, static=static)
             except ValueError as e:
-                self._report_bad_odometry(t.header, f'{s["odom_frame"]} -> {s["base_frame"]} '
-                                          f'on /tf rejected: {e}')
-                continue
-            self._odom_tf.add(stamp_to_ns(t.header.stamp), T)
+                topic = '/tf_static' if static else '/tf'
+                self._report_bad_odometry(t.header, f'transform on {topic} rejected: {e}')
 
     def _report_bad_odometry(self, header: Header, reason: str) -> None:
         now = time.monotonic()
@@ -582,11 +660,16 @@ class LocalizerNode(LifecycleNode):
                 self._reject(header, LocalizationStatus.BAD_INPUT,
                              f'CameraInfo rejected: {self._camera_error}')
             else:
-                topic = self._settings['camera_info_topic']
+                topic = self.resolve_topic_name(self._settings['camera_info_topic'])
                 self._reject(header, LocalizationStatus.NO_CAMERA_INFO,
                              f"no CameraInfo received yet on '{topic}'")
             return
         note = self._mismatch
+        stamp_ns = stamp_to_ns(header.stamp)
+        T_base_cam, why = self._camera_mount(header.frame_id, stamp_ns)
+        if why:
+            self._reject(header, LocalizationStatus.WAITING_FOR_TRANSFORM, _join(why, note))
+            return
         try:
             image = decode()
         except ValueError as e:
@@ -597,15 +680,49 @@ class LocalizerNode(LifecycleNode):
                 f'image is {image.shape[1]}x{image.shape[0]} but CameraInfo says '
                 f'{camera.width}x{camera.height}', note))
             return
-        self._slot.put(_Job(header, image, camera, self._prior_for(stamp_to_ns(header.stamp)),
-                            note))
+        prior = self._prior_for(stamp_ns)
+        prior_T_cw = None
+        if prior is not None:
+            T_map_cam = prior.T_map @ T_base_cam if prior.of_base else prior.T_map
+            prior_T_cw = invert_pose(T_map_cam)
+        self._slot.put(_Job(header, image, camera, prior_T_cw, note, T_base_cam,
+                            prior.widen if prior is not None else None,
+                            prior is not None and prior.initial))
 
-    def _prior_for(self, stamp_ns: int) -> Optional[np.ndarray]:
-        prior = self._prior
-        if prior is None or self._params['prior_mode'] == 'never':
+    def _camera_mount(self, image_frame: str, stamp_ns: int) -> Tuple[Optional[np.ndarray], str]:
+        """``(T_base_cam, '')`` of an image, or ``(None, why)`` while TF does not have it."""
+        s = self._settings
+        if s.mount != 'tf':
+            return s.T_base_cam, ''
+        base, frame = s['base_frame'], strip_frame(image_frame)
+        if not frame:
+            return None, ('the image has no frame_id, so the camera mount '
+                          f'{base} -> camera cannot be looked up on TF')
+        try:
+            T = self._tf.lookup(base, frame, stamp_ns, int(s['odom_tolerance_s'] * 1e9))
+            chain = self._tf.chain(base, frame)
+        except TransformError as e:
+            return None, f'waiting for the camera mount {base} -> {frame} on TF: {e}'
+        found = ' -> '.join(chain)
+        if self._mounts_logged.get(frame) != found:
+            self._mounts_logged[frame] = found
+            t = T[:3, 3]
+            self.get_logger().info(f'camera mount from TF: {found} ({len(chain) - 1} hops), '
+                                   f'optical centre at [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] '
+                                   f'in {base}')
+        return T, ''
+
+    def _prior_for(self, stamp_ns: int) -> Optional[_Prior]:
+        """Pick a frame's prior: a pending initial pose (taken once), else a recent prior."""
+        if self._params['prior_mode'] == 'never':
             return None
-        prior_ns, T_cw = prior
-        return T_cw if abs(stamp_ns - prior_ns) <= self._prior_timeout_ns else None
+        initial, self._initial = self._initial, None
+        if initial is not None:
+            return initial
+        prior = self._prior
+        if prior is None or abs(stamp_ns - prior.stamp_ns) > self._prior_timeout_ns:
+            return None
+        return prior
 
     def _reject(self, header: Header, status: int, reason: str) -> None:
         with self._stats_lock:
@@ -631,7 +748,8 @@ class LocalizerNode(LifecycleNode):
         ``tracking`` on (and a real :class:`Localizer`), a :class:`Tracker` over the current
         map seeds the frame from the last good pose and relocalizes when tracking is lost; a
         new map starts a new track. A pending relocalize request forgets the track and drops
-        the prior, so this frame runs the sparse stage.
+        the prior, so this frame runs the sparse stage; an initial pose restarts the track
+        from itself, with the prior gate widened by its covariance for this frame.
 
         :return: the ``LocalizationResult`` (``mode`` and ``fallback_reason`` say how).
         """
@@ -641,17 +759,35 @@ class LocalizerNode(LifecycleNode):
             self._relocalize.clear()
             prior = None
         localizer = self._localizer
+        base_config = getattr(localizer, 'config', None)
+        widened = None
+        if job.widen is not None and prior is not None and base_config is not None:
+            widened = with_overrides(base_config, {
+                'prior.max_translation_m': base_config.prior.max_translation_m + job.widen[0],
+                'prior.max_rotation_deg': base_config.prior.max_rotation_deg + job.widen[1]})
+            localizer.config = widened
+        try:
+            return self._localize(localizer, job, prior, relocalize)
+        finally:
+            if widened is not None and localizer.config is widened:   # not changed meanwhile
+                localizer.config = base_config
+
+    def _localize(self, localizer: Any, job: _Job, prior: Optional[np.ndarray],
+                  relocalize: bool) -> Any:
         if not (self._params['tracking'] and isinstance(localizer, Localizer)):
             self._tracker = None
             return localizer.localize(job.image, job.camera, prior_T_cw=prior)
         if self._tracker is None or self._tracker.localizer is not localizer:
             self._tracker = Tracker(localizer)
-        elif relocalize:
+        elif relocalize or job.restart:
             self._tracker.reset()
+        self._tracker.conf = localizer.config.tracking       # tracking_max_gap_s at runtime
         result = self._tracker.step(job.image, job.camera, stamp_to_ns(job.header.stamp) * 1e-9,
                                     prior_T_cw=prior)
         if relocalize:
             result.fallback_reason = 'relocalization requested (~/relocalize)'
+        elif job.restart:
+            result.fallback_reason = 'initial pose (initialpose)'
         return result
 
     def _work(self) -> None:
@@ -674,11 +810,11 @@ class LocalizerNode(LifecycleNode):
                 continue
             self._finish(job, result)
 
-    def _output_pose(self, result: Any) -> Tuple[np.ndarray, np.ndarray]:
+    def _output_pose(self, result: Any, T_base_cam: Optional[np.ndarray]
+                     ) -> Tuple[np.ndarray, np.ndarray]:
         """Pose (frame -> map) and covariance to publish: the camera's or the base's."""
         T_map_cam = invert_pose(np.asarray(result.T_cw, dtype=np.float64))
         cov = np.asarray(result.covariance, dtype=np.float64)
-        T_base_cam = self._settings.T_base_cam
         if T_base_cam is None:
             return T_map_cam, cov
         T_map_base = base_pose(T_map_cam, T_base_cam)
@@ -695,13 +831,14 @@ class LocalizerNode(LifecycleNode):
         pose_header = Header(stamp=header.stamp, frame_id=s['map_frame'])
         if ok:
             try:
-                T_out, cov = self._output_pose(result)
+                T_out, cov = self._output_pose(result, job.T_base_cam)
                 pose_msg = pose_to_msg(invert_pose(T_out), cov, pose_header)
             except ValueError as e:     # never publish a covariance an EKF cannot use
                 ok, error_code, error = False, LocalizationStatus.LOST, f'pose withheld: {e}'
                 result = None
             else:
                 self._entities['pose_pub'].publish(pose_msg)
+                self._publish_path(pose_header, T_out)
                 if s['publish_tf']:
                     notes.append(self._update_map_to_odom(stamp_to_ns(header.stamp), T_out))
         latency = self._latency(header)
@@ -718,6 +855,35 @@ class LocalizerNode(LifecycleNode):
             self._last_total = float(status.time_total)
             self._last_ok = ok
 
+    def _publish_path(self, header: Header, T_map_frame: np.ndarray) -> None:
+        """Append an accepted pose to ``~/path`` (the last :data:`PATH_MAX_POSES`)."""
+        self._last_published = T_map_frame
+        pose = PoseStamped(header=header)
+        pose.pose = pose_to_msg(invert_pose(T_map_frame), None, header).pose.pose
+        path = self._path
+        path.header = header
+        path.poses.append(pose)
+        del path.poses[:-PATH_MAX_POSES]
+        self._entities['path_pub'].publish(path)
+
+    def _publish_map_cloud(self) -> None:
+        """Publish ``~/map_cloud``: the map's Gaussian centres, intensity = opacity."""
+        limit = int(self._settings['map_cloud_points'])
+        field = getattr(getattr(self._localizer, 'map', None), 'field', None)
+        if limit <= 0 or field is None:
+            return
+        xyz = field.means.detach().cpu().numpy()
+        opacity = torch.sigmoid(field.opacity_logits.detach()).cpu().numpy()
+        if len(xyz) > limit:
+            rng = np.random.default_rng(MAP_CLOUD_SEED)
+            keep = np.sort(rng.choice(len(xyz), limit, replace=False))
+            xyz, opacity = xyz[keep], opacity[keep]
+        header = Header(stamp=self.get_clock().now().to_msg(),
+                        frame_id=self._settings['map_frame'])
+        self._entities['cloud_pub'].publish(point_cloud(xyz, opacity, header))
+        self.get_logger().info(f'~/map_cloud: {len(xyz)} of {len(field.means)} Gaussian '
+                               'centres')
+
     def stop_worker(self, timeout: float = 30.0) -> None:
         """Stop the worker thread and wait for it (finishing the frame in progress)."""
         self._stop.set()
@@ -728,17 +894,18 @@ class LocalizerNode(LifecycleNode):
 
     # --- map -> odom ---------------------------------------------------------------------------
     def _odom_base_at(self, stamp_ns: int) -> Tuple[Optional[np.ndarray], str, str]:
-        """``(T_odom_base, source, reason)`` at a stamp: a /tf transform, else odometry."""
-        tol = int(self._settings['odom_tolerance_s'] * 1e9)
-        reasons = []
-        for source, buf in (('tf', self._odom_tf), ('odometry', self._odom_msgs)):
-            if not len(buf):
-                continue
-            T, why = buf.lookup(stamp_ns, tol)
-            if T is not None:
-                return T, source, ''
-            reasons.append(f'{source}: {why}')
+        """``(T_odom_base, source, reason)`` at a stamp: a /tf chain, else odometry."""
         s = self._settings
+        tol = int(s['odom_tolerance_s'] * 1e9)
+        reasons = []
+        for source, buf in (('tf', self._tf), ('odometry', self._odom_msgs)):
+            frames = buf.frames()
+            if s['odom_frame'] not in frames or s['base_frame'] not in frames:
+                continue
+            try:
+                return buf.lookup(s['odom_frame'], s['base_frame'], stamp_ns, tol), source, ''
+            except TransformError as e:
+                reasons.append(f'{source}: {e}')
         return None, 'none', '; '.join(reasons) or (
             f"no {s['odom_frame']} -> {s['base_frame']} received on /tf or "
             f"'{s['odom_topic']}'")
@@ -801,6 +968,8 @@ class LocalizerNode(LifecycleNode):
             values['camera_mismatch'] = self._mismatch
         if self._configured and self._map_record is None:
             values['camera_check'] = 'the map records no training cameras'
+        if self._settings is not None and self._settings['base_frame']:
+            values['camera_mount'] = self._settings.mount
         if self._settings is not None and self._settings['publish_tf']:
             with self._tf_lock:
                 values['map_to_odom'] = 'published' if self._map_odom is not None else 'none'

@@ -365,7 +365,7 @@ def settings_from(params: Dict[str, Any], base: Optional[LocalizerConfig] = None
 
 def camera_mount(choice: str, T_base_cam: np.ndarray) -> str:
     """
-    The mount source ``camera_mount`` names: ``auto`` is ``parameter`` unless it is the identity.
+    Resolve ``camera_mount``: ``auto`` is ``parameter`` unless that is the identity.
 
     :param choice: ``'auto'``, ``'tf'`` or ``'parameter'``.
     :param T_base_cam: ``base_from_camera`` as a matrix.

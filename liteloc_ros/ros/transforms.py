@@ -22,24 +22,26 @@ camera's pose in the map, the inverse of the localizer's ``T_cw``.
 - :func:`base_pose`: ``T_map_base = T_map_cam T_base_cam^-1``.
 - :func:`map_to_odom`: ``T_map_odom = T_map_base(t) T_odom_base(t)^-1``, both at the image
   stamp ``t``, so that ``map -> odom -> base`` gives the localized base pose at ``t``.
-- :class:`PoseBuffer`: time-stamped ``odom -> base`` samples (from ``/tf`` or
-  ``nav_msgs/Odometry``), interpolated at a stamp (linear in translation, slerp in rotation).
+- :func:`transform_edges`: the edges of a ``TFMessage`` for a
+  :class:`~liteloc_ros.tf_buffer.TfBuffer`, which composes chains (the camera mount,
+  ``odom -> base``) and interpolates them at a stamp.
+- :func:`fill_unknown`, :func:`gate_widening`: an initial pose's unknown components and
+  prior gate, from its covariance.
 
 Message conversions that validate their input raise :class:`ValueError` with the reason.
 """
 
-import bisect
-import threading
-from typing import List, Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 from geometry_msgs.msg import Transform, TransformStamped
 from nav_msgs.msg import Odometry
 import numpy as np
+from scipy.spatial.transform import Rotation
 from std_msgs.msg import Header
+from tf2_msgs.msg import TFMessage
 
 from .convert import stamp_to_ns
-from ..geometry import interpolate_pose, invert_pose, make_pose, project_to_so3, quat_to_rotmat
-from ..geometry import rotmat_to_quat
+from ..geometry import invert_pose, make_pose, project_to_so3, quat_to_rotmat, rotmat_to_quat
 
 #: Largest ``| |q| - 1 |`` of a quaternion accepted from odometry or ``/tf``.
 QUAT_NORM_TOL = 1e-3
@@ -134,74 +136,85 @@ def odometry_sample(msg: Odometry, odom_frame: str, base_frame: str) -> Tuple[in
     return stamp_to_ns(msg.header.stamp), T
 
 
-class PoseBuffer:
+#: Standard deviations a prior's gate widens by (``initialpose``): the gate is the fixed
+#: ``prior.max_translation_m`` / ``max_rotation_deg`` plus this many sigmas.
+GATE_SIGMAS = 3.0
+
+
+def _xyz_rpy(T: np.ndarray) -> np.ndarray:
+    """``(x, y, z, roll, pitch, yaw)`` of a pose, ROS's fixed-axis RPY (``R = Rz Ry Rx``)."""
+    return np.concatenate([T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_euler('ZYX')[::-1]])
+
+
+def pose_variances(covariance: Sequence[float]) -> np.ndarray:
     """
-    Time-stamped poses of one frame pair, interpolated at a query stamp. Thread-safe.
+    Diagonal of a ``PoseWithCovariance`` covariance, ``(x, y, z, rot_x, rot_y, rot_z)``.
 
-    Samples older than ``horizon_ns`` before the newest are dropped; a sample with the stamp
-    of one already held replaces it; out-of-order samples are inserted in order.
-
-    :param horizon_ns: time span kept, nanoseconds.
+    :param covariance: the 36 row-major values.
+    :return: the six variances; 0 means unknown (RViz sends 0 for z, roll and pitch).
+    :raises ValueError: not 36 values, or a variance that is negative or not finite.
     """
+    cov = np.asarray(covariance, dtype=np.float64)
+    if cov.size != 36:
+        raise ValueError(f'covariance has {cov.size} values, expected 36')
+    var = np.diag(cov.reshape(6, 6)).copy()
+    if not np.all(np.isfinite(var)) or np.any(var < 0):
+        raise ValueError(f'covariance diagonal {var.tolist()} has a negative or non-finite '
+                         'variance')
+    return var
 
-    def __init__(self, horizon_ns: int) -> None:
-        self.horizon_ns = int(horizon_ns)
-        self._stamps: List[int] = []
-        self._poses: List[np.ndarray] = []
-        self._lock = threading.Lock()
 
-    def __len__(self) -> int:
-        """Return the number of samples held."""
-        with self._lock:
-            return len(self._stamps)
+def fill_unknown(T_map_base: np.ndarray, variances: np.ndarray,
+                 T_reference: Optional[np.ndarray]) -> np.ndarray:
+    """
+    Take the unknown components (zero variance) of a pose from a reference pose.
 
-    def add(self, stamp_ns: int, T: np.ndarray) -> None:
-        """Insert one sample."""
-        with self._lock:
-            i = bisect.bisect_left(self._stamps, stamp_ns)
-            if i < len(self._stamps) and self._stamps[i] == stamp_ns:
-                self._poses[i] = T
-            else:
-                self._stamps.insert(i, stamp_ns)
-                self._poses.insert(i, T)
-            cut = bisect.bisect_left(self._stamps, self._stamps[-1] - self.horizon_ns)
-            if cut:
-                del self._stamps[:cut], self._poses[:cut]
+    Components are ``(x, y, z, roll, pitch, yaw)``; an initial pose from RViz knows x, y and
+    yaw only, so height and tilt come from the last localized pose instead of being forced
+    to the message's zeros.
 
-    def clear(self) -> None:
-        """Drop every sample."""
-        with self._lock:
-            self._stamps.clear()
-            self._poses.clear()
+    :param T_map_base: the given pose.
+    :param variances: its six variances (:func:`pose_variances`).
+    :param T_reference: where unknown components come from; None: keep the given pose.
+    :return: the pose.
+    """
+    if T_reference is None:
+        return T_map_base
+    x, ref = _xyz_rpy(T_map_base), _xyz_rpy(T_reference)
+    unknown = np.asarray(variances) <= 0
+    x[unknown] = ref[unknown]
+    return make_pose(Rotation.from_euler('ZYX', x[5:2:-1]).as_matrix(), x[:3])
 
-    def lookup(self, stamp_ns: int, tolerance_ns: int) -> Tuple[Optional[np.ndarray], str]:
-        """
-        Pose at ``stamp_ns``.
 
-        Interpolated between the samples around the stamp when both are within
-        ``tolerance_ns`` of it; else the nearest sample when it is within ``tolerance_ns``
-        (held, not extrapolated); else none.
+def gate_widening(variances: np.ndarray) -> Tuple[float, float]:
+    """
+    How far a prior's gate widens for its uncertainty: ``(metres, degrees)``.
 
-        :param stamp_ns: query stamp.
-        :param tolerance_ns: largest distance in time to a sample used.
-        :return: ``(pose, '')``, or ``(None, reason)``.
-        """
-        with self._lock:
-            stamps, poses = list(self._stamps), list(self._poses)
-        if not stamps:
-            return None, 'no odometry received yet'
-        i = bisect.bisect_left(stamps, stamp_ns)
-        before = i - 1 if i > 0 else None
-        if i < len(stamps) and stamps[i] == stamp_ns:
-            return poses[i], ''
-        after = i if i < len(stamps) else None
-        near = [k for k in (before, after)
-                if k is not None and abs(stamps[k] - stamp_ns) <= tolerance_ns]
-        if len(near) == 2:
-            s = (stamp_ns - stamps[before]) / (stamps[after] - stamps[before])
-            return interpolate_pose(poses[before], poses[after], s), ''
-        if near:
-            return poses[near[0]], ''
-        gap = min(abs(stamps[k] - stamp_ns) for k in (before, after) if k is not None)
-        return None, (f'no odometry within {tolerance_ns * 1e-9:.3f} s of the image stamp '
-                      f'(nearest {gap * 1e-9:.3f} s away)')
+    :param variances: the six variances; unknown (zero) ones add nothing, so those
+        components keep the fixed gates.
+    :return: :data:`GATE_SIGMAS` times the standard deviation of the position (the root of
+        the summed positional variances) and of the rotation (in degrees).
+    """
+    var = np.asarray(variances, dtype=np.float64)
+    return (GATE_SIGMAS * float(np.sqrt(var[:3].sum())),
+            GATE_SIGMAS * float(np.degrees(np.sqrt(var[3:].sum()))))
+
+
+def transform_edges(msg: TFMessage) -> List[Tuple[str, str, int, np.ndarray, str]]:
+    """
+    ``(parent, child, stamp ns, T_parent_child, error)`` of each transform of a ``TFMessage``.
+
+    :param msg: from ``/tf`` or ``/tf_static``.
+    :return: one entry per transform; ``T`` is None and ``error`` says why for a transform
+        that :func:`transform_to_matrix` rejects.
+    """
+    out = []
+    for t in msg.transforms:
+        parent, child = strip_frame(t.header.frame_id), strip_frame(t.child_frame_id)
+        try:
+            out.append((parent, child, stamp_to_ns(t.header.stamp),
+                        transform_to_matrix(t.transform), ''))
+        except ValueError as e:
+            out.append((parent, child, stamp_to_ns(t.header.stamp), None,
+                        f'{parent} -> {child} rejected: {e}'))
+    return out
