@@ -56,6 +56,7 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 import sys
+import textwrap
 import threading
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
@@ -990,6 +991,24 @@ def _join(*parts: str) -> str:
     return '; '.join(p for p in parts if p)
 
 
+def parameter_help(width: int = 99) -> str:
+    """
+    Every node parameter with its default, when it may change and its description.
+
+    :param width: line width of the wrapped descriptions.
+    :return: the text of ``localizer --help`` after the options.
+    """
+    lines = ['parameters (name (type) = default [when]: description):']
+    for spec in PARAMETERS:
+        head = f'  {spec.name} ({type(spec.default).__name__}) = {spec.default!r} [{spec.when}]'
+        if spec.choices:
+            head += ' one of: ' + ', '.join(spec.choices)
+        lines.append(head)
+        lines += textwrap.wrap(spec.description, width, initial_indent=' ' * 6,
+                               subsequent_indent=' ' * 6)
+    return '\n'.join(lines)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """
     Run the ``localizer`` node until SIGINT or SIGTERM.
@@ -1001,8 +1020,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """
     args = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(
-        prog=NODE_NAME, description='LiteLoc visual localization node (managed). Parameters: '
-        + ', '.join(spec.name for spec in PARAMETERS) + ' (see config/localizer.yaml).')
+        prog=NODE_NAME, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description='LiteLoc visual localization node (managed). Parameters are ROS '
+        'parameters: --ros-args -p name:=value, or --params-file config/localizer.yaml.',
+        epilog=parameter_help())
     parser.parse_args(remove_ros_args([NODE_NAME] + args)[1:])
     # rclpy's handlers turn both SIGINT and SIGTERM into a context shutdown, so spin() ends
     # with ExternalShutdownException and the finally block below still runs.
