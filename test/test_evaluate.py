@@ -21,7 +21,7 @@ from types import SimpleNamespace
 from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import make_pose
-from liteloc_ros.localization import evaluate
+from liteloc_ros.localization import evaluate, plots
 from liteloc_ros.localization.localizer import LocalizationResult, TIME_KEYS
 import numpy as np
 import pytest
@@ -122,3 +122,41 @@ def test_frame_stamps_for_tracking():
     assert stamps == [('seq-03', 0.0), ('seq-03', 1.0), ('seq-04', 0.0), ('', 0.7), ('', 0.4)]
     with pytest.raises(ValueError):
         evaluate.frame_stamps(frames, fps=0.0)
+
+
+def test_help_names_each_default_once(capsys):
+    with pytest.raises(SystemExit):
+        evaluate.cli(['--help'])
+    text = ' '.join(capsys.readouterr().out.split())
+    assert '(default: None)' not in text
+    assert text.count('(default: the localizer default)') == 1
+    assert '(default: 30.0)' in text and '(default: cpu)' in text
+
+
+def test_summary_reports_only_measured_iterations_and_modes():
+    """A replay record without a status has no count: it is left out, never a 0."""
+    measured = dict(_record(1.0, 1.0), dense_iterations=3, mode='tracking')
+    unmeasured = dict(_record(math.inf, math.inf, ok=False), dense_iterations=None, mode=None)
+    s = evaluate.summarize([measured, unmeasured])
+    assert s['mean_dense_iterations'] == 3.0 and s['tracked'] == 1
+    s = evaluate.summarize([unmeasured])
+    assert s['mean_dense_iterations'] is None and s['tracked'] is None
+
+
+def test_plots_linear_axes_from_zero_with_threshold_lines(monkeypatch, tmp_path):
+    figures = []
+    monkeypatch.setattr(plots, '_save', lambda fig, path: figures.append(fig) or path)
+    plots.error_cdf([0.5, 3.0, 8.0, math.inf], [0.2, 1.0, 4.0, math.inf], tmp_path / 'c.png')
+    for ax in figures[0].axes:
+        assert ax.get_xscale() == 'linear' and ax.get_xlim()[0] == 0.0
+        lines = sorted(line.get_xdata()[0] for line in ax.get_lines()
+                       if line.get_linestyle() == '--')
+        assert lines == [2.0, 5.0, 10.0]
+    gt = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0.5, 0]])
+    plots.trajectory_top_view(gt, gt + 0.01, tmp_path / 't.png', [True, True, False],
+                              title='map a.liteloc, bag b', errors_cm=[1.0, 2.0, math.inf])
+    fig = figures[1]
+    assert fig._suptitle.get_text() == 'map a.liteloc, bag b'
+    labels = [ax.get_ylabel() for ax in fig.axes]
+    assert 'translation error (cm)' in labels          # the colour bar and the error panel
+    plots._pyplot().close('all')

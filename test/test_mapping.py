@@ -239,3 +239,11 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
     assert calls['conf'].name == 'indoor' and calls['overwrite'] is False
     pipeline.cli(['--dataset', str(tmp_path), '--format', 'cambridge', '--out', 'y.liteloc'])
     assert calls['conf'].name == 'outdoor'
+
+
+def test_unreadable_dataset_is_one_line_and_status_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        pipeline.cli(['--dataset', str(tmp_path / 'missing'), '--out', str(tmp_path / 'm')])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count('\n') == 0 and 'missing' in err and 'Traceback' not in err

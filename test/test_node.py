@@ -331,7 +331,7 @@ def test_e2e_parameters_from_file_and_cli(node_proc):
     assert values[0].integer_value == 2             # params file
     assert values[1].double_value == 2.5            # params file
     assert values[2].integer_value == 256           # -p overrides the file
-    assert values[3].string_value == '/camera/image_raw' and values[4].string_value == 'map'
+    assert values[3].string_value == 'camera/image_raw' and values[4].string_value == 'map'
 
 
 def test_e2e_localizes_test_frames(node_proc):

@@ -138,8 +138,9 @@ def test_non_rigid_base_from_camera_keeps_a_managed_node_alive(scripted):
                                 base_from_camera=[0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.5])
     assert not _transition(harness, 'configure')
     assert 'not a rigid transform' in node._configure_error
+    # not the identity, so camera_mount auto takes it rather than waiting for TF
     assert node.set_parameters([Parameter('base_from_camera',
-                                          value=[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])])[0] \
+                                          value=[0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0])])[0] \
         .successful
     assert _transition(harness, 'configure') and _transition(harness, 'activate')
     harness.wait_matched(10.0)

@@ -27,7 +27,8 @@ from liteloc_ros.geometry import invert_pose, make_pose, pose_to_ros, so3_exp
 from liteloc_ros.localization import LocalizerConfig
 from liteloc_ros.ros.convert import (camera_to_info, make_header, pose_from_msg, pose_to_msg,
                                      rgb_to_image, stamp_to_ns)
-from liteloc_ros.ros.node import LocalizerNode
+from liteloc_ros.ros.node import LocalizerNode, main
+from liteloc_ros.ros.params import PARAMETERS
 from liteloc_ros.ros.transforms import GATE_SIGMAS, matrix_to_transform, transform_to_matrix
 from nav_msgs.msg import Odometry, Path as NavPath
 from node_harness import CAM, DOMAINS, Harness, next_stamp, RGB, ScriptedLocalizer
@@ -302,3 +303,14 @@ def test_map_cloud_path_and_logs_on_rosout(scripted):
     entry = harness.wait_for(lambda: next((m for m in logs if 'a warning' in m.msg), None),
                              10.0, 'a warning on /rosout')
     assert entry.level == Log.WARN
+
+
+def test_help_lists_every_parameter_with_default_and_description(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(['--help'])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    flat = ' '.join(text.split())
+    for spec in PARAMETERS:
+        assert f'{spec.name} ({type(spec.default).__name__}) = {spec.default!r}' in text
+        assert ' '.join(spec.description.split()) in flat

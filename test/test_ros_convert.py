@@ -22,8 +22,9 @@ from liteloc_ros.geometry import make_pose, pose_error, so3_exp
 from liteloc_ros.localization.localizer import LocalizationResult
 from liteloc_ros.ros.convert import (camera_from_info, camera_to_info, compressed_to_rgb,
                                      error_status, image_to_rgb, make_header, ns_to_stamp,
-                                     pose_from_msg, pose_stamped, pose_to_msg, result_to_status,
-                                     rgb_to_compressed, rgb_to_image, stamp_to_ns)
+                                     point_cloud, pose_from_msg, pose_stamped, pose_to_msg,
+                                     result_to_status, rgb_to_compressed, rgb_to_image,
+                                     stamp_to_ns)
 import numpy as np
 import pytest
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
@@ -242,8 +243,10 @@ def test_result_to_status():
              'clustering': 0.1, 'dense_pnp': 0.01, 'total': 0.5}
     ok = LocalizationResult(success=True, reason='', T_cw=_pose(), covariance=np.eye(6),
                             source='dense', sparse_inliers=120, dense_inliers=800,
-                            dense_matches=20000, condensed_matches=1024, times=times)
+                            dense_matches=20000, condensed_matches=1024, times=times,
+                            dense_iterations=3)
     msg = result_to_status(ok, make_header(9, 'cam'), 0.6, 2)
+    assert msg.dense_iterations == 3
     assert msg.status == LocalizationStatus.OK and msg.reason == ''
     assert msg.pose_source == LocalizationStatus.SOURCE_DENSE
     assert (msg.sparse_inliers, msg.dense_inliers, msg.dense_matches,
@@ -299,3 +302,16 @@ def test_compressed_grey_alpha_and_bad_payloads():
             compressed_to_rgb(CompressedImage(format=fmt, data=data))
     with pytest.raises(ValueError, match='codec'):
         rgb_to_compressed(SMOOTH, make_header(0, 'c'), 'webp')
+
+
+def test_point_cloud_fields_and_data():
+    xyz = np.arange(12, dtype=np.float64).reshape(4, 3)
+    msg = point_cloud(xyz, [0.1, 0.2, 0.3, 0.4], make_header(3, 'map'))
+    assert (msg.width, msg.height, msg.point_step, msg.row_step) == (4, 1, 16, 64)
+    assert [(f.name, f.offset) for f in msg.fields] == [('x', 0), ('y', 4), ('z', 8),
+                                                        ('intensity', 12)]
+    data = np.frombuffer(bytes(msg.data), '<f4').reshape(4, 4)
+    np.testing.assert_allclose(data[:, :3], xyz)
+    np.testing.assert_allclose(data[:, 3], [0.1, 0.2, 0.3, 0.4], rtol=1e-6)
+    with pytest.raises(ValueError, match='intensities'):
+        point_cloud(xyz, [0.1], make_header(3, 'map'))

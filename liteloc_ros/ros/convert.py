@@ -375,7 +375,7 @@ def result_to_status(result: 'LocalizationResult', header: Header, latency: floa
         dense_inliers=_clamp_count(result.dense_inliers),
         dense_matches=_clamp_count(result.dense_matches),
         condensed_matches=_clamp_count(result.condensed_matches),
-        dense_iterations=_clamp_count(getattr(result, 'dense_iterations', 0)),
+        dense_iterations=_clamp_count(result.dense_iterations),
         latency=float(latency),
         frames_dropped=_clamp_count(frames_dropped))
     for key, field in TIME_FIELDS.items():
