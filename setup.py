@@ -29,7 +29,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config',
-         sorted(glob('config/*.yaml') + glob('config/*.xml'))),
+         sorted(glob('config/*.yaml') + glob('config/*.xml') + glob('config/*.rviz'))),
     ],
     install_requires=['setuptools'],
     zip_safe=False,

@@ -27,7 +27,8 @@ from liteloc_ros.geometry import invert_pose, make_pose, pose_to_ros, so3_exp
 from liteloc_ros.localization import LocalizerConfig
 from liteloc_ros.ros.convert import (camera_to_info, make_header, pose_from_msg, pose_to_msg,
                                      rgb_to_image, stamp_to_ns)
-from liteloc_ros.ros.node import LocalizerNode, main
+from liteloc_ros.ros.environment import config_path
+from liteloc_ros.ros.node import LocalizerNode, main, NODE_NAME
 from liteloc_ros.ros.params import PARAMETERS
 from liteloc_ros.ros.transforms import GATE_SIGMAS, matrix_to_transform, transform_to_matrix
 from nav_msgs.msg import Odometry, Path as NavPath
@@ -40,6 +41,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from tf2_msgs.msg import TFMessage
 import torch
+import yaml
 
 LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -314,3 +316,18 @@ def test_help_lists_every_parameter_with_default_and_description(capsys):
     for spec in PARAMETERS:
         assert f'{spec.name} ({type(spec.default).__name__}) = {spec.default!r}' in text
         assert ' '.join(spec.description.split()) in flat
+
+
+def test_rviz_config_shows_the_outputs_with_matching_qos():
+    """The shipped RViz view subscribes where the node publishes, the cloud transient local."""
+    rviz = yaml.safe_load(config_path('liteloc.rviz').read_text())['Visualization Manager']
+    displays = {d['Class'].split('/')[-1]: d for d in rviz['Displays']}
+    defaults = {spec.name: spec.default for spec in PARAMETERS}
+    cloud = displays['PointCloud2']['Topic']
+    assert cloud['Value'] == f'/{NODE_NAME}/map_cloud'
+    assert cloud['Durability Policy'] == 'Transient Local'
+    assert displays['PoseWithCovariance']['Topic']['Value'] == '/' + defaults['pose_topic']
+    assert displays['Path']['Topic']['Value'] == f'/{NODE_NAME}/path'
+    assert 'TF' in displays and rviz['Global Options']['Fixed Frame'] == defaults['map_frame']
+    tool = next(t for t in rviz['Tools'] if t['Class'].endswith('SetInitialPose'))
+    assert tool['Topic']['Value'] == '/initialpose'

@@ -133,7 +133,7 @@ def test_data_files_ship_marker_manifest_and_config():
     assert data_files['share/ament_index/resource_index/packages'] == ['resource/liteloc_ros']
     assert (REPO / 'resource' / 'liteloc_ros').is_file()
     assert data_files['share/liteloc_ros'] == ['package.xml']
-    config = sorted(str(p.relative_to(REPO)) for pattern in ('*.yaml', '*.xml')
+    config = sorted(str(p.relative_to(REPO)) for pattern in ('*.yaml', '*.xml', '*.rviz')
                     for p in (REPO / 'config').glob(pattern))
     assert sorted(data_files['share/liteloc_ros/config']) == config
 
