@@ -21,26 +21,34 @@
 #   4. liteloc_ros itself, editable (`pip install -e .`), with its console scripts.
 # Idempotent: every step records a stamp of its inputs and is skipped when they did not change.
 #
-# Usage: scripts/install.sh [--msgs-only] [--force]
-#   --msgs-only  only (re)build the messages into an existing venv (e.g. LITELOC_VENV=/tmp/venv)
-#   --force      redo every step
-# Environment: PYTHON (interpreter for the venv, default python3.11), LITELOC_VENV.
+# Usage: scripts/install.sh [--msgs-only] [--force] [--system-ros]
+#   --msgs-only   only (re)build the messages into an existing venv (e.g. LITELOC_VENV=/tmp/venv)
+#   --force       redo every step
+#   --system-ros  beside an apt ROS 2 Jazzy (Ubuntu 24.04, Python 3.12; source
+#                 /opt/ros/jazzy/setup.bash first): a venv with --system-site-packages, no
+#                 ros-* wheels, the apt numpy, requirements/system-ros.txt; messages built with
+#                 the apt rosidl; bin/activate appends the venv to AMENT_PREFIX_PATH and
+#                 LD_LIBRARY_PATH
+# Environment: PYTHON (interpreter for the venv, default python3.11, python3.12 with
+#   --system-ros), LITELOC_VENV.
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${LITELOC_VENV:-$REPO/.venv}"
-PYTHON="${PYTHON:-python3.11}"
 STAMPS="$VENV/.liteloc-stamps"
 MSGS_ONLY=0
 FORCE=0
+SYSTEM_ROS=0
 for arg in "$@"; do
   case "$arg" in
     --msgs-only) MSGS_ONLY=1 ;;
     --force) FORCE=1 ;;
-    -h|--help) sed -n '16,28p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --system-ros) SYSTEM_ROS=1 ;;
+    -h|--help) sed -n '16,33p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "install.sh: unknown argument '$arg'" >&2; exit 2 ;;
   esac
 done
+if [[ "$SYSTEM_ROS" == 1 ]]; then PYTHON="${PYTHON:-python3.12}"; else PYTHON="${PYTHON:-python3.11}"; fi
 
 log() { echo "[install] $*" >&2; }
 
@@ -53,8 +61,35 @@ inputs_hash() {
   done | sha256sum | cut -d' ' -f1
 }
 
+# The lock without what --system-ros takes from the system: every ros-* wheel and the ROS
+# Python packages (rclpy, rosidl_*, *_msgs, *_interfaces, ...), numpy, OpenCV, colcon, cmake.
+system_ros_constraints() {
+  grep -v -i -E '^(ros[-_]|rclpy=|rcutils=|rmw_|rosidl_|ament_|colcon-|cmake=|catkin-pkg=)' "$1" \
+    | grep -v -i -E '^(empy|lark-parser|setuptools|numpy|opencv-python-headless)==' \
+    | grep -v -i -E '^[a-z_]+_(msgs|srvs|interfaces)=='
+}
+
 stamp_ok() { [[ "$FORCE" == 0 && -f "$STAMPS/$1" && "$(cat "$STAMPS/$1")" == "$2" ]]; }
 stamp_write() { mkdir -p "$STAMPS"; echo "$2" > "$STAMPS/$1"; }
+
+# --- 0. with --system-ros: the apt ROS must be there and sourced ------------------------------
+APT_HINT='sudo apt-get install ros-jazzy-ros-base ros-jazzy-nav-msgs ros-jazzy-std-srvs
+  ros-jazzy-diagnostic-msgs ros-jazzy-lifecycle-msgs ros-jazzy-tf2-msgs
+  ros-jazzy-rosidl-default-generators python3-numpy python3-opencv python3-venv python3-dev
+  cmake build-essential'
+if [[ "$SYSTEM_ROS" == 1 ]]; then
+  if [[ "${ROS_DISTRO:-}" != jazzy ]]; then
+    echo "install.sh: --system-ros needs a sourced ROS 2 Jazzy (ROS_DISTRO is" \
+      "'${ROS_DISTRO:-unset}'): source /opt/ros/jazzy/setup.bash first" >&2
+    exit 1
+  fi
+  command -v "$PYTHON" > /dev/null || { echo "install.sh: $PYTHON not found" >&2; exit 1; }
+  if ! "$PYTHON" -c 'import rclpy, numpy, cv2' 2> /dev/null; then
+    echo "install.sh: $PYTHON cannot import rclpy, numpy and cv2 from the system; install:" >&2
+    echo "  $APT_HINT" >&2
+    exit 1
+  fi
+fi
 
 # --- 1. virtual environment --------------------------------------------------------------------
 if [[ ! -x "$VENV/bin/python" ]]; then
@@ -63,14 +98,64 @@ if [[ ! -x "$VENV/bin/python" ]]; then
     exit 1
   fi
   command -v "$PYTHON" > /dev/null || { echo "install.sh: $PYTHON not found" >&2; exit 1; }
-  log "creating $VENV with $PYTHON"
-  "$PYTHON" -m venv "$VENV"
+  if [[ "$SYSTEM_ROS" == 1 ]]; then
+    log "creating $VENV with $PYTHON --system-site-packages (the apt ROS, numpy and cv2)"
+    "$PYTHON" -m venv --system-site-packages "$VENV"
+    # liteloc_msgs is installed into the venv prefix: ROS finds its type support through
+    # AMENT_PREFIX_PATH and the loader its libraries; appended, so the sourced ROS comes first
+    cat >> "$VENV/bin/activate" <<'ACTIVATE'
+# added by scripts/install.sh --system-ros
+export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:+$AMENT_PREFIX_PATH:}$VIRTUAL_ENV"
+export LD_LIBRARY_PATH="${LD_LIBRARY_PATH:+$LD_LIBRARY_PATH:}$VIRTUAL_ENV/lib"
+ACTIVATE
+  else
+    log "creating $VENV with $PYTHON"
+    "$PYTHON" -m venv "$VENV"
+  fi
 fi
 VPY="$VENV/bin/python"
 PIP=("$VPY" -m pip --disable-pip-version-check)
+if [[ "$SYSTEM_ROS" == 1 ]]; then
+  if ! grep -q '^include-system-site-packages = true' "$VENV/pyvenv.cfg"; then
+    echo "install.sh: $VENV was not made with --system-site-packages; remove it or set" \
+      'LITELOC_VENV to a new path' >&2
+    exit 1
+  fi
+  export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:+$AMENT_PREFIX_PATH:}$VENV"
+  export LD_LIBRARY_PATH="${LD_LIBRARY_PATH:+$LD_LIBRARY_PATH:}$VENV/lib"
+fi
 
 # --- 2. pinned requirements --------------------------------------------------------------------
-if [[ "$MSGS_ONLY" == 0 ]]; then
+# --system-ros: requirements/system-ros.txt, constrained by the lock minus what the system gives
+# (ros-* wheels, the ROS Python packages, numpy, OpenCV, colcon, cmake); numpy must stay apt's.
+if [[ "$MSGS_ONLY" == 0 && "$SYSTEM_ROS" == 1 ]]; then
+  REQ_HASH="$(inputs_hash "$REPO/requirements/system-ros.txt" "$REPO/requirements/lock.txt")"
+  if stamp_ok requirements "$REQ_HASH"; then
+    log 'requirements up to date'
+  else
+    mkdir -p "$VENV/var"
+    CONSTRAINTS="$VENV/var/system-ros-constraints.txt"
+    system_ros_constraints "$REPO/requirements/lock.txt" > "$CONSTRAINTS"
+    WANT_NP="$(sed -n 's/^numpy==//p' "$REPO/requirements/system-ros.txt")"
+    HAVE_NP="$("$VPY" -c 'import numpy; print(numpy.__version__)')"
+    if [[ "$HAVE_NP" != "$WANT_NP" ]]; then
+      echo "install.sh: the system numpy is $HAVE_NP; requirements/system-ros.txt expects" \
+        "$WANT_NP (Ubuntu 24.04's python3-numpy, what the apt ROS is built against)" >&2
+      exit 1
+    fi
+    log 'installing torch==2.13.0 (CPU wheel) alone first'
+    "${PIP[@]}" install -q 'torch==2.13.0' "numpy==$WANT_NP"
+    log 'installing requirements/system-ros.txt'
+    "${PIP[@]}" install -q -r "$REPO/requirements/system-ros.txt" -c "$CONSTRAINTS"
+    if ! "$VPY" -c 'import numpy, sys; sys.exit(numpy.__file__.startswith(sys.argv[1]))' "$VENV"
+    then
+      echo 'install.sh: a numpy got installed into the venv; it must be the apt one' >&2
+      exit 1
+    fi
+    "$VPY" -c 'import rclpy' || { echo 'install.sh: the apt rclpy no longer imports' >&2; exit 1; }
+    stamp_write requirements "$REQ_HASH"
+  fi
+elif [[ "$MSGS_ONLY" == 0 ]]; then
   REQ_HASH="$(inputs_hash "$REPO/requirements/base.txt" "$REPO/requirements/lock.txt")"
   if stamp_ok requirements "$REQ_HASH"; then
     log 'requirements up to date'
@@ -93,7 +178,7 @@ fi
 PY_INC="$("$VPY" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
 NP_INC="$("$VPY" -c 'import numpy; print(numpy.get_include())')"
 if [[ ! -f "$PY_INC/Python.h" ]]; then
-  echo "install.sh: Python.h not found in $PY_INC (on Debian: apt-get install python3.11-dev)" >&2
+  echo "install.sh: Python.h not found in $PY_INC (apt-get install python3-dev for $PYTHON)" >&2
   exit 1
 fi
 "$VPY" - "$VENV/share" "$PY_INC" "$NP_INC" <<'EOF'

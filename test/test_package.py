@@ -177,3 +177,32 @@ def test_colcon_workspace_finds_both_packages_and_installs_localizer(tmp_path):
     localizer = ws / 'install' / 'liteloc_ros' / 'lib' / 'liteloc_ros' / 'localizer'
     assert localizer.is_file() and os.access(localizer, os.X_OK)
     assert (ws / 'install' / 'liteloc_ros' / 'share' / 'liteloc_ros' / 'package.xml').is_file()
+
+
+def test_install_system_ros_needs_a_sourced_jazzy(tmp_path):
+    """--system-ros stops before creating anything when no apt ROS 2 Jazzy is sourced."""
+    env = {k: v for k, v in os.environ.items() if k != 'ROS_DISTRO'}
+    env['LITELOC_VENV'] = str(tmp_path / 'venv')
+    run = subprocess.run(['bash', str(REPO / 'scripts' / 'install.sh'), '--system-ros'],
+                         env=env, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1 and 'source /opt/ros/jazzy/setup.bash' in run.stderr
+    assert not (tmp_path / 'venv').exists()
+
+
+def test_system_ros_constraints_leave_ros_numpy_and_opencv_to_apt():
+    """The lock minus the ROS wheels and packages, numpy, OpenCV; every other pin stays."""
+    script = REPO / 'scripts' / 'install.sh'
+    run = subprocess.run(
+        ['bash', '-c', f'source <(sed -n "/^system_ros_constraints()/,/^}}/p" {script}); '
+         f'system_ros_constraints {REPO / "requirements" / "lock.txt"}'],
+        capture_output=True, text=True, timeout=60, check=True)
+    kept = {line.split('==')[0].lower() for line in run.stdout.splitlines()
+            if '==' in line}
+    for name in ('numpy', 'opencv-python-headless', 'rclpy', 'std_msgs', 'std_srvs',
+                 'rcl_interfaces', 'ros-jazzy-rclpy', 'rosidl_parser', 'colcon-core', 'cmake'):
+        assert name not in kept, name
+    system_ros = [line.split('==')[0].lower() for line in
+                  (REPO / 'requirements' / 'system-ros.txt').read_text().splitlines()
+                  if '==' in line and not line.startswith('#')]
+    assert system_ros[0] == 'numpy' and set(system_ros[1:]) <= kept
+    assert not any(name.startswith('ros') and name != 'rosbags' for name in kept)
