@@ -79,5 +79,8 @@
     # [configure] ~/map_cloud (PointCloud2, transient local) holds at most this many Gaussian
     # centres, intensity = opacity (0: not published).
     map_cloud_points: 50000
+    # [runtime] Most ~/debug_image per second (the query with its inlier matches drawn; made
+    # only while someone subscribes; 0: never).
+    debug_rate: 1.0
     # [start] Period of /diagnostics messages, seconds.
     diagnostics_period_s: 1.0

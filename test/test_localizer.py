@@ -186,6 +186,12 @@ def test_end_to_end_synthetic(synthetic_map):
         assert all(res.times[k] > 0 for k in ('descriptors', 'render', 'dense_pnp', 'total'))
         assert res.mode == 'single_shot' and res.fallback_reason == ''
         assert 1 <= res.dense_iterations <= 4 and res.scene_depth_m > 0
+        # the returned pose's inliers, for a debug view: pixels that their points reproject to
+        assert res.inliers_uv.shape == (res.dense_inliers, 2)
+        assert res.inliers_xyz.shape == (res.dense_inliers, 3)
+        X = res.inliers_xyz @ res.T_cw[:3, :3].T + res.T_cw[:3, 3]
+        uv, _ = res.working_camera.project(X)
+        assert np.median(np.linalg.norm(uv - res.inliers_uv, axis=1)) < 3.0
     t_cm, r_deg = np.median(errors, axis=0)
     print('synthetic errors (cm, deg):', np.round(errors, 3).tolist())
     assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG, errors

@@ -13,8 +13,10 @@
 # limitations under the License.
 
 """
-The node on a Nav2 robot, through real topics: the camera mount and ``odom -> base`` from
-TF (a scripted ``/tf_static`` publisher), ``initialpose``, namespaces, RViz outputs, logs.
+The node on a Nav2 robot, through real topics.
+
+The camera mount and ``odom -> base`` from TF (a scripted ``/tf_static`` publisher),
+``initialpose``, namespaces, the RViz outputs and logs on ``/rosout``.
 """
 
 import logging
@@ -57,7 +59,7 @@ def _tf(parent: str, child: str, T: np.ndarray, stamp: int = 0) -> TransformStam
 
 
 def _send(harness: Harness, stamp: int, frame: str, prefix: str = '') -> None:
-    """CameraInfo then image, with the images' frame_id, on ``<prefix>/camera/...``."""
+    """Send a CameraInfo and an image with the images' frame_id on ``<prefix>/camera/...``."""
     pubs = harness.extra_pubs(prefix)
     pubs['info'].publish(camera_to_info(CAM, make_header(stamp, frame)))
     time.sleep(0.02)
@@ -79,7 +81,7 @@ Harness.extra_pubs = _extra_pubs
 
 @pytest.fixture
 def harness():
-    """A harness whose node tests host their own nodes (namespaces, several nodes)."""
+    """Give a harness that hosts the test's own nodes (namespaces, several nodes)."""
     h = Harness(next(DOMAINS))
     h.extra = {}
     yield h
@@ -328,6 +330,40 @@ def test_rviz_config_shows_the_outputs_with_matching_qos():
     assert cloud['Durability Policy'] == 'Transient Local'
     assert displays['PoseWithCovariance']['Topic']['Value'] == '/' + defaults['pose_topic']
     assert displays['Path']['Topic']['Value'] == f'/{NODE_NAME}/path'
+    assert displays['Image']['Topic']['Value'] == f'/{NODE_NAME}/debug_image'
     assert 'TF' in displays and rviz['Global Options']['Fixed Frame'] == defaults['map_frame']
     tool = next(t for t in rviz['Tools'] if t['Class'].endswith('SetInitialPose'))
     assert tool['Topic']['Value'] == '/initialpose'
+
+
+class InlierStub(ScriptedLocalizer):
+    """A scripted result with one inlier match, at the centre of the working image."""
+
+    def localize(self, image, camera, prior_T_cw=None):
+        result = super().localize(image, camera, prior_T_cw)
+        working = camera.undistorted()
+        X_cam = working.unproject(np.array([[16.5, 12.5]]), depth=np.array([2.0]))
+        result.inliers_uv = np.array([[16.5, 12.5]])
+        result.inliers_xyz = (X_cam - self.T_cw[:3, 3]) @ self.T_cw[:3, :3]     # world point
+        result.working_camera = working
+        return result
+
+
+def test_debug_image_only_while_subscribed(scripted):
+    harness, loc, node = scripted(localizer=InlierStub(), debug_rate=50.0)
+    stamp = next_stamp()
+    harness.send(RGB, CAM, stamp)
+    harness.status_for(stamp, 10.0)
+    assert node.debug_images == 0                        # nobody listens: nothing drawn
+    images = _collect(harness, Image, '/localizer/debug_image', 10)
+    _wait_subscribed(harness, '/localizer/debug_image')
+    stamp = next_stamp()
+    harness.send(RGB, CAM, stamp)
+    image = harness.wait_for(lambda: next(iter(images), None), 10.0, 'a debug image')
+    assert (image.width, image.height, image.header.frame_id) == (32, 24, 'cam')
+    assert stamp_to_ns(image.header.stamp) == stamp
+    rgb = np.frombuffer(bytes(image.data), np.uint8).reshape(24, 32, 3)
+    q, _ = CAM.project(CAM.undistorted().unproject(np.array([[16.5, 12.5]])))
+    col, row = np.round(q[0] - 0.5).astype(int)
+    assert tuple(rgb[row, col]) == (0, 255, 0)           # the inlier's query pixel, in green
+    assert node.debug_images == 1

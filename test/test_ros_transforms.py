@@ -21,7 +21,7 @@ from liteloc_ros.geometry import (interpolate_pose, invert_pose, make_pose, pose
                                   rotation_angle_deg, so3_exp)
 from liteloc_ros.ros.convert import make_header
 from liteloc_ros.ros.params import camera_mount, rigid_from_xyz_quat, StartupError
-from liteloc_ros.ros.transforms import (base_pose, fill_unknown, gate_widening, GATE_SIGMAS,
+from liteloc_ros.ros.transforms import (base_pose, fill_unknown, GATE_SIGMAS, gate_widening,
                                         map_to_odom, matrix_to_transform, odometry_sample,
                                         pose_variances, transform_edges, transform_to_matrix)
 from nav_msgs.msg import Odometry

@@ -111,6 +111,10 @@ class LocalizationResult:
     :param view: the last dense render, for the next frame's :meth:`Localizer.refine` to start
         from; set by :meth:`Localizer.refine` and on request by
         :meth:`Localizer.localize_features`, else None
+    :param inliers_uv: pixels ``[N, 2]`` in ``working_camera`` of the returned pose's PnP
+        inliers (what a debug view draws), None on failure
+    :param inliers_xyz: their world points ``[N, 3]``, None on failure
+    :param working_camera: the undistorted, scaled camera those pixels are in
     """
 
     success: bool
@@ -128,6 +132,9 @@ class LocalizationResult:
     dense_iterations: int = 0
     scene_depth_m: float = 0.0
     view: Optional['DenseView'] = field(default=None, repr=False)
+    inliers_uv: Optional[np.ndarray] = field(default=None, repr=False)
+    inliers_xyz: Optional[np.ndarray] = field(default=None, repr=False)
+    working_camera: Optional[Camera] = field(default=None, repr=False)
 
 
 class _Timer:
@@ -660,12 +667,14 @@ class Localizer:
                               min_sigma_px=self.config.pose_min_sigma_px)
         z = est.inliers_3d @ est.T_cw[2, :3] + est.T_cw[2, 3]
         depth = float(np.median(z)) if z.size else 0.0
+        inliers = {'inliers_uv': est.inliers_2d, 'inliers_xyz': est.inliers_3d,
+                   'working_camera': cam_w}
         if source == 'sparse':
             return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers, 0, 0, 0,
-                                      scene_depth_m=depth)
+                                      scene_depth_m=depth, **inliers)
         return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers,
                                   est.num_inliers, est.num_matches, est.num_pnp,
-                                  scene_depth_m=depth)
+                                  scene_depth_m=depth, **inliers)
 
     def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, cam: Camera, threshold: float,
              min_inliers: int, min_ratio: float) -> PnPResult:

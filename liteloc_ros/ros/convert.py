@@ -425,3 +425,41 @@ def point_cloud(xyz: np.ndarray, intensity: np.ndarray, header: Header) -> Point
     return PointCloud2(header=header, height=1, width=len(xyz), fields=fields,
                        is_bigendian=False, point_step=16, row_step=16 * len(xyz),
                        data=data.tobytes(), is_dense=True)
+
+
+#: Most inlier matches :func:`draw_inliers` draws (a seeded random subset beyond).
+DEBUG_MAX_MATCHES = 2000
+
+
+def draw_inliers(rgb: np.ndarray, camera: Camera, T_cw: np.ndarray, uv: np.ndarray,
+                 xyz: np.ndarray, working_camera: Camera) -> np.ndarray:
+    """
+    Draw a pose's inlier matches on the query image, for a person to judge the match.
+
+    Each inlier's query pixel is a green dot, joined by a red line to where its map point
+    projects at the pose (the residual); both are mapped into the input image, distortion
+    included.
+
+    :param rgb: the input image, RGB ``uint8 [H, W, 3]``.
+    :param camera: its camera.
+    :param T_cw: the pose (world -> camera).
+    :param uv: inlier pixels ``[N, 2]`` in ``working_camera`` (``LocalizationResult``).
+    :param xyz: their world points ``[N, 3]``.
+    :param working_camera: the localizer's undistorted, scaled camera of ``uv``.
+    :return: a new image with the drawing.
+    """
+    out = np.array(rgb, dtype=np.uint8, copy=True)
+    q, ok_q = camera.project(working_camera.unproject(uv))
+    X = np.asarray(xyz, dtype=np.float64).reshape(-1, 3) @ T_cw[:3, :3].T + T_cw[:3, 3]
+    p, ok_p = camera.project(X)
+    sel = np.flatnonzero(ok_q & ok_p & np.all(np.isfinite(q), 1) & np.all(np.isfinite(p), 1))
+    if len(sel) > DEBUG_MAX_MATCHES:
+        sel = np.sort(np.random.default_rng(0).choice(sel, DEBUG_MAX_MATCHES, replace=False))
+    # core pixel centres sit at +0.5, OpenCV's drawing at integers (docs/conventions.md)
+    q = np.clip(np.round(q[sel] - 0.5), -1e4, 1e4).astype(int)
+    p = np.clip(np.round(p[sel] - 0.5), -1e4, 1e4).astype(int)
+    for a, b in zip(q, p):
+        cv2.line(out, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), (255, 0, 0), 1)
+    for a in q:
+        cv2.circle(out, (int(a[0]), int(a[1])), 2, (0, 255, 0), -1)
+    return out

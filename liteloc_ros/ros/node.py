@@ -24,18 +24,27 @@ stays unconfigured and its configure-time parameters (``map`` among them) stay w
 another configure can try again. With ``autostart`` (default) the constructor configures and
 activates, raising :class:`StartupError` when that fails (``main`` exits with status 1).
 
-Topics (names are parameters, :data:`~liteloc_ros.ros.params.PARAMETERS`): images
+Topics (names are parameters, :data:`~liteloc_ros.ros.params.PARAMETERS`, relative to the
+node's namespace; ``/tf``, ``/tf_static`` and ``/diagnostics`` are absolute): images
 (``sensor_msgs/Image``, or ``sensor_msgs/CompressedImage`` on ``<image_topic>/compressed``
 with ``image_transport: compressed``) and ``CameraInfo`` in (sensor-data QoS unless
-``image_qos`` is ``reliable``), an optional prior pose in; ``PoseWithCovarianceStamped`` out
-(RELIABLE + TRANSIENT_LOCAL, depth 1): the camera's optical frame in ``map_frame``, or with
-``base_frame`` set the base's pose (``base_from_camera`` gives the mounting) with the
-covariance carried over to it; ``liteloc_msgs/LocalizationStatus`` for every frame that is
-processed or rejected; ``/diagnostics``. With ``publish_tf``, ``map_frame -> odom_frame`` on
-``/tf``: from ``odom -> base`` at the image stamp, taken from a direct ``odom_frame ->
-base_frame`` transform on ``/tf`` when one is published, else from ``nav_msgs/Odometry`` on
-``odom_topic``; the latest one is republished at ``tf_rate``, stamped now +
-``transform_tolerance``.
+``image_qos`` is ``reliable``), an optional prior pose in (of the camera, or of the base with
+``prior_frame: base``), ``initialpose`` in (RViz's robot pose in ``map_frame``, as AMCL takes
+it: seeds the next frame, widens its prior gate by its covariance, restarts tracking);
+``PoseWithCovarianceStamped`` out (RELIABLE + TRANSIENT_LOCAL, depth 1): the camera's optical
+frame in ``map_frame``, or with ``base_frame`` set the base's pose with the covariance carried
+over to it; the camera mount is ``base_from_camera`` or, with ``camera_mount`` resolving to
+``tf``, the chain ``base_frame -> image frame_id`` from ``/tf_static`` (transient local) and
+``/tf`` at the image stamp (frames wait with ``WAITING_FOR_TRANSFORM`` until it arrives);
+``liteloc_msgs/LocalizationStatus`` for every frame that is processed or rejected;
+``~/map_cloud`` (the map's Gaussian centres, transient local, at activation and after
+``~/load_map``), ``~/path`` (accepted poses), ``~/debug_image`` (inlier matches, only while
+subscribed, at most ``debug_rate``); ``/diagnostics``. With ``publish_tf``,
+``map_frame -> odom_frame`` on ``/tf``: from ``odom -> base`` at the image stamp, the
+``odom_frame -> ... -> base_frame`` chain on ``/tf`` / ``/tf_static`` when there is one, else
+``nav_msgs/Odometry`` on ``odom_topic``; the latest one is republished at ``tf_rate``,
+stamped now + ``transform_tolerance``. While the node lives, the package's Python logging
+goes to its logger (:class:`~liteloc_ros.ros.logs.LogRoute`), so to ``/rosout``.
 
 Services (node-relative): ``~/relocalize`` (``std_srvs/Trigger``: forget the tracking state and
 the prior, the next frame runs the sparse stage) and ``~/load_map``
@@ -54,6 +63,7 @@ the status reason of every frame it affects.
 
 import argparse
 from dataclasses import dataclass
+import math
 from pathlib import Path
 import sys
 import textwrap
@@ -85,8 +95,9 @@ from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 import torch
 
-from .convert import (camera_from_info, compressed_to_rgb, error_status, image_to_rgb,
-                      point_cloud, pose_from_msg, pose_to_msg, result_to_status, stamp_to_ns)
+from .convert import (camera_from_info, compressed_to_rgb, draw_inliers, error_status,
+                      image_to_rgb, point_cloud, pose_from_msg, pose_to_msg, result_to_status,
+                      rgb_to_image, stamp_to_ns)
 from .logs import LogRoute
 from .params import (check_choices, CONFIG_PARAMETERS, localizer_config, PARAMETERS, Settings,
                      settings_from, SPECS, StartupError)
@@ -261,6 +272,8 @@ class LocalizerNode(LifecycleNode):
         self._last_published: Optional[np.ndarray] = None   # T_map_<published frame>
         self._path = NavPath()
         self._mounts_logged: Dict[str, str] = {}
+        self._debug_last = -math.inf      # monotonic time of the last ~/debug_image
+        self.debug_images = 0             # ~/debug_image messages sent
         self._prior_timeout_ns = int(self._params['prior_timeout_s'] * 1e9)
         self._slot = LatestSlot()
         self._stop = threading.Event()
@@ -336,6 +349,7 @@ class LocalizerNode(LifecycleNode):
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         e['cloud_pub'] = self.create_lifecycle_publisher(PointCloud2, '~/map_cloud', latched)
         e['path_pub'] = self.create_lifecycle_publisher(NavPath, '~/path', 10)
+        e['debug_pub'] = self.create_lifecycle_publisher(Image, '~/debug_image', 1)
         e['relocalize_srv'] = self.create_service(Trigger, '~/relocalize', self._on_relocalize)
         e['load_map_srv'] = self.create_service(LoadMap, '~/load_map', self._on_load_map,
                                                 callback_group=self._load_group)
@@ -418,7 +432,7 @@ class LocalizerNode(LifecycleNode):
         self.stop_worker()
 
     def _cleanup(self) -> None:
-        for key in ('pose_pub', 'status_pub', 'tf_pub', 'cloud_pub', 'path_pub'):
+        for key in ('pose_pub', 'status_pub', 'tf_pub', 'cloud_pub', 'path_pub', 'debug_pub'):
             pub = self._entities.pop(key, None)
             if pub is not None:
                 self.destroy_lifecycle_publisher(pub)
@@ -840,6 +854,7 @@ class LocalizerNode(LifecycleNode):
             else:
                 self._entities['pose_pub'].publish(pose_msg)
                 self._publish_path(pose_header, T_out)
+                self._publish_debug(job, result)
                 if s['publish_tf']:
                     notes.append(self._update_map_to_odom(stamp_to_ns(header.stamp), T_out))
         latency = self._latency(header)
@@ -866,6 +881,19 @@ class LocalizerNode(LifecycleNode):
         path.poses.append(pose)
         del path.poses[:-PATH_MAX_POSES]
         self._entities['path_pub'].publish(path)
+
+    def _publish_debug(self, job: _Job, result: Any) -> None:
+        """``~/debug_image`` of an accepted frame, while subscribed, at most ``debug_rate``."""
+        pub, rate = self._entities['debug_pub'], float(self._params['debug_rate'])
+        now = time.monotonic()
+        if (rate <= 0 or now - self._debug_last < 1.0 / rate or pub.get_subscription_count() == 0
+                or getattr(result, 'inliers_uv', None) is None):
+            return
+        self._debug_last = now
+        image = draw_inliers(job.image, job.camera, np.asarray(result.T_cw), result.inliers_uv,
+                             result.inliers_xyz, result.working_camera)
+        pub.publish(rgb_to_image(image, job.header))
+        self.debug_images += 1
 
     def _publish_map_cloud(self) -> None:
         """Publish ``~/map_cloud``: the map's Gaussian centres, intensity = opacity."""

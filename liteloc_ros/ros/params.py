@@ -190,6 +190,10 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
     ParamSpec('map_cloud_points', 50000,
               '~/map_cloud (PointCloud2 of the Gaussian centres, intensity = opacity) holds at '
               'most this many points (0: not published).', value_range=(0, 1 << 30)),
+    ParamSpec('debug_rate', 1.0,
+              'Most ~/debug_image messages per second: the query with its inlier matches '
+              'drawn, made only while someone subscribes (0: never).', when='runtime',
+              value_range=(0.0, 100.0)),
     ParamSpec('diagnostics_period_s', 1.0, 'Period of /diagnostics messages, seconds.',
               when='start', value_range=(0.05, 3600.0)),
 )
