@@ -95,6 +95,7 @@ def test_config_table_maps_node_parameters_onto_the_config():
     cfg = localizer_config(dict(defaults, dense_iterations=2, condense_k=64, prior_mode='never'))
     assert (cfg.dense.iters, cfg.dense.condense.enabled, cfg.dense.condense.k,
             cfg.prior.mode) == (2, True, 64, 'never')
+    assert localizer_config(dict(defaults, tracking_max_gap_s=2.5)).tracking.max_gap_s == 2.5
     off = localizer_config(dict(defaults, condense_k=0), base=cfg)
     assert off.dense.condense.enabled is False and off.dense.condense.k == 64
     with pytest.raises(ValueError, match='dense.condense.k'):
