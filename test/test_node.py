@@ -87,7 +87,7 @@ def test_config_table_maps_node_parameters_onto_the_config():
     """Every row of the table names a node parameter and a config field; defaults agree."""
     defaults = {spec.name: spec.default for spec in PARAMETERS}
     assert {row.param for row in CONFIG_PARAMETERS} == \
-        {'dense_iterations', 'condense_k', 'prior_mode', 'device'}
+        {'dense_iterations', 'condense_k', 'prior_mode', 'device', 'tracking_max_gap_s'}
     for row in CONFIG_PARAMETERS:
         assert row.param in defaults
         get_field(LocalizerConfig(), row.path)        # raises on an unknown path
@@ -95,6 +95,7 @@ def test_config_table_maps_node_parameters_onto_the_config():
     cfg = localizer_config(dict(defaults, dense_iterations=2, condense_k=64, prior_mode='never'))
     assert (cfg.dense.iters, cfg.dense.condense.enabled, cfg.dense.condense.k,
             cfg.prior.mode) == (2, True, 64, 'never')
+    assert localizer_config(dict(defaults, tracking_max_gap_s=2.5)).tracking.max_gap_s == 2.5
     off = localizer_config(dict(defaults, condense_k=0), base=cfg)
     assert off.dense.condense.enabled is False and off.dense.condense.k == 64
     with pytest.raises(ValueError, match='dense.condense.k'):
@@ -331,7 +332,7 @@ def test_e2e_parameters_from_file_and_cli(node_proc):
     assert values[0].integer_value == 2             # params file
     assert values[1].double_value == 2.5            # params file
     assert values[2].integer_value == 256           # -p overrides the file
-    assert values[3].string_value == '/camera/image_raw' and values[4].string_value == 'map'
+    assert values[3].string_value == 'camera/image_raw' and values[4].string_value == 'map'
 
 
 def test_e2e_localizes_test_frames(node_proc):

@@ -32,7 +32,7 @@ import cv2
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
 import numpy as np
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from ..camera import Camera
@@ -243,6 +243,7 @@ def result_to_status(result: 'LocalizationResult', header: Header, latency: floa
         dense_inliers=_clamp_count(result.dense_inliers),
         dense_matches=_clamp_count(result.dense_matches),
         condensed_matches=_clamp_count(result.condensed_matches),
+        dense_iterations=_clamp_count(result.dense_iterations),
         latency=float(latency),
         frames_dropped=_clamp_count(frames_dropped))
     for key, field in TIME_FIELDS.items():
@@ -270,3 +271,63 @@ def error_status(header: Header, status: int, reason: str, latency: float,
 def make_header(stamp_ns: int, frame_id: str) -> Header:
     """``std_msgs/Header`` of a nanosecond stamp and a frame."""
     return Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
+
+
+def point_cloud(xyz: np.ndarray, intensity: np.ndarray, header: Header) -> PointCloud2:
+    """
+    ``PointCloud2`` of points with an intensity, as RViz's PointCloud2 display reads it.
+
+    :param xyz: positions ``[N, 3]`` (in ``header.frame_id``).
+    :param intensity: one value per point ``[N]``.
+    :param header: stamp and frame.
+    :return: an unordered (``height = 1``), dense cloud of ``float32`` fields x, y, z,
+        intensity, little-endian.
+    """
+    xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
+    intensity = np.asarray(intensity, dtype=np.float32).reshape(-1)
+    if len(intensity) != len(xyz):
+        raise ValueError(f'{len(xyz)} points but {len(intensity)} intensities')
+    data = np.ascontiguousarray(np.concatenate([xyz, intensity[:, None]], axis=1), '<f4')
+    fields = [PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+              for i, name in enumerate(('x', 'y', 'z', 'intensity'))]
+    return PointCloud2(header=header, height=1, width=len(xyz), fields=fields,
+                       is_bigendian=False, point_step=16, row_step=16 * len(xyz),
+                       data=data.tobytes(), is_dense=True)
+
+
+#: Most inlier matches :func:`draw_inliers` draws (a seeded random subset beyond).
+DEBUG_MAX_MATCHES = 2000
+
+
+def draw_inliers(rgb: np.ndarray, camera: Camera, T_cw: np.ndarray, uv: np.ndarray,
+                 xyz: np.ndarray, working_camera: Camera) -> np.ndarray:
+    """
+    Draw a pose's inlier matches on the query image, for a person to judge the match.
+
+    Each inlier's query pixel is a green dot, joined by a red line to where its map point
+    projects at the pose (the residual); both are mapped into the input image, distortion
+    included.
+
+    :param rgb: the input image, RGB ``uint8 [H, W, 3]``.
+    :param camera: its camera.
+    :param T_cw: the pose (world -> camera).
+    :param uv: inlier pixels ``[N, 2]`` in ``working_camera`` (``LocalizationResult``).
+    :param xyz: their world points ``[N, 3]``.
+    :param working_camera: the localizer's undistorted, scaled camera of ``uv``.
+    :return: a new image with the drawing.
+    """
+    out = np.array(rgb, dtype=np.uint8, copy=True)
+    q, ok_q = camera.project(working_camera.unproject(uv))
+    X = np.asarray(xyz, dtype=np.float64).reshape(-1, 3) @ T_cw[:3, :3].T + T_cw[:3, 3]
+    p, ok_p = camera.project(X)
+    sel = np.flatnonzero(ok_q & ok_p & np.all(np.isfinite(q), 1) & np.all(np.isfinite(p), 1))
+    if len(sel) > DEBUG_MAX_MATCHES:
+        sel = np.sort(np.random.default_rng(0).choice(sel, DEBUG_MAX_MATCHES, replace=False))
+    # core pixel centres sit at +0.5, OpenCV's drawing at integers (docs/conventions.md)
+    q = np.clip(np.round(q[sel] - 0.5), -1e4, 1e4).astype(int)
+    p = np.clip(np.round(p[sel] - 0.5), -1e4, 1e4).astype(int)
+    for a, b in zip(q, p):
+        cv2.line(out, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), (255, 0, 0), 1)
+    for a in q:
+        cv2.circle(out, (int(a[0]), int(a[1])), 2, (0, 255, 0), -1)
+    return out
