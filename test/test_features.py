@@ -15,8 +15,10 @@
 """Tests of the dense descriptor extractor (XFeat and SuperPoint backbones)."""
 
 import cv2
-from liteloc_ros.networks.features import (_xfeat_default_weights, DescriptorExtractor,
-                                           SuperPointNet)
+from liteloc_ros import cpu
+from liteloc_ros.networks.features import (_xfeat_default_weights, channel_mean,
+                                           DescriptorExtractor, SuperPointNet,
+                                           xfeat_descriptors)
 import numpy as np
 import pytest
 import torch
@@ -104,6 +106,41 @@ def test_shifted_crop_descriptors_match(xfeat):
     other = xfeat(_texture(384, 512, seed=3))
     assert (other.reshape(d, -1).T @ a.reshape(d, -1)).max(1).values.mean() < \
         sim.max(1).values.mean() - 0.1
+
+
+def test_descriptor_branch_equals_the_full_network(xfeat):
+    x, _ = xfeat._prepare(_texture(256, 320, seed=5))
+    with torch.inference_mode():
+        assert torch.equal(xfeat_descriptors(xfeat.net, x), xfeat.net(x)[0])
+
+
+def test_channel_mean_equals_numpy_mean():
+    img = np.random.default_rng(6).integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    want = img.astype(np.float32).mean(axis=2)
+    got = channel_mean(img)
+    assert got.dtype == np.float32 and np.array_equal(got, want)
+
+
+def test_bf16_descriptors_against_float32(xfeat):
+    img = _texture(384, 512, seed=7)
+    fast = DescriptorExtractor('xfeat', long_side=512, precision='bf16')
+    a = xfeat(img).reshape(64, -1)
+    b = fast(img).reshape(64, -1)
+    cos = (a * b).sum(0)
+    # tolerance: cosine >= 0.99 everywhere, >= 0.999 on average; every cell still finds
+    # its own float32 descriptor first
+    assert cos.min() >= 0.99 and cos.mean() >= 0.999
+    assert torch.equal((b.T @ a).argmax(1), torch.arange(a.shape[1]))
+    torch.testing.assert_close(b.norm(dim=0), torch.ones(b.shape[1]))
+
+
+def test_precision_defaults_float32_for_mapping_and_auto_follows_the_cpu():
+    assert DescriptorExtractor('xfeat', long_side=64).bf16 is False
+    auto = DescriptorExtractor.from_info(
+        {'name': 'xfeat', 'dim': 64, 'stride': 8, 'long_side': 64}, precision='auto')
+    assert auto.bf16 is cpu.use_bf16('auto')
+    with pytest.raises(ValueError, match='precision'):
+        DescriptorExtractor('xfeat', long_side=64, precision='fp16')
 
 
 def test_from_info_roundtrip(xfeat):

@@ -84,16 +84,44 @@ def test_coarse_match_recovers_known_shift(dy, dx):
     assert len(coarse_match(q, r, valid, min_confidence=1.01)) == 0
 
 
+def _pairs(m):
+    return dict(zip(zip(m.query_idx.tolist(), m.rendered_idx.tolist()), m.confidence.tolist()))
+
+
 def test_coarse_match_dual_softmax_against_dense_reference():
     q = _random_map(10, 12, seed=4, smooth=1)
     r = _random_map(10, 12, seed=5, smooth=1)
-    m = coarse_match(q, r, temperature=0.1)
+    m = coarse_match(q, r, temperature=0.1, precision='fp32')
     s = q.reshape(-1, q.shape[-1]) @ r.reshape(-1, r.shape[-1]).T / 0.1
     p = s.softmax(0) * s.softmax(1)
     mask = (p == p.max(1, keepdim=True)[0]) & (p == p.max(0, keepdim=True)[0])
     i, j = torch.nonzero(mask, as_tuple=True)
     assert torch.equal(m.query_idx, i) and torch.equal(m.rendered_idx, j)
     assert torch.allclose(m.confidence, p[i, j], rtol=1e-4)
+
+
+def assert_bf16_coarse_close(ref, fast):
+    """Assert the bf16 tolerance of coarse_match: >= 95 % shared pairs, confidences within 3 %."""
+    a, b = _pairs(ref), _pairs(fast)
+    shared = set(a) & set(b)
+    assert len(shared) >= 0.95 * len(set(a) | set(b))
+    assert all(abs(a[k] - b[k]) <= 0.03 * a[k] for k in shared)
+    # each rendered cell is matched at most once, as in float32
+    assert len({k[1] for k in b}) == len(b)
+
+
+@pytest.mark.parametrize('seed,shift', [(4, (0, 0)), (13, (2, -3)), (14, (-1, 4))])
+def test_coarse_match_bf16_path_against_float32(seed, shift):
+    q = _random_map(30, 40, d=64, seed=seed, smooth=1)
+    r = F.normalize(_shift(q, *shift) + 0.5 * _random_map(30, 40, d=64, seed=seed + 1),
+                    dim=-1)
+    valid = torch.rand(30, 40, generator=torch.Generator().manual_seed(seed)) > 0.2
+    ref = coarse_match(q, r, valid, precision='fp32')
+    fast = coarse_match(q, r, valid, precision='bf16')
+    assert len(ref) > 300
+    assert_bf16_coarse_close(ref, fast)
+    floor = coarse_match(q, r, valid, min_confidence=0.05, precision='bf16')
+    assert len(floor) > 0 and torch.all(floor.confidence >= 0.05)
 
 
 def test_fine_match_known_subcell_shift():
@@ -245,6 +273,24 @@ def test_sparse_match_mutual_drops_pairs_a_landmark_prefers_elsewhere():
     assert mutual.landmark_idx.tolist() == [0, 1, 2, 3, 4]
     with pytest.raises(ValueError, match='candidates'):
         sparse_match(query, land, candidates=0)
+
+
+@pytest.mark.parametrize('kw', [{}, {'candidates': 3}, {'ratio': 0.9}, {'mutual': True}])
+def test_sparse_match_bf16_path_against_float32(kw):
+    g = torch.Generator().manual_seed(5)
+    land = F.normalize(torch.randn(3000, 64, generator=g), dim=1)
+    query = F.normalize(land[torch.randint(0, 3000, (400,), generator=g)]
+                        + 0.6 * torch.randn(400, 64, generator=g) / 8, dim=1)
+    ref = sparse_match(query, land, 0.1, precision='fp32', **kw)
+    fast = sparse_match(query, land, 0.1, precision='bf16', **kw)
+    a = dict(zip(zip(ref.query_idx.tolist(), ref.landmark_idx.tolist()),
+                 ref.similarity.tolist()))
+    b = dict(zip(zip(fast.query_idx.tolist(), fast.landmark_idx.tolist()),
+                 fast.similarity.tolist()))
+    shared = set(a) & set(b)
+    # the float32 re-scoring gives float32 similarities and, here, the same ranking
+    assert len(shared) >= (0.97 if kw.get('mutual') else 1.0) * len(set(a) | set(b))
+    assert all(abs(a[k] - b[k]) < 1e-5 for k in shared)
 
 
 def test_sparse_match_blocks_do_not_change_the_matches():

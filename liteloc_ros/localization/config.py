@@ -38,6 +38,7 @@ from typing import Any, Callable, ClassVar, Dict, Iterable, Mapping, Optional
 import numpy as np
 
 from .condense import BACKENDS as CONDENSE_BACKENDS
+from ..cpu import PRECISIONS
 
 PRIOR_MODES = ('auto', 'always', 'never')
 MOTION_MODELS = ('constant_velocity', 'static')
@@ -414,6 +415,9 @@ class LocalizerConfig:
     :param device: torch device of the map, the networks and the renderer ('cpu' or 'cuda')
     :param descriptor_weights: weights file of the descriptor network (needed for SuperPoint)
     :param render_backend: renderer backend (:func:`liteloc_ros.gaussians.rendering.render`)
+    :param precision: of the descriptor network and of the sparse and all-vs-all coarse
+        matching products: ``'auto'`` (bfloat16 where the CPU has it in hardware,
+        :func:`liteloc_ros.cpu.use_bf16`, else float32), ``'fp32'`` or ``'bf16'``
     :param sparse: sparse stage
     :param dense: dense refinement
     :param prior: use of a prior pose
@@ -431,6 +435,7 @@ class LocalizerConfig:
     device: str = 'cpu'
     descriptor_weights: Optional[str] = None
     render_backend: str = 'auto'
+    precision: str = 'auto'
     sparse: SparseConf = field(default_factory=SparseConf)
     dense: DenseConf = field(default_factory=DenseConf)
     prior: PriorConf = field(default_factory=PriorConf)
@@ -443,6 +448,8 @@ class LocalizerConfig:
         _check_types(self, {'sparse': SparseConf, 'dense': DenseConf, 'prior': PriorConf,
                             'pnp': PnPConf, 'tracking': TrackingConf})
         _check_positive(self, ('pose_min_sigma_px',))
+        if self.precision not in PRECISIONS:
+            raise ValueError(f'precision must be one of {PRECISIONS}, got {self.precision!r}')
 
 
 def with_overrides(conf: Any, overrides: Mapping[str, Any]) -> Any:

@@ -414,7 +414,8 @@ class Localizer:
         if not isinstance(backbone, dict):
             raise ValueError('map meta lacks the backbone info {name, dim, stride, long_side}')
         self.extractor = DescriptorExtractor.from_info(
-            backbone, weights=self.config.descriptor_weights, device=self.device)
+            backbone, weights=self.config.descriptor_weights, device=self.device,
+            precision=self.config.precision)
         if self.extractor.dim != self.field.dim:
             raise ValueError(f'map features are {self.field.dim}-D but the backbone gives '
                              f'{self.extractor.dim}-D descriptors')

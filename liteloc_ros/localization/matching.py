@@ -38,6 +38,7 @@ from torch import Tensor
 import torch.nn.functional as F
 
 from ..camera import Camera
+from ..cpu import use_bf16
 from ..geometry import invert_pose
 
 try:
@@ -105,11 +106,21 @@ def _check_map(name: str, x: Tensor) -> None:
         raise ValueError(f'{name} must be a channel-last map [H, W, D], got {tuple(x.shape)}')
 
 
+#: Extra candidates per keypoint that the bf16 path of :func:`sparse_match` re-scores in fp32.
+BF16_RESCORED = 3
+
+
 def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: float = 0.0,
                  ratio: float = 1.0, chunk: int = 256, candidates: int = 1,
-                 mutual: bool = False) -> SparseMatches:
+                 mutual: bool = False, precision: str = 'auto') -> SparseMatches:
     """
     Cosine top-``candidates`` landmarks for every query descriptor.
+
+    The bf16 path (:func:`liteloc_ros.cpu.use_bf16`) ranks the landmarks with a bfloat16
+    product, then re-scores each keypoint's best ``k +`` :data:`BF16_RESCORED` in float32: the
+    similarities returned are float32 ones and the ranking differs from float32's only where
+    a landmark outside that shortlist comes within bf16 round-off (about 0.004) of it; the
+    mutual check uses the bf16 column maxima.
 
     :param query_desc: L2-normalised query descriptors [K, D]
     :param landmark_desc: L2-normalised landmark descriptors [L, D]
@@ -122,6 +133,7 @@ def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: floa
         views the right landmark is often the second or third most similar one
     :param mutual: keep a pair only when the keypoint is also the landmark's most similar
         keypoint
+    :param precision: ``'auto'``, ``'fp32'`` or ``'bf16'`` (:func:`liteloc_ros.cpu.use_bf16`)
     :return: the matches, by query index, then by rank
     """
     if query_desc.dim() != 2 or landmark_desc.dim() != 2 or \
@@ -134,23 +146,36 @@ def sparse_match(query_desc: Tensor, landmark_desc: Tensor, min_similarity: floa
     if query_desc.shape[0] == 0 or landmark_desc.shape[0] == 0:
         return SparseMatches(empty, empty, torch.zeros(0, device=query_desc.device))
     k = min(max(candidates, 2 if ratio < 1.0 else 1), landmark_desc.shape[0])
+    bf16 = use_bf16(precision, query_desc.device)
     lt = landmark_desc.T.contiguous()
+    if bf16:
+        lt_b, q_b = lt.bfloat16(), query_desc.bfloat16()
+        shortlist = min(k + BF16_RESCORED, landmark_desc.shape[0])
     tops, idxs = [], []
     if mutual:      # each landmark's most similar keypoint, kept across the blocks
         col_best = torch.full((landmark_desc.shape[0],), -2.0, device=query_desc.device)
         col_arg = torch.zeros(landmark_desc.shape[0], dtype=torch.long, device=query_desc.device)
     for a in range(0, query_desc.shape[0], chunk):
-        sim = query_desc[a:a + chunk] @ lt
-        if k == 1:
-            best, arg = sim.max(dim=1)
-            tops.append(best[:, None])
-            idxs.append(arg[:, None])
-        else:
-            t, i = torch.topk(sim, k, dim=1)
+        if bf16:
+            sim = q_b[a:a + chunk] @ lt_b
+            i = torch.topk(sim, shortlist, dim=1).indices
+            exact = torch.einsum('cd,ckd->ck', query_desc[a:a + chunk], landmark_desc[i])
+            t, order = torch.topk(exact, k, dim=1)
             tops.append(t)
-            idxs.append(i)
+            idxs.append(i.gather(1, order))
+        else:
+            sim = query_desc[a:a + chunk] @ lt
+            if k == 1:
+                best, arg = sim.max(dim=1)
+                tops.append(best[:, None])
+                idxs.append(arg[:, None])
+            else:
+                t, i = torch.topk(sim, k, dim=1)
+                tops.append(t)
+                idxs.append(i)
         if mutual:
             cb, ca = sim.max(dim=0)
+            cb = cb.float()
             better = cb > col_best
             col_best = torch.where(better, cb, col_best)
             col_arg = torch.where(better, ca + a, col_arg)
@@ -189,7 +214,7 @@ def sample_descriptors(desc: Tensor, uv: Tensor, stride: float) -> Tensor:
 
 def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tensor] = None,
                  temperature: float = 0.1, min_confidence: float = 0.0,
-                 chunk: int = 128) -> CoarseMatches:
+                 chunk: int = 128, precision: str = 'auto') -> CoarseMatches:
     """
     Dual-softmax mutual-nearest-neighbour matching of two coarse feature grids.
 
@@ -205,6 +230,15 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     matrix is memory-bound (writing and reading it cost more than the second product;
     measurements in ``docs/decisions/localization.md``).
 
+    The bf16 path (:func:`liteloc_ros.cpu.use_bf16`) computes both products in bfloat16 with
+    float32 accumulation (torch returns them rounded to bf16): the first one as
+    ``S / T - 1 / T``, so that the largest scores, which dominate the sums, are the ones
+    rounded most finely; the log terms enter the second one split into two bfloat16 parts;
+    exponentials and sums are float32, and the confidences of the matches are recomputed in
+    float32 (ties that the rounding creates at a column's maximum go to the larger one). The
+    matches differ from float32's only at near-ties (tolerance, tested: >= 95 % shared pairs,
+    confidences within 3 %).
+
     :param query: query feature grid [h, w, D]
     :param rendered: rendered feature grid of the same size [h, w, D]
     :param rendered_valid: rendered cells that may be matched (e.g. alpha above a floor) [h, w]
@@ -212,6 +246,7 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
         ``exp(S / T)`` stays finite in float32)
     :param min_confidence: pairs with ``P`` below this are dropped
     :param chunk: query rows per block
+    :param precision: ``'auto'``, ``'fp32'`` or ``'bf16'`` (:func:`liteloc_ros.cpu.use_bf16`)
     :return: the mutual nearest neighbours, by increasing query index
     """
     _check_map('query', query)
@@ -232,26 +267,50 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
         return CoarseMatches(empty, empty, torch.zeros(0, device=q.device))
     r = r_all[cols].T.contiguous()                             # [D, Nr]
     nq, nr = q.shape[0], r.shape[1]
+    bf16 = use_bf16(precision, q.device)
     blk_buf = q.new_empty(min(chunk, nq), nr)
+    # bf16 path: the products give S / T - 1 / T <= 0 (an extra dimension), where bf16's
+    # rounding is finest for the largest scores, the ones that dominate the sums
+    shift = 1.0 / temperature if bf16 else 0.0
+    if bf16:
+        blk_b = blk_buf.bfloat16()
+        q_b = torch.cat([q, q.new_full((nq, 1), -shift)], 1).bfloat16()
+        r_b = torch.cat([r, r.new_ones(1, nr)], 0).bfloat16()
     z_row = q.new_empty(nq)
     z_col = q.new_zeros(nr)
     for a in range(0, nq, chunk):
         blk = blk_buf[:min(chunk, nq - a)]
-        torch.mm(q[a:a + chunk], r, out=blk)                   # S / T
+        if bf16:
+            torch.mm(q_b[a:a + chunk], r_b, out=blk_b[:blk.shape[0]])
+            blk.copy_(blk_b[:blk.shape[0]])
+        else:
+            torch.mm(q[a:a + chunk], r, out=blk)               # S / T
         blk.exp_()
         z_row[a:a + chunk] = blk.sum(1)
         z_col += blk.sum(0)
-    half_lr = 0.5 * torch.log(z_row)                           # [Nq]
-    half_lc = 0.5 * torch.log(z_col)                           # [Nr]
+    half_lr = 0.5 * (torch.log(z_row) + shift)                 # [Nq]
+    half_lc = 0.5 * (torch.log(z_col) + shift)                 # [Nr]
     # The second product, with the two log terms folded in as extra dimensions, is
     # B = S/T - lr/2 - lc/2 = log(P) / 2: its row argmax and column max are the MNN test.
-    qa = torch.cat([q, -half_lr[:, None], q.new_ones(nq, 1)], 1)
-    ra = torch.cat([r, r.new_ones(1, nr), -half_lc[None]], 0).contiguous()
+    if bf16:        # each log term as a bf16 pair hi + lo
+        lr_hi, lc_hi = half_lr.bfloat16().float(), half_lc.bfloat16().float()
+        lr_terms = torch.stack([lr_hi, half_lr - lr_hi], 1)
+        lc_terms = torch.stack([lc_hi, half_lc - lc_hi], 0)
+    else:
+        lr_terms, lc_terms = half_lr[:, None], half_lc[None]
+    qa = torch.cat([q, -lr_terms, q.new_ones(nq, lc_terms.shape[0])], 1)
+    ra = torch.cat([r, r.new_ones(lr_terms.shape[1], nr), -lc_terms], 0).contiguous()
+    if bf16:
+        qa, ra = qa.bfloat16(), ra.bfloat16()
     col_max = torch.full_like(half_lc, -float('inf'))
     best_col, best_val = [], []
     for a in range(0, nq, chunk):
         blk = blk_buf[:min(chunk, nq - a)]
-        torch.mm(qa[a:a + chunk], ra, out=blk)
+        if bf16:
+            torch.mm(qa[a:a + chunk], ra, out=blk_b[:blk.shape[0]])
+            blk.copy_(blk_b[:blk.shape[0]])
+        else:
+            torch.mm(qa[a:a + chunk], ra, out=blk)
         val, idx = torch.max(blk, dim=1)                       # best column of each row
         best_col.append(idx)
         best_val.append(val)
@@ -261,7 +320,15 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     mutual = best_val >= col_max[best_col]
     qi = torch.nonzero(mutual, as_tuple=False).reshape(-1)
     cj = best_col[qi]
-    conf = torch.exp(2.0 * best_val[qi])
+    if bf16:        # log P = 2 S / T - log Z_r - log Z_c, in float32
+        s = torch.einsum('md,dm->m', q[qi], r[:, cj])
+        conf = torch.exp(2.0 * (s - half_lr[qi] - half_lc[cj]))
+        # bf16 rounding ties rows at a column's maximum: the float32 confidence decides
+        top = torch.full_like(half_lc, -1.0).scatter_reduce(0, cj, conf, 'amax')
+        one = conf >= top[cj]
+        qi, cj, conf = qi[one], cj[one], conf[one]
+    else:
+        conf = torch.exp(2.0 * best_val[qi])
     keep = conf >= min_confidence
     return CoarseMatches(qi[keep], cols[cj[keep]], conf[keep])
 
