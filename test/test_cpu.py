@@ -22,6 +22,7 @@ import sys
 
 from liteloc_ros import cpu, PORTABLE_ENV
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -92,3 +93,49 @@ def test_flags_are_read_on_x86_and_arm(tmp_path):
     assert cpu._read_flags(str(x86)) == {'fpu', 'avx2', 'avx512_bf16'}
     assert cpu._read_flags(str(arm)) == {'fp', 'asimd', 'bf16'}
     assert cpu._read_flags(str(tmp_path / 'missing')) == frozenset()
+
+
+PATHS_SCRIPT = '''
+import json, sys
+import torch
+import torch.nn.functional as F
+from liteloc_ros.cpu import cpu_info
+from liteloc_ros.localization.matching import coarse_match, sparse_match
+from liteloc_ros.networks.features import DescriptorExtractor
+g = torch.Generator().manual_seed(0)
+grid = F.normalize(F.avg_pool2d(torch.randn(1, 64, 30, 40, generator=g), 3, 1, 1)[0], dim=0)
+q = grid.permute(1, 2, 0).contiguous()
+r = F.normalize(torch.roll(q, (1, 2), (0, 1)) + 0.4 * F.normalize(
+    torch.randn(30, 40, 64, generator=g), dim=-1), dim=-1)
+land = F.normalize(torch.randn(2000, 64, generator=g), dim=1)
+kp = F.normalize(land[:300] + 0.05 * torch.randn(300, 64, generator=g), dim=1)
+img = (torch.rand(96, 128, 3, generator=g) * 255).to(torch.uint8).numpy()
+c = coarse_match(q, r)
+s = sparse_match(kp, land)
+d = DescriptorExtractor('xfeat', long_side=128, precision='auto')(img)
+json.dump({'bf16': cpu_info().bf16, 'coarse': [c.query_idx.tolist(), c.rendered_idx.tolist(),
+           c.confidence.tolist()], 'sparse': s.landmark_idx.tolist(),
+           'desc': d.reshape(-1).tolist()}, open(sys.argv[1], 'w'))
+'''
+
+
+def test_fast_and_portable_paths_agree(tmp_path):
+    outs = {}
+    for isa in ('native', 'avx2'):
+        path = tmp_path / f'{isa}.json'
+        run = run_python(['-c', PATHS_SCRIPT, str(path)], LITELOC_CPU_ISA=isa)
+        assert run.returncode == 0, run.stderr
+        outs[isa] = json.loads(path.read_text())
+    fast, portable = outs['native'], outs['avx2']
+    assert portable['bf16'] is False
+    # the bf16 tolerances of test_matching and test_features; float32 on both sides agrees
+    # to round-off (AVX-512 and AVX2 kernels sum in different orders)
+    a = dict(zip(zip(*portable['coarse'][:2]), portable['coarse'][2]))
+    b = dict(zip(zip(*fast['coarse'][:2]), fast['coarse'][2]))
+    shared = set(a) & set(b)
+    assert len(a) > 300 and len(shared) >= 0.95 * len(set(a) | set(b))
+    assert all(abs(a[k] - b[k]) <= 0.03 * a[k] for k in shared)
+    assert fast['sparse'] == portable['sparse']
+    da = torch.tensor(portable['desc']).reshape(64, -1)
+    db = torch.tensor(fast['desc']).reshape(64, -1)
+    assert (da * db).sum(0).min() >= 0.99
