@@ -37,36 +37,27 @@ def local_scores(q, r, valid, h, w, radius, temperature, s):  # pragma: no cover
 
     Offsets are ordered ``(dy, dx)`` row-major, ``dy, dx`` in ``[-radius, radius]``. The scores
     are stored offset-major so that every pass of :func:`local_mnn` reads them sequentially.
-    The grids are channel-major, so each channel adds to a whole grid row of candidates at
-    once (vector code across the row, no horizontal sum per score).
 
-    :param q: query grid ``[D, h w]`` float32; :param r: rendered grid ``[D, h w]``;
+    :param q: query grid ``[h w, D]`` float32; :param r: rendered grid ``[h w, D]``;
     :param valid: rendered cells that may be matched ``[h w]``; :param s: output ``[K, h w]``
     """
     n = 2 * radius + 1
-    d = q.shape[0]
-    inv_t = np.float32(1.0) / temperature
+    d = q.shape[1]
     for i in numba.prange(h):
-        acc = np.empty(w, dtype=np.float32)
         for k in range(n * n):
             dy, dx = k // n - radius, k % n - radius
             a = i + dy
-            row = s[k, i * w:(i + 1) * w]
-            if a < 0 or a >= h:
-                row[:] = _NINF
-                continue
-            j0, j1 = max(0, -dx), min(w, w - dx)     # query columns whose candidate exists
-            acc[:] = 0.0
-            qo, ro = i * w, a * w + dx
-            for c in range(d):
-                for j in range(j0, j1):
-                    acc[j] += q[c, qo + j] * r[c, ro + j]
             for j in range(w):
                 b = j + dx
-                if j < j0 or j >= j1 or not valid[a * w + b]:
-                    row[j] = _NINF
-                else:
-                    row[j] = acc[j] * inv_t
+                qi = i * w + j
+                if a < 0 or a >= h or b < 0 or b >= w or not valid[a * w + b]:
+                    s[k, qi] = _NINF
+                    continue
+                rj = a * w + b
+                acc = np.float32(0.0)
+                for c in range(d):
+                    acc += q[qi, c] * r[rj, c]
+                s[k, qi] = acc / temperature
 
 
 @numba.njit(parallel=True, cache=True)
@@ -226,109 +217,85 @@ def fine_windows(qf, rf, rvalid, q_cells, r_cells, w, s, border, inv_t, min_conf
     n = s + 2 * border
     ss = s * s
     d = qf.shape[1]
-    core = np.empty(ss, dtype=np.int64)
-    for b in range(ss):
-        core[b] = (b // s + border) * n + b % s + border
-    nm = q_cells.shape[0]
-    # matches in 64 contiguous chunks (load balance for up to ~16 threads), each with its own
-    # buffers: no allocation per match
-    n_chunks = min(nm, 64)
-    for chunk in numba.prange(n_chunks):
+    for m in numba.prange(q_cells.shape[0]):
+        qi0, qj0 = (q_cells[m] // w) * s, (q_cells[m] % w) * s
+        ri0, rj0 = (r_cells[m] // w) * s - border, (r_cells[m] % w) * s - border
         qpix = np.empty(ss, dtype=np.int64)
+        for a in range(ss):
+            qpix[a] = (qi0 + a // s) * big_w + qj0 + a % s
         rext = np.empty(n * n, dtype=np.int64)
+        for e in range(n * n):
+            y = min(max(ri0 + e // n, 0), big_h - 1)
+            x = min(max(rj0 + e % n, 0), big_w - 1)
+            rext[e] = y * big_w + x
         sim = np.empty((ss, n * n), dtype=np.float32)
+        for a in range(ss):
+            for e in range(n * n):
+                acc = np.float32(0.0)
+                for c in range(d):
+                    acc += qf[qpix[a], c] * rf[rext[e], c]
+                sim[a, e] = acc
+        core = np.empty(ss, dtype=np.int64)
+        for b in range(ss):
+            core[b] = (b // s + border) * n + b % s + border
+        # corr[a, b] = sim[a, core[b]] / T, -inf at invalid rendered pixels
         corr = np.empty((ss, ss))
         ok = np.empty(ss, dtype=np.bool_)
-        row_mx = np.empty(ss)
-        col_mx = np.empty(ss)
-        row_z = np.empty(ss)
-        col_z = np.empty(ss)
-        p = np.empty((ss, ss))
-        best_r = np.empty(ss, dtype=np.int64)
-        for m in range(chunk * nm // n_chunks, (chunk + 1) * nm // n_chunks):
-            _fine_window(qf, rf, rvalid, q_cells[m], r_cells[m], w, s, border, inv_t,
-                         min_conf, subpixel, big_w, big_h, d, core, qpix, rext, sim, corr,
-                         ok, row_mx, col_mx, row_z, col_z, p, best_r, out_keep[m], out_r[m],
-                         out_conf[m], out_off[m])
-
-
-@numba.njit(cache=True, fastmath=_FAST)
-def _fine_window(qf, rf, rvalid, q_cell, r_cell, w, s, border, inv_t, min_conf, subpixel,
-                 big_w, big_h, d, core, qpix, rext, sim, corr, ok, row_mx, col_mx, row_z,
-                 col_z, p, best_r, out_keep, out_r, out_conf, out_off):  # pragma: no cover
-    """One coarse match of :func:`fine_windows`, in the caller's buffers."""
-    n = s + 2 * border
-    ss = s * s
-    qi0, qj0 = (q_cell // w) * s, (q_cell % w) * s
-    ri0, rj0 = (r_cell // w) * s - border, (r_cell % w) * s - border
-    for a in range(ss):
-        qpix[a] = (qi0 + a // s) * big_w + qj0 + a % s
-    for e in range(n * n):
-        y = min(max(ri0 + e // n, 0), big_h - 1)
-        x = min(max(rj0 + e % n, 0), big_w - 1)
-        rext[e] = y * big_w + x
-    for a in range(ss):
-        for e in range(n * n):
-            acc = np.float32(0.0)
-            for c in range(d):
-                acc += qf[qpix[a], c] * rf[rext[e], c]
-            sim[a, e] = acc
-    # corr[a, b] = sim[a, core[b]] / T, -inf at invalid rendered pixels
-    for b in range(ss):
-        ok[b] = rvalid[rext[core[b]]]
+        for b in range(ss):
+            ok[b] = rvalid[rext[core[b]]]
+            for a in range(ss):
+                corr[a, b] = sim[a, core[b]] * inv_t if ok[b] else _NINF
+        # softmax over rendered pixels (rows) and over query pixels (columns)
+        row_mx = np.full(ss, _NINF)
+        col_mx = np.full(ss, _NINF)
         for a in range(ss):
-            corr[a, b] = sim[a, core[b]] * inv_t if ok[b] else _NINF
-    # softmax over rendered pixels (rows) and over query pixels (columns)
-    row_mx[:] = _NINF
-    col_mx[:] = _NINF
-    for a in range(ss):
+            for b in range(ss):
+                if corr[a, b] > row_mx[a]:
+                    row_mx[a] = corr[a, b]
+                if corr[a, b] > col_mx[b]:
+                    col_mx[b] = corr[a, b]
+        row_z = np.zeros(ss)
+        col_z = np.zeros(ss)
+        for a in range(ss):
+            for b in range(ss):
+                if ok[b]:
+                    row_z[a] += np.exp(corr[a, b] - row_mx[a])
+                    col_z[b] += np.exp(corr[a, b] - col_mx[b])
+        p = np.zeros((ss, ss))
+        for a in range(ss):
+            for b in range(ss):
+                if ok[b]:
+                    p[a, b] = (np.exp(corr[a, b] - row_mx[a]) / row_z[a]
+                               * np.exp(corr[a, b] - col_mx[b]) / col_z[b])
+        best_r = np.zeros(ss, dtype=np.int64)
         for b in range(ss):
-            if corr[a, b] > row_mx[a]:
-                row_mx[a] = corr[a, b]
-            if corr[a, b] > col_mx[b]:
-                col_mx[b] = corr[a, b]
-    row_z[:] = 0.0
-    col_z[:] = 0.0
-    for a in range(ss):
-        for b in range(ss):
-            if ok[b]:
-                row_z[a] += np.exp(corr[a, b] - row_mx[a])
-                col_z[b] += np.exp(corr[a, b] - col_mx[b])
-    p[:] = 0.0
-    for a in range(ss):
-        for b in range(ss):
-            if ok[b]:
-                p[a, b] = (np.exp(corr[a, b] - row_mx[a]) / row_z[a]
-                           * np.exp(corr[a, b] - col_mx[b]) / col_z[b])
-    best_r[:] = 0
-    for b in range(ss):
-        bv = p[0, b]
-        for a in range(1, ss):
-            if p[a, b] > bv:
-                bv, best_r[b] = p[a, b], a
-    for a in range(ss):
-        bc, bv = 0, p[a, 0]
-        for b in range(1, ss):
-            if p[a, b] > bv:
-                bc, bv = b, p[a, b]
-        keep = best_r[bc] == a and bv > 0 and bv >= min_conf
-        out_keep[a] = keep
-        if not keep:
-            continue
-        e = core[bc]
-        out_r[a] = rext[e]
-        out_conf[a] = bv
-        out_off[a, 0] = 0.0
-        out_off[a, 1] = 0.0
-        if subpixel:
-            s0, p0 = sim[a, e], rext[e]
-            for axis in range(2):
-                step = 1 if axis == 0 else n
-                sm, sp = sim[a, e - step], sim[a, e + step]
-                curv = sm - 2 * s0 + sp
-                if curv < 0 and rext[e - step] != p0 and rext[e + step] != p0:
-                    off = 0.5 * (sm - sp) / min(curv, np.float32(-1e-12))
-                    out_off[a, axis] = min(max(off, -0.5), 0.5)
+            bv = p[0, b]
+            for a in range(1, ss):
+                if p[a, b] > bv:
+                    bv, best_r[b] = p[a, b], a
+        for a in range(ss):
+            bc, bv = 0, p[a, 0]
+            for b in range(1, ss):
+                if p[a, b] > bv:
+                    bc, bv = b, p[a, b]
+            keep = best_r[bc] == a and bv > 0 and bv >= min_conf
+            out_keep[m, a] = keep
+            if not keep:
+                continue
+            e = core[bc]
+            out_r[m, a] = rext[e]
+            out_conf[m, a] = bv
+            out_off[m, a, 0] = 0.0
+            out_off[m, a, 1] = 0.0
+            if subpixel:
+                s0, p0 = sim[a, e], rext[e]
+                for axis in range(2):
+                    step = 1 if axis == 0 else n
+                    sm, sp = sim[a, e - step], sim[a, e + step]
+                    curv = sm - 2 * s0 + sp
+                    if curv < 0 and rext[e - step] != p0 and rext[e + step] != p0:
+                        off = 0.5 * (sm - sp) / min(curv, np.float32(-1e-12))
+                        out_off[m, a, axis] = min(max(off, -0.5), 0.5)
 
 
 @numba.njit(parallel=True, cache=True)

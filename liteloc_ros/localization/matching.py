@@ -406,8 +406,8 @@ def _coarse_match_local_numba(query: Tensor, rendered: Tensor, rendered_valid: O
     valid = np.ones(h * w, dtype=np.bool_) if rendered_valid is None else \
         rendered_valid.reshape(-1).bool().contiguous().numpy()
     s = np.empty((n * n, h * w), dtype=np.float32)
-    _kernels.local_scores(_np32(query.reshape(-1, D).T), _np32(rendered.reshape(-1, D).T),
-                          valid, h, w, radius, np.float32(temperature), s)
+    _kernels.local_scores(_np32(query).reshape(-1, D), _np32(rendered).reshape(-1, D), valid,
+                          h, w, radius, np.float32(temperature), s)
     out_r = np.zeros(h * w, dtype=np.int64)
     out_conf = np.zeros(h * w, dtype=np.float64)
     keep = np.zeros(h * w, dtype=np.bool_)
