@@ -110,7 +110,7 @@ r = F.normalize(torch.roll(q, (1, 2), (0, 1)) + 0.4 * F.normalize(
 land = F.normalize(torch.randn(2000, 64, generator=g), dim=1)
 kp = F.normalize(land[:300] + 0.05 * torch.randn(300, 64, generator=g), dim=1)
 img = (torch.rand(96, 128, 3, generator=g) * 255).to(torch.uint8).numpy()
-c = coarse_match(q, r)
+c = coarse_match(q, r, precision='auto')
 s = sparse_match(kp, land)
 d = DescriptorExtractor('xfeat', long_side=128, precision='auto')(img)
 json.dump({'bf16': cpu_info().bf16, 'coarse': [c.query_idx.tolist(), c.rendered_idx.tolist(),

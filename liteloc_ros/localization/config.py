@@ -415,9 +415,9 @@ class LocalizerConfig:
     :param device: torch device of the map, the networks and the renderer ('cpu' or 'cuda')
     :param descriptor_weights: weights file of the descriptor network (needed for SuperPoint)
     :param render_backend: renderer backend (:func:`liteloc_ros.gaussians.rendering.render`)
-    :param precision: of the descriptor network and of the sparse and all-vs-all coarse
-        matching products: ``'auto'`` (bfloat16 where the CPU has it in hardware,
-        :func:`liteloc_ros.cpu.use_bf16`, else float32), ``'fp32'`` or ``'bf16'``
+    :param precision: of the descriptor network and of the sparse matching product:
+        ``'auto'`` (bfloat16 where the CPU has it in hardware, :func:`liteloc_ros.cpu.use_bf16`,
+        else float32), ``'fp32'`` or ``'bf16'``
     :param sparse: sparse stage
     :param dense: dense refinement
     :param prior: use of a prior pose

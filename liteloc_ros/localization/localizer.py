@@ -697,7 +697,8 @@ class Localizer:
         with _Timer(times, 'sparse_matching'):
             qdesc = matching.sample_descriptors(desc, uv, self.stride)
             m = matching.sparse_match(qdesc, self.landmark_desc, cfg.min_similarity, cfg.ratio,
-                                      candidates=cfg.candidates, mutual=cfg.mutual)
+                                      candidates=cfg.candidates, mutual=cfg.mutual,
+                                      precision=self.config.precision)
         if len(m) < cfg.min_inliers:
             return iter(()), f'{len(m)} sparse matches, fewer than {cfg.min_inliers}', 0
         p2d = uv[m.query_idx].double().cpu().numpy()

@@ -214,7 +214,7 @@ def sample_descriptors(desc: Tensor, uv: Tensor, stride: float) -> Tensor:
 
 def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tensor] = None,
                  temperature: float = 0.1, min_confidence: float = 0.0,
-                 chunk: int = 128, precision: str = 'auto') -> CoarseMatches:
+                 chunk: int = 128, precision: str = 'fp32') -> CoarseMatches:
     """
     Dual-softmax mutual-nearest-neighbour matching of two coarse feature grids.
 
@@ -237,7 +237,9 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     exponentials and sums are float32, and the confidences of the matches are recomputed in
     float32 (ties that the rounding creates at a column's maximum go to the larger one). The
     matches differ from float32's only at near-ties (tolerance, tested: >= 95 % shared pairs,
-    confidences within 3 %).
+    confidences within 3 %). It is not the default: on the 2-core development machine it was
+    no faster than float32 (the float32 exponential and reduction passes bound both), so it is
+    opt-in (``precision='auto'`` or ``'bf16'``).
 
     :param query: query feature grid [h, w, D]
     :param rendered: rendered feature grid of the same size [h, w, D]
@@ -246,7 +248,7 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
         ``exp(S / T)`` stays finite in float32)
     :param min_confidence: pairs with ``P`` below this are dropped
     :param chunk: query rows per block
-    :param precision: ``'auto'``, ``'fp32'`` or ``'bf16'`` (:func:`liteloc_ros.cpu.use_bf16`)
+    :param precision: ``'fp32'``, ``'auto'`` or ``'bf16'`` (:func:`liteloc_ros.cpu.use_bf16`)
     :return: the mutual nearest neighbours, by increasing query index
     """
     _check_map('query', query)
