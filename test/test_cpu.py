@@ -95,7 +95,7 @@ def test_flags_are_read_on_x86_and_arm(tmp_path):
     assert cpu._read_flags(str(tmp_path / 'missing')) == frozenset()
 
 
-PATHS_SCRIPT = '''
+PATHS_SCRIPT = """
 import json, sys
 import torch
 import torch.nn.functional as F
@@ -116,7 +116,7 @@ d = DescriptorExtractor('xfeat', long_side=128, precision='auto')(img)
 json.dump({'bf16': cpu_info().bf16, 'coarse': [c.query_idx.tolist(), c.rendered_idx.tolist(),
            c.confidence.tolist()], 'sparse': s.landmark_idx.tolist(),
            'desc': d.reshape(-1).tolist()}, open(sys.argv[1], 'w'))
-'''
+"""
 
 
 def test_fast_and_portable_paths_agree(tmp_path):
