@@ -30,11 +30,15 @@ import os
 import platform
 from typing import Any, Dict, FrozenSet, Optional
 
-from llvmlite import binding as llvm
-import numba
 import torch
 
 from . import CPU_ISA_CHOICES, PORTABLE_ENV
+
+try:  # numba is optional (the kernels that need it have torch fall-backs)
+    from llvmlite import binding as llvm
+    import numba
+except ImportError:
+    numba = None
 
 #: CPU flags (``/proc/cpuinfo``) that execute bfloat16 products in hardware.
 BF16_FLAGS = ('avx512_bf16', 'amx_bf16')
@@ -51,7 +55,7 @@ class CpuInfo:
     :param isa: the ``LITELOC_CPU_ISA`` setting, ``'native'`` or ``'avx2'``
     :param flags: the CPU's feature flags (``/proc/cpuinfo``; empty where unreadable)
     :param torch_capability: the vector ISA of torch's own kernels, e.g. ``'AVX512'``
-    :param numba_cpu: the CPU name numba compiles for
+    :param numba_cpu: the CPU name numba compiles for (``'none'`` without numba)
     :param bf16_hardware: the CPU executes bfloat16 products in hardware
     :param bf16: the bf16 paths are on (hardware, and not turned off by the ISA switch)
     """
@@ -87,7 +91,7 @@ def cpu_info() -> CpuInfo:
     hardware = any(f in flags for f in BF16_FLAGS)
     # torch limited to AVX2 (by the switch or by ATEN_CPU_CAPABILITY) runs bf16 emulated
     bf16 = hardware and isa == 'native' and capability.upper().startswith('AVX512')
-    numba_cpu = numba.config.CPU_NAME or llvm.get_host_cpu_name()
+    numba_cpu = 'none' if numba is None else numba.config.CPU_NAME or llvm.get_host_cpu_name()
     return CpuInfo(platform.machine(), isa, flags, capability, str(numba_cpu), hardware, bf16)
 
 
