@@ -237,9 +237,8 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     exponentials and sums are float32, and the confidences of the matches are recomputed in
     float32 (ties that the rounding creates at a column's maximum go to the larger one). The
     matches differ from float32's only at near-ties (tolerance, tested: >= 95 % shared pairs,
-    confidences within 3 %). It is not the default: on the 2-core development machine it was
-    no faster than float32 (the float32 exponential and reduction passes bound both), so it is
-    opt-in (``precision='auto'`` or ``'bf16'``).
+    confidences within 3 %). It is opt-in (``precision='auto'`` or ``'bf16'``): it measured
+    no faster than float32 (``docs/decisions/localization.md``).
 
     :param query: query feature grid [h, w, D]
     :param rendered: rendered feature grid of the same size [h, w, D]
@@ -271,9 +270,9 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     nq, nr = q.shape[0], r.shape[1]
     bf16 = use_bf16(precision, q.device)
     blk_buf = q.new_empty(min(chunk, nq), nr)
-    # bf16 path: the products give S / T - 1 / T <= 0 (an extra dimension), where bf16's
+    # bf16 path: the products give S / T - 1 / T, at most ~0 (an extra dimension), where bf16's
     # rounding is finest for the largest scores, the ones that dominate the sums
-    shift = 1.0 / temperature if bf16 else 0.0
+    shift = float(torch.tensor(1.0 / temperature).bfloat16()) if bf16 else 0.0   # exact
     if bf16:
         blk_b = blk_buf.bfloat16()
         q_b = torch.cat([q, q.new_full((nq, 1), -shift)], 1).bfloat16()
