@@ -421,7 +421,8 @@ class Localizer:
         if not isinstance(backbone, dict):
             raise ValueError('map meta lacks the backbone info {name, dim, stride, long_side}')
         self.extractor = DescriptorExtractor.from_info(
-            backbone, weights=self.config.descriptor_weights, device=self.device)
+            backbone, weights=self.config.descriptor_weights, device=self.device,
+            precision=self.config.precision)
         if self.extractor.dim != self.field.dim:
             raise ValueError(f'map features are {self.field.dim}-D but the backbone gives '
                              f'{self.extractor.dim}-D descriptors')
@@ -705,7 +706,8 @@ class Localizer:
         with _Timer(times, 'sparse_matching'):
             qdesc = matching.sample_descriptors(desc, uv, self.stride)
             m = matching.sparse_match(qdesc, self.landmark_desc, cfg.min_similarity, cfg.ratio,
-                                      candidates=cfg.candidates, mutual=cfg.mutual)
+                                      candidates=cfg.candidates, mutual=cfg.mutual,
+                                      precision=self.config.precision)
         if len(m) < cfg.min_inliers:
             return iter(()), f'{len(m)} sparse matches, fewer than {cfg.min_inliers}', 0
         p2d = uv[m.query_idx].double().cpu().numpy()
