@@ -38,8 +38,9 @@ import os
 from pathlib import Path
 import struct
 import tempfile
-from typing import Any, Dict, Union
+from typing import Any, Dict, List, Union
 
+import numpy as np
 from safetensors import safe_open
 from safetensors.torch import save_file
 import torch
@@ -82,6 +83,19 @@ class LiteLocMap:
     landmark_ids: Tensor
     detector_state: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
     meta: Dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def bounds_record(means: np.ndarray) -> Dict[str, List[float]]:
+    """
+    Return the ``bounds`` metadata of a field: per-axis min, max, 1st and 99th percentiles.
+
+    :param means: ``[N, 3]`` Gaussian means (N >= 1).
+    :return: ``{'min': [3], 'max': [3], 'p01': [3], 'p99': [3]}``.
+    """
+    means = np.asarray(means, dtype=np.float64)
+    return {'min': means.min(0).tolist(), 'max': means.max(0).tolist(),
+            'p01': np.percentile(means, 1, axis=0).tolist(),
+            'p99': np.percentile(means, 99, axis=0).tolist()}
 
 
 def _check_backbone(meta: Dict[str, Any], dim: int, where: str) -> None:

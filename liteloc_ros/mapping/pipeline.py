@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-``liteloc-map``: build a LiteLoc map file from a posed image dataset.
+``liteloc-map``: build a LiteLoc map file from a posed dataset, photos or a video.
 
 Chains the stages of :mod:`liteloc_ros.mapping` (descriptors -> initial points -> field
 training -> landmarks -> detector) in a work directory (default ``<out>.work/``; every stage
@@ -26,12 +26,23 @@ reuses its output there unless ``overwrite``) and writes the map with
   twice the indoor one as STDLoc outdoors, 3,000 steps).
 - ``'fast'``: 2,000 steps and small caps, for tests and smoke runs.
 
-Without ``--conf`` the preset follows the dataset format (:func:`preset_for_format`). The
-measurements behind the presets are in ``docs/decisions/mapping-and-rendering.md``.
+Without ``--conf`` the preset follows the dataset format (:func:`preset_for_format`); it is
+``indoor`` for a video and ``outdoor`` for a photo folder. The measurements behind the presets
+are in ``docs/decisions/mapping-and-rendering.md``.
 
-Example::
+Photos (``--images DIR``) or a video (``--video FILE``, frames at ``--fps``) without poses go
+through :mod:`.sfm` first (pycolmap SfM, optionally aligned to ``--positions``); the resulting
+COLMAP model in ``<work>/sfm`` is then mapped like any dataset, and the map's metadata records
+its frame (``frame``) and the SfM run (``sfm``). ``--transform "s x y z qx qy qz qw" --map IN``
+rewrites an existing map in a new frame (:mod:`.transform`). Bad input ends with one line
+naming the file and exit status 2.
+
+Examples::
 
     liteloc-map --dataset /data/7scenes/redkitchen --out /maps/redkitchen.liteloc
+    liteloc-map --images photos/ --positions gps.txt --out /maps/yard.liteloc
+    liteloc-map --video walk.mp4 --fps 2 --out /maps/office.liteloc
+    liteloc-map --transform "1 2.0 -1.5 0 0 0 0.7071068 0.7071068" --map a.liteloc --out b.liteloc
 """
 
 import argparse
@@ -40,13 +51,13 @@ import logging
 from pathlib import Path
 import resource
 import shutil
+import sys
 import time
-from typing import Dict, List, Optional, Union
+from typing import Any, Dict, List, Optional, Union
 
-import numpy as np
 import torch
 
-from . import descriptors, init_points, landmarks, train, train_detector
+from . import descriptors, init_points, landmarks, sfm, train, train_detector, transform
 from .descriptors import DescriptorConf
 from .init_points import InitConf
 from .landmarks import LandmarkConf
@@ -54,7 +65,7 @@ from .train import TrainConf
 from .train_detector import DetectorConf
 from .. import mapfile
 from ..camera import camera_record
-from ..datasets import detect_format, FORMATS, load_dataset
+from ..datasets import DatasetError, detect_format, FORMATS, load_dataset
 from ..gaussians.gaussian_field import load_field
 
 logger = logging.getLogger(__name__)
@@ -153,20 +164,20 @@ def with_overrides(conf: MapConf, backbone: Optional[str] = None,
     return dataclasses.replace(conf, descriptors=d, train=t, landmarks=lm, detector=det)
 
 
-def _bounds(means: np.ndarray) -> Dict[str, List[float]]:
-    return {'min': means.min(0).tolist(), 'max': means.max(0).tolist(),
-            'p01': np.percentile(means, 1, axis=0).tolist(),
-            'p99': np.percentile(means, 99, axis=0).tolist()}
-
-
 def peak_rss_mb() -> float:
     """Peak resident set size of this process (MiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def default_work_dir(out_path: PathLike) -> Path:
+    """Work directory of a map file when none is given: ``<out_path>.work``."""
+    out_path = Path(out_path)
+    return out_path.with_name(out_path.name + '.work')
+
+
 def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
          dataset_format: str = 'auto', work_dir: Optional[PathLike] = None,
-         overwrite: bool = False) -> Path:
+         overwrite: bool = False, extra_meta: Optional[Dict[str, Any]] = None) -> Path:
     """
     Build a map file.
 
@@ -176,13 +187,14 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
     :param dataset_format: dataset format or ``'auto'``.
     :param work_dir: intermediate results (default ``<out_path>.work``).
     :param overwrite: recompute every stage and replace an existing map file.
+    :param extra_meta: keys added to the map's metadata (e.g. :func:`.sfm.map_meta`'s).
     :return: ``out_path``.
     """
     out_path = Path(out_path)
     if out_path.exists() and not overwrite:
         logger.info('map %s exists; pass overwrite to rebuild it', out_path)
         return out_path
-    work = Path(work_dir) if work_dir is not None else out_path.with_name(out_path.name + '.work')
+    work = Path(work_dir) if work_dir is not None else default_work_dir(out_path)
     work.mkdir(parents=True, exist_ok=True)
     logger.info('mapping %s -> %s (preset %s, work dir %s)', dataset_path, out_path, conf.name,
                 work)
@@ -212,7 +224,7 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
     meta = {
         'backbone': cache.backbone,
         'conventions': MAP_CONVENTIONS,
-        'bounds': _bounds(field.means.numpy()),
+        'bounds': mapfile.bounds_record(field.means.numpy()),
         'preset': conf.name,
         'conf': dataclasses.asdict(conf),
         'dataset': {'path': str(Path(dataset_path).resolve()), 'format': ds.format,
@@ -224,6 +236,7 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
                          num_landmarks=int(landmarks.load(lm_path).numel()),
                          phase_s=times),
     }
+    meta.update(extra_meta or {})
     m = mapfile.LiteLocMap(field=field, landmark_ids=landmarks.load(lm_path).long(),
                            detector_state=train_detector.load(det_path), meta=meta)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -239,11 +252,16 @@ def main(conf: MapConf, dataset_path: PathLike, out_path: PathLike,
 def build_parser() -> argparse.ArgumentParser:
     """Argument parser of ``liteloc-map``."""
     p = argparse.ArgumentParser(prog='liteloc-map', description='Build a LiteLoc map file.')
-    p.add_argument('--dataset', type=Path, required=True, help='dataset root directory')
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument('--dataset', type=Path, help='dataset root directory')
+    source.add_argument('--images', type=Path, help='folder of photos without poses (SfM)')
+    source.add_argument('--video', type=Path, help='video without poses (SfM of its frames)')
+    source.add_argument('--transform', metavar='"S X Y Z QX QY QZ QW"',
+                        help='rewrite the map --map in a new frame by this similarity')
     p.add_argument('--format', default='auto', choices=('auto',) + FORMATS)
     p.add_argument('--out', type=Path, required=True, help='map file to write')
     p.add_argument('--conf', default=None, choices=sorted(confs),
-                   help='preset (default: indoor for 7scenes, outdoor otherwise)')
+                   help='preset (default: indoor for 7scenes and video, outdoor otherwise)')
     p.add_argument('--backbone', default=None, choices=['xfeat', 'superpoint'])
     p.add_argument('--weights', default=None, help='descriptor weights file')
     p.add_argument('--steps', type=int, default=None, help='field training steps')
@@ -251,23 +269,103 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--work-dir', type=Path, default=None, help='intermediate results')
     p.add_argument('--overwrite', action='store_true', help='recompute every stage')
     p.add_argument('--log-level', default='INFO')
+    g = p.add_argument_group('photos and video (SfM)')
+    g.add_argument('--fps', type=float, default=2.0, help='video frames kept per second')
+    g.add_argument('--positions', type=Path, default=None,
+                   help='NAME X Y Z per line: align the SfM model to these (metric) positions')
+    g.add_argument('--positions-error', type=float, default=0.5,
+                   help='RANSAC inlier error of that alignment (metres)')
+    g.add_argument('--up', default=None, choices=sfm.UP,
+                   help='auto: mean camera up becomes +z (default without --positions)')
+    g.add_argument('--export-sfm', type=Path, default=None,
+                   help='also write the SfM model as COLMAP text to this folder')
+    g.add_argument('--matching', default='auto', choices=sfm.MATCHING,
+                   help=f'auto: exhaustive up to {sfm.SfMConf.exhaustive_max_images} images, '
+                        'else sequential')
+    p.add_argument('--map', type=Path, default=None, help='with --transform: the map to rewrite')
     return p
 
 
+def _check_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse options that the chosen input does not take (argparse's exit status 2)."""
+    unposed = args.images is not None or args.video is not None
+    sfm_only = {'--positions': args.positions is not None, '--up': args.up is not None,
+                '--export-sfm': args.export_sfm is not None,
+                '--matching': args.matching != 'auto'}
+    if not unposed and any(sfm_only.values()):
+        p.error(f'{", ".join(k for k, v in sfm_only.items() if v)} only go with --images or '
+                '--video')
+    if (args.transform is None) != (args.map is None):
+        p.error('--transform and --map go together')
+    if args.fps != 2.0 and args.video is None:
+        p.error('--fps only goes with --video')
+
+
+def _map_unposed(conf: MapConf, args: argparse.Namespace) -> Path:
+    """Run SfM on ``--images`` / ``--video`` into ``<work>/sfm``, then :func:`main` on it."""
+    if args.out.exists() and not args.overwrite:
+        logger.info('map %s exists; pass overwrite to rebuild it', args.out)
+        return args.out
+    work = args.work_dir if args.work_dir is not None else default_work_dir(args.out)
+    sfm_dir = work / 'sfm'
+    if args.video is not None:
+        frames = sfm_dir / 'images'
+        if frames.is_symlink():  # left by an --images run: never write into the user's folder
+            frames.unlink()
+        image_dir = sfm.video_frames(args.video, frames, args.fps, args.overwrite)
+        source = {'video': str(args.video.resolve()), 'fps': args.fps}
+    else:
+        image_dir = args.images
+        source = {'images': str(args.images.resolve())}
+    before = sfm.summary(sfm_dir) if (sfm_dir / sfm.SUMMARY).is_file() else None
+    sfm.main(sfm.SfMConf(matching=args.matching), image_dir, sfm_dir,
+             ordered=args.video is not None, positions=args.positions,
+             positions_error=args.positions_error, up=args.up, export_dir=args.export_sfm,
+             overwrite=args.overwrite)
+    after = sfm.summary(sfm_dir)
+    keys = ('new_from_sfm', 'sfm_s', 'num_registered', 'images')
+    changed = before is not None and any(before.get(k) != after[k] for k in keys)
+    if changed and not args.overwrite:
+        logger.info('sfm: the model differs from the one in %s: recomputing every stage', work)
+    return main(conf, sfm_dir, args.out, dataset_format='colmap', work_dir=work,
+                overwrite=args.overwrite or changed,
+                extra_meta=sfm.map_meta(after, source))
+
+
 def cli(argv: Optional[List[str]] = None) -> int:
-    """Entry point of ``liteloc-map``."""
-    args = build_parser().parse_args(argv)
+    """Entry point of ``liteloc-map``; bad input gives one line and exit status 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _check_options(parser, args)
     logging.basicConfig(level=args.log_level.upper(),
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
-    name = args.conf
-    if name is None:
-        fmt = args.format if args.format != 'auto' else detect_format(args.dataset)
-        name = preset_for_format(fmt)
-    conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps, args.device)
-    if conf.train.device == 'cuda' and not torch.cuda.is_available():
-        raise SystemExit('liteloc-map: --device cuda but CUDA is not available')
-    main(conf, args.dataset, args.out, dataset_format=args.format, work_dir=args.work_dir,
-         overwrite=args.overwrite)
+    try:
+        if args.transform is not None:
+            transform.main(args.transform, args.map, args.out, overwrite=args.overwrite)
+            return 0
+        name = args.conf
+        if name is None:
+            if args.dataset is not None:
+                fmt = args.format if args.format != 'auto' else detect_format(args.dataset)
+                name = preset_for_format(fmt)
+            else:
+                name = 'indoor' if args.video is not None else 'outdoor'
+            logger.info('preset %s (the default for %s)', name,
+                        'a video' if args.video is not None else
+                        'a photo folder' if args.images is not None else f'format {fmt}')
+        conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps,
+                              args.device)
+        if conf.train.device == 'cuda' and not torch.cuda.is_available():
+            raise SystemExit('liteloc-map: --device cuda but CUDA is not available')
+        if args.dataset is None:
+            _map_unposed(conf, args)
+            return 0
+        main(conf, args.dataset, args.out, dataset_format=args.format, work_dir=args.work_dir,
+             overwrite=args.overwrite)
+    except (DatasetError, mapfile.MapFormatError, transform.TransformError, FileNotFoundError,
+            FileExistsError) as e:
+        print(f'liteloc-map: error: {e}', file=sys.stderr)
+        return 2
     return 0
 
 
