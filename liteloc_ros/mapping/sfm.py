@@ -41,6 +41,7 @@ images and conf unless ``overwrite``). ``export_dir`` gets the model as COLMAP t
 """
 
 import argparse
+import contextlib
 from dataclasses import asdict, dataclass
 import json
 import logging
@@ -282,6 +283,17 @@ def _matching_mode(conf: SfMConf, n: int, ordered: bool) -> str:
     return 'sequential'
 
 
+@contextlib.contextmanager
+def _colmap_log():
+    """Silence pycolmap's own (glog) log unless this module logs at DEBUG: ours says it all."""
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 0 if logger.isEnabledFor(logging.DEBUG) else 3
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before
+
+
 def _reconstruct(conf: SfMConf, image_dir: Path, names: List[str], raw: Path, db: Path,
                  mode: str) -> Dict[int, 'pycolmap.Reconstruction']:
     """Extract, match and map incrementally into ``db`` and ``raw``; return all models."""
@@ -449,7 +461,8 @@ def main(conf: SfMConf, image_dir: PathLike, out_dir: PathLike, ordered: bool = 
     else:
         logger.info('sfm: %d images in %s, %s matching, %s camera', len(names), image_dir, mode,
                     'one shared' if conf.single_camera else 'per-image')
-        found = _reconstruct(conf, image_dir, names, raw, db, mode)
+        with _colmap_log():
+            found = _reconstruct(conf, image_dir, names, raw, db, mode)
         models = [found[k] for k in sorted(found)]
         sfm_s = time.perf_counter() - t
         key_file.write_text(json.dumps({'key': key, 'sfm_s': sfm_s}))
