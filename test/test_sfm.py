@@ -20,6 +20,7 @@ import cv2
 from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import camera_center, rotation_angle_deg
+from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import pipeline, sfm
 import numpy as np
 import pytest
@@ -209,3 +210,22 @@ def test_cli_options_of_another_input_are_refused(tmp_path):
     with pytest.raises(SystemExit) as e:
         pipeline.cli(['--images', str(tmp_path), '--video', 'v.mp4', '--out', 'm.liteloc'])
     assert e.value.code == 2
+
+
+@pytest.mark.slow
+def test_cli_images_with_positions_writes_a_metric_map(photos, aligned, tmp_path):
+    folder, _, positions = photos
+    work = tmp_path / 'work'
+    shutil.copytree(aligned / 'raw', work / 'sfm' / 'raw')       # reuse the reconstruction
+    shutil.copy(aligned / 'database.db', work / 'sfm' / 'database.db')
+    out = tmp_path / 'yard.liteloc'
+    assert pipeline.cli(['--images', str(folder), '--positions', str(positions), '--conf',
+                         'fast', '--steps', '30', '--work-dir', str(work),
+                         '--out', str(out)]) == 0
+    m = load_map(out)
+    assert m.meta['frame']['metric'] and 'positions' in m.meta['frame']['description']
+    assert m.meta['sfm']['images'] == str(folder.resolve())
+    assert m.meta['sfm']['num_registered'] == N
+    assert m.meta['dataset']['format'] == 'colmap' and m.meta['dataset']['train_frames'] == N
+    lo, hi = np.array(m.meta['bounds']['p01']), np.array(m.meta['bounds']['p99'])
+    assert np.all(lo > -3.0) and np.all(hi < 3.0)                # the 5 m room, in metres
