@@ -170,6 +170,9 @@ def test_cli_bad_folder_video_and_positions(tmp_path, capsys, photos):
     pos.write_text('view-00.png 1 2\n')
     assert f'{pos}:1' in _cli_error(capsys, ['--images', str(folder), '--positions', str(pos),
                                              '--out', out])
+    pos.write_text('view-00.png 1 2 3\n')
+    assert 'up auto' in _cli_error(capsys, ['--images', str(folder), '--positions', str(pos),
+                                            '--up', 'auto', '--out', out])
 
 
 def test_cli_too_few_registered_images(tmp_path, capsys):
