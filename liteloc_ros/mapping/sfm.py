@@ -17,9 +17,9 @@ Mapping stage 0 for unposed photos or video: poses and points by SfM (pycolmap, 
 
 ``main(conf, image_dir, out_dir)`` runs pycolmap's sparse pipeline on the images of a folder:
 SIFT extraction (one shared camera by default), matching (exhaustive up to
-``conf.exhaustive_max_images`` images, else sequential over the name order; always sequential
-for video frames when there are more), incremental mapping, and keeps the reconstruction with
-the most registered images. Fewer than ``min_registered`` or than ``min_registered_fraction``
+``conf.exhaustive_max_images`` images, else sequential over the name order, which must then
+follow the capture order as video frames do), incremental mapping, and keeps the reconstruction
+with the most registered images. Fewer than ``min_registered`` or than ``min_registered_fraction``
 of the images registered is an :class:`SfMError`; the log names every image that did not
 register and why (no features, no verified match, a separate model, or the mapper rejected it).
 
