@@ -577,16 +577,6 @@ def rasterize(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
                                 width, height, tile_size)
 
 
-def _tile_order(n_tiles: int) -> np.ndarray:
-    """
-    Tile order for the splat kernel's static thread shares.
-
-    Tile q of thread k's share is tile k + q * threads: neighbouring tiles, which cost about
-    the same, go to different threads.
-    """
-    return np.argsort(np.arange(n_tiles) % numba.get_num_threads(), kind='stable')
-
-
 def rasterize_inference(means2d: Tensor, conics: Tensor, opac: Tensor, colors: Tensor,
                         isect_ids: Tensor, offsets: Tensor, width: int, height: int,
                         tile_size: int) -> Tensor:
@@ -602,7 +592,7 @@ def rasterize_inference(means2d: Tensor, conics: Tensor, opac: Tensor, colors: T
     args = tuple(_np(x.to(colors.dtype)) for x in (means2d, conics, opac))
     _forward_splat_kernel(*args, c, np.arange(m), np.zeros(m, c.dtype), _np(isect_ids),
                           _np(offsets), width, height, tile_size,
-                          _tile_order(offsets.shape[0] - 1), False, out, zsum, wsum)
+                          _tile_order(0, offsets.shape[0] - 1), False, out, zsum, wsum)
     return torch.from_numpy(out)
 
 
@@ -663,7 +653,7 @@ def _render_inference(field: GaussianField, K: Tensor, T_cw: Tensor, width: int,
     _forward_splat_kernel(m2d.astype(dt, copy=False), con.astype(dt, copy=False),
                           op.astype(dt, copy=False), colors, _np(proj['ids']),
                           _np(proj['depths']).astype(dt, copy=False), isect_ids, offsets,
-                          width, height, tile_size, _tile_order(offsets.shape[0] - 1), True,
+                          width, height, tile_size, _tile_order(0, offsets.shape[0] - 1), True,
                           feats, depth, alpha)
     info = RenderInfo(width, height, 'numba', field.num, proj['ids'], proj['means2d'],
                       torch.ceil(proj['ext']).int(), proj['depths'], proj['conics'],
