@@ -93,6 +93,9 @@ def test_pose_topic_and_tum_file_compose_with_tf(scene, bag, tmp_path):
     for got, T in zip(ds.frames, T_odom_cam):
         np.testing.assert_allclose(invert_pose(got.T_cw), T, atol=1e-9)
     assert meta['pose_source']['pose_frame'] == 'base_link'          # Odometry's child
+    # the same odometry with --map-frame map: TF's map -> odom takes it into the map
+    ds, meta = read_bag(_keep_all(bag, pose_topic='/odom'), tmp_path / 'a2')
+    assert _max_error(ds.frames, frames) < 1e-9 and meta['pose_source']['frame_id'] == 'odom'
     # TUM file of the camera in the map (default pose frame: the camera)
     tum = tmp_path / 'traj.txt'
     lines = ['# stamp tx ty tz qx qy qz qw']
@@ -179,6 +182,10 @@ def test_bad_input_is_one_line_and_exit_status_2(scene, bag, tmp_path, caplog):
     broken = write_robot_bag(frames, tmp_path / 'broken', drop_edges=['base_link'])
     msg = _cli_error(caplog, ['--bag', str(broken), '--out', str(out), '--image-topic', IMAGES])
     assert "chain up from 'camera_optical_frame' ends at 'base_link'" in msg
+    no_map = write_robot_bag(frames, tmp_path / 'no_map', drop_edges=['odom'], odometry=True)
+    msg = _cli_error(caplog, ['--bag', str(no_map), '--out', str(out), '--image-topic', IMAGES,
+                              '--pose-topic', '/odom'])
+    assert "gives poses in 'odom', not in --map-frame 'map'" in msg
     tum = tmp_path / 'far.txt'
     tum.write_text('12.5 0 0 0 0 0 0 1\n13.5 0 0 0 0 0 0 1\n')
     msg = _cli_error(caplog, base + ['--image-topic', IMAGES, '--poses-tum', str(tum)])

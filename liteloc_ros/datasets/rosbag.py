@@ -264,15 +264,24 @@ class _Poses:
     def __init__(self, tf: TfBuffer, tf_stamps: Dict[str, np.ndarray], tf_parent: Dict[str, str],
                  map_frame: str, tolerance_ns: int,
                  stream: Optional[List[Tuple[int, np.ndarray]]] = None,
-                 pose_frame: Optional[str] = None) -> None:
+                 pose_frame: Optional[str] = None, stream_frame: Optional[str] = None,
+                 stream_name: str = '') -> None:
         self.tf, self.tf_stamps, self.tf_parent = tf, tf_stamps, tf_parent
         self.map_frame, self.tolerance_ns, self.pose_frame = map_frame, tolerance_ns, pose_frame
         self.stream = None
+        self.base_chain: Optional[List[str]] = None
         if stream is not None:
             self.stream = TfBuffer()
             for stamp, T in stream:
                 self.stream.add(map_frame, _POSED, stamp, T)
             self.stream_stamps = np.array(sorted(s for s, _ in stream), dtype=np.int64)
+            if stream_frame and stream_frame != map_frame:
+                try:       # poses in another frame (e.g. odom): TF takes them into the map
+                    self.base_chain = tf.chain(map_frame, stream_frame)
+                except TransformError as e:
+                    raise BagError(f"{stream_name} gives poses in '{stream_frame}', not in "
+                                   f"--map-frame '{map_frame}', and TF does not connect them "
+                                   f'({e}); pass --map-frame {stream_frame}?') from None
 
     def chain(self, frame: str) -> List[str]:
         """TF frames the pose of ``frame`` goes through; BagError for a broken TF tree."""
@@ -301,6 +310,11 @@ class _Poses:
             if _nearest_gap(self.stream_stamps, t) > self.tolerance_ns:
                 return None
             T_map_pose = self.stream.lookup(self.map_frame, _POSED, t, self.tolerance_ns)
+            if self.base_chain is not None:
+                if not self._tf_ok(self.base_chain, t):
+                    return None
+                T_map_pose = self.tf.lookup(self.map_frame, self.base_chain[-1], t,
+                                            self.tolerance_ns) @ T_map_pose
             return T_map_pose @ self.tf.lookup(self.pose_frame, frame, t, self.tolerance_ns)
         except TransformError:
             return None
@@ -402,7 +416,7 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
     tf_parent: Dict[str, str] = {}
     bad_tf = 0
     stream: List[Tuple[int, np.ndarray]] = []
-    odom_child = None
+    odom_child = stream_frame = first_size = None
     images: List[_Image] = []
     depth_stamps: List[Tuple[int, str]] = []
     camera = depth_camera = None
@@ -420,11 +434,7 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
                     rgb = _decode_rgb(msg, conn.msgtype)
                 except ValueError as e:
                     raise BagError(f"image topic '{image_topic}': {e}") from None
-                if not images and camera is not None and (rgb.shape[1], rgb.shape[0]) != \
-                        camera.size:
-                    raise BagError(f"image topic '{image_topic}': images are "
-                                   f'{rgb.shape[1]}x{rgb.shape[0]}, CameraInfo on '
-                                   f"'{info_topic}' says {camera.width}x{camera.height}")
+                first_size = first_size or (rgb.shape[1], rgb.shape[0])
                 score = sharpness(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
             images.append(_Image(len(images), _stamp_ns(msg.header), _frame(msg.header.frame_id),
                                  score))
@@ -456,6 +466,8 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
             pose = msg.pose.pose if conn.msgtype != POSE_TYPES[0] else msg.pose
             if conn.msgtype == POSE_TYPES[2] and odom_child is None:
                 odom_child = _frame(msg.child_frame_id)
+            if stream_frame is None:
+                stream_frame = _frame(msg.header.frame_id)
             p, q = pose.position, pose.orientation
             stream.append((_stamp_ns(msg.header),
                            rigid((p.x, p.y, p.z), (q.x, q.y, q.z, q.w),
@@ -470,6 +482,10 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
         raise BagError(f"image topic '{image_topic}' has no messages")
     if camera is None:
         raise BagError(f"no CameraInfo message on '{info_topic}'")
+    if first_size != camera.size:
+        raise BagError(f"image topic '{image_topic}': images are {first_size[0]}x"
+                       f"{first_size[1]}, CameraInfo on '{info_topic}' says "
+                       f'{camera.width}x{camera.height}')
     if conf.depth_topic is not None and depth_camera is None:
         raise BagError(f"no CameraInfo message on '{depth_info_topic}' (for depth topic "
                        f"'{conf.depth_topic}')")
@@ -481,7 +497,7 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
     if tum is not None:
         stream, source = tum, {'kind': 'tum', 'file': str(Path(conf.poses_tum).resolve())}
     elif conf.pose_topic is not None:
-        source = {'kind': 'topic', 'topic': conf.pose_topic}
+        source = {'kind': 'topic', 'topic': conf.pose_topic, 'frame_id': stream_frame}
     else:
         source = {'kind': 'tf', 'topics': sorted({c.topic for c in tf_conns})}
         stream = None
@@ -492,7 +508,8 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
     tolerance_ns = int(round(conf.pose_tolerance * 1e9))
     tf_stamps = {c: np.array(sorted(s), dtype=np.int64) for c, s in tf_samples.items()}
     poses = _Poses(tf, tf_stamps, tf_parent, _frame(conf.map_frame), tolerance_ns, stream,
-                   pose_frame)
+                   pose_frame, stream_frame if tum is None else None,
+                   f"pose topic '{conf.pose_topic}'")
     chain = poses.chain(cam_frame)
     source['tf_chain'] = chain
 
@@ -599,6 +616,9 @@ def _write_frames(reader: AnyReader, conns: list, image_topic: str, conf: BagCon
                 continue
             k = want_image[index]
             msg = reader.deserialize(raw, conn.msgtype)
+            if _stamp_ns(msg.header) != images[index].stamp:
+                raise BagError(f"image topic '{image_topic}': the bag's message order changed "
+                               'between two reads')
             name = f'frame-{index:06d}'
             if conn.msgtype == COMPRESSED:
                 ext = '.png' if 'png' in msg.format.lower() else '.jpg'
@@ -615,6 +635,10 @@ def _write_frames(reader: AnyReader, conns: list, image_topic: str, conf: BagCon
                 continue
             k = want_depth[index]
             stamp, frame = depth_stamps[index]
+            msg = reader.deserialize(raw, conn.msgtype)
+            if _stamp_ns(msg.header) != stamp:
+                raise BagError(f"depth topic '{conf.depth_topic}': the bag's message order "
+                               'changed between two reads')
             if not frame:
                 raise BagError(f"depth images on '{conf.depth_topic}' have an empty frame_id")
             if frame not in chains:
@@ -624,7 +648,7 @@ def _write_frames(reader: AnyReader, conns: list, image_topic: str, conf: BagCon
                 no_depth_pose += 1
                 continue
             try:
-                depth = depth_to_metres(reader.deserialize(raw, conn.msgtype))
+                depth = depth_to_metres(msg)
             except ValueError as e:
                 raise BagError(f"depth topic '{conf.depth_topic}': {e}") from None
             path = depth_dir / f'frame-{kept[k]:06d}.depth.png'
