@@ -16,17 +16,20 @@
 
 import logging
 
+import cv2
 from liteloc_ros import mapfile
-from liteloc_ros.datasets import load_dataset
+from liteloc_ros.camera import Camera
+from liteloc_ros.datasets import Frame, load_dataset
 from liteloc_ros.datasets.rosbag import BagConf, BagError, conf_from_args, read_bag
 from liteloc_ros.datasets.rosbag_writer import (DEPTH_TOPIC, drift, image_stamps,
                                                 T_BASE_LINK, T_LINK_OPTICAL, write_robot_bag)
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import (camera_center, invert_pose, make_pose, rotation_angle_deg,
                                   rotmat_to_quat, so3_exp)
-from liteloc_ros.mapping import pipeline
+from liteloc_ros.mapping import init_points, pipeline
 import numpy as np
 import pytest
+import torch
 
 IMAGES = '/camera/image_raw'
 START = 1_700_000_000_000_000_000
@@ -234,3 +237,31 @@ def test_map_from_bag_end_to_end(scene, bag, tmp_path):
     assert b['pose_source']['kind'] == 'tf' and len(b['kept']) == 16
     assert b['depth_topic'] == DEPTH_TOPIC and b['frames_with_depth'] == 16
     assert m.meta['dataset']['train_frames'] == 16 and m.field.num > 0
+
+
+class _FlatCache:
+    """Stand-in descriptor cache: one constant 4-D descriptor map per frame."""
+
+    backbone = {'dim': 4}
+
+    def grid_camera(self, frame):
+        return frame.camera.scaled(frame.camera.width // 8, frame.camera.height // 8)
+
+    def load(self, name):
+        return torch.ones(4, 8, 8)
+
+
+def test_depth_init_uses_the_depth_camera_extrinsic(tmp_path):
+    cam = Camera.pinhole(64, 64, 50.0, 50.0, 32.0, 32.0)
+    cv2.imwrite(str(tmp_path / 'd.png'), np.full((64, 64), 2000, np.uint16))     # 2 m
+    T_cd = make_pose(np.eye(3), [0.1, 0.0, 0.0])      # depth camera 10 cm right of colour
+    frame = Frame(name='f', image_path=tmp_path / 'i.png', camera=cam, T_cw=np.eye(4),
+                  split='train', depth_path=tmp_path / 'd.png', depth_camera=cam,
+                  T_color_depth=T_cd)
+    pts, feats = init_points.from_depth([frame], _FlatCache(),
+                                        init_points.InitConf(depth_pixel_step=1))
+    assert len(pts) > 0 and np.allclose(pts[:, 2], 2.0)
+    # depth pixel centres see x_d = (u - 32) / 50 * 2 in [-1.26, 1.26] m, 4 cm apart; in the
+    # colour (= world) frame x = x_d + 0.1, kept where the colour camera sees it (x < 1.28)
+    assert pts[:, 0].min() == pytest.approx(-1.16, abs=1e-6)
+    assert pts[:, 0].max() == pytest.approx(1.24, abs=1e-6)

@@ -25,8 +25,9 @@ A robot's rosbag2 recording (MCAP or sqlite3) read as a posed :class:`~.base.Dat
   ``map_frame``, from one of: the TF chain ``map_frame -> ... -> camera`` of ``/tf`` and
   ``/tf_static`` (:class:`~liteloc_ros.tf_buffer.TfBuffer`, interpolated per edge at the image
   stamp); a ``PoseStamped`` / ``PoseWithCovarianceStamped`` / ``Odometry`` topic giving the
-  pose of ``pose_frame`` (default: the Odometry's ``child_frame_id``, else the camera),
-  composed with the TF from that frame to the camera; a TUM file
+  pose of ``pose_frame`` (default: the Odometry's ``child_frame_id``, else the camera) in
+  the message's ``frame_id`` (taken into ``map_frame`` by TF when it differs), composed with
+  the TF from that frame to the camera; a TUM file
   (``stamp tx ty tz qx qy qz qw``, the pose of ``pose_frame``, default the camera).
 - Rules, in this order, each counted in the log: an image with no pose sample within
   ``pose_tolerance`` seconds on every time-varying link of its pose is dropped; an image
