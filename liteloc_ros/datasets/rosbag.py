@@ -61,7 +61,7 @@ from tqdm import tqdm
 
 from .base import Dataset, DatasetError, Frame, NumberParser, read_lines
 from ..camera import Camera
-from ..geometry import (invert_pose, make_pose, quat_to_rotmat, rotation_angle_deg)
+from ..geometry import invert_pose, make_pose, quat_to_rotmat, rotation_angle_deg
 from ..msg_decode import camera_from_info, compressed_to_rgb, depth_to_metres, image_to_rgb
 from ..tf_buffer import TfBuffer, TransformError
 
@@ -350,7 +350,6 @@ def _decode_rgb(msg: Any, msgtype: str) -> np.ndarray:
 
 @dataclass
 class _Image:
-    index: int
     stamp: int
     frame_id: str
     sharpness: float
@@ -427,7 +426,7 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
     for conn, _, raw in tqdm(reader.messages(connections=conns), total=total,
                              desc='read bag', unit='msg'):
         topic = conn.topic
-        if conn in image_conns and topic == image_topic:
+        if topic == image_topic:
             msg = reader.deserialize(raw, conn.msgtype)
             score = 0.0
             if need_sharpness or not images:
@@ -437,8 +436,7 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
                     raise BagError(f"image topic '{image_topic}': {e}") from None
                 first_size = first_size or (rgb.shape[1], rgb.shape[0])
                 score = sharpness(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
-            images.append(_Image(len(images), _stamp_ns(msg.header), _frame(msg.header.frame_id),
-                                 score))
+            images.append(_Image(_stamp_ns(msg.header), _frame(msg.header.frame_id), score))
         elif topic == info_topic and camera is None:
             camera = _camera(reader.deserialize(raw, conn.msgtype), info_topic)
         elif topic in TF_TOPICS:
