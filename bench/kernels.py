@@ -28,14 +28,12 @@ Run it twice, once as is and once with ``LITELOC_CPU_ISA=avx2``::
 """
 
 import argparse
-import importlib
-import importlib.util
 import json
 from pathlib import Path
 import statistics
-import sys
 import time
 
+import baseline_tree
 import cv2
 from liteloc_ros.camera import Camera
 from liteloc_ros.cpu import cpu_report
@@ -47,17 +45,9 @@ import torch.nn.functional as F
 
 
 def load_baseline(src: Path):
-    """Import the ``liteloc_ros`` package of another source tree as ``liteloc_baseline``."""
-    init = src / 'liteloc_ros' / '__init__.py'
-    if not init.is_file():
-        raise SystemExit(f'--baseline-src: {init} does not exist')
-    spec = importlib.util.spec_from_file_location(
-        'liteloc_baseline', init, submodule_search_locations=[str(init.parent)])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules['liteloc_baseline'] = module
-    spec.loader.exec_module(module)
-    return (importlib.import_module('liteloc_baseline.localization.matching'),
-            importlib.import_module('liteloc_baseline.networks.features'))
+    """Import another source tree's matching and features modules (:mod:`baseline_tree`)."""
+    return (baseline_tree.module(src, 'localization.matching'),
+            baseline_tree.module(src, 'networks.features'))
 
 
 def texture(h: int, w: int, seed: int) -> np.ndarray:

@@ -47,8 +47,6 @@ Run: ``python bench/localize.py --map maps/redkitchen.liteloc
 import argparse
 from collections import Counter
 import cProfile
-import importlib
-import importlib.util
 import json
 import math
 import os
@@ -58,6 +56,7 @@ import pstats
 import sys
 import time
 
+import baseline_tree
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import pose_error, recall
 from liteloc_ros.localization import get_conf, Localizer, Tracker, with_overrides
@@ -99,20 +98,11 @@ def parse_extra(spec: str):
 
 def load_baseline(src: Path):
     """
-    Import the ``liteloc_ros`` package of another source tree as ``liteloc_baseline``.
+    Import the ``liteloc_ros`` package of another source tree (:mod:`baseline_tree`).
 
     :return: its ``localization`` module and its ``Camera`` class
     """
-    init = src / 'liteloc_ros' / '__init__.py'
-    if not init.is_file():
-        raise SystemExit(f'--baseline-src: {init} does not exist')
-    spec = importlib.util.spec_from_file_location(
-        'liteloc_baseline', init, submodule_search_locations=[str(init.parent)])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules['liteloc_baseline'] = module
-    spec.loader.exec_module(module)
-    return (importlib.import_module('liteloc_baseline.localization'),
-            importlib.import_module('liteloc_baseline.camera').Camera)
+    return baseline_tree.module(src, 'localization'), baseline_tree.module(src, 'camera').Camera
 
 
 class Runner:

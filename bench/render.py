@@ -35,7 +35,6 @@ Usage: ``python bench/render.py [--quick] [--backends torch numba] [--out rows.j
 """
 
 import argparse
-import importlib.util
 import json
 import logging
 import math
@@ -47,6 +46,7 @@ import subprocess
 import sys
 import time
 
+import baseline_tree
 from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.gaussians.rendering import render
 import numba
@@ -135,21 +135,12 @@ def run_one(n: int, dim: int, width: int, height: int, backend: str, repeats: in
 
 def load_tree(src: Path):
     """
-    Import the ``liteloc_ros`` package of another source tree as ``liteloc_baseline``.
+    Import the ``liteloc_ros`` package of another source tree (:mod:`baseline_tree`).
 
     :return: its ``render`` function and ``GaussianField`` class
     """
-    init = src / 'liteloc_ros' / '__init__.py'
-    if not init.is_file():
-        raise SystemExit(f'--baseline-src: {init} does not exist')
-    spec = importlib.util.spec_from_file_location(
-        'liteloc_baseline', init, submodule_search_locations=[str(init.parent)])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules['liteloc_baseline'] = module
-    spec.loader.exec_module(module)
-    rendering = importlib.import_module('liteloc_baseline.gaussians.rendering')
-    field_mod = importlib.import_module('liteloc_baseline.gaussians.gaussian_field')
-    return rendering.render, field_mod.GaussianField
+    return (baseline_tree.module(src, 'gaussians.rendering').render,
+            baseline_tree.module(src, 'gaussians.gaussian_field').GaussianField)
 
 
 def compare(src: Path, n: int, dim: int, sizes, threads, repeats: int, sigma_px: float):

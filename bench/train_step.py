@@ -31,14 +31,13 @@ Example::
 """
 
 import argparse
-import importlib
-import importlib.util
 import json
 from pathlib import Path
 import statistics
 import sys
 import time
 
+import baseline_tree
 from liteloc_ros.datasets import load_dataset
 from liteloc_ros.gaussians.gaussian_field import GaussianField, PARAM_NAMES
 from liteloc_ros.mapping import train as new_train
@@ -49,20 +48,12 @@ from tqdm import tqdm
 
 def load_baseline(src: Path):
     """
-    Import the ``liteloc_ros`` package of another source tree as ``liteloc_baseline``.
+    Import the ``liteloc_ros`` package of another source tree (:mod:`baseline_tree`).
 
     :return: its ``mapping.train`` module and its ``GaussianField`` class
     """
-    init = src / 'liteloc_ros' / '__init__.py'
-    if not init.is_file():
-        raise SystemExit(f'--baseline-src: {init} does not exist')
-    spec = importlib.util.spec_from_file_location(
-        'liteloc_baseline', init, submodule_search_locations=[str(init.parent)])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules['liteloc_baseline'] = module
-    spec.loader.exec_module(module)
-    return (importlib.import_module('liteloc_baseline.mapping.train'),
-            importlib.import_module('liteloc_baseline.gaussians.gaussian_field').GaussianField)
+    return (baseline_tree.module(src, 'mapping.train'),
+            baseline_tree.module(src, 'gaussians.gaussian_field').GaussianField)
 
 
 def read_field(path: Path):

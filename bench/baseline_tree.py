@@ -1,0 +1,56 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Import the ``liteloc_ros`` package of another source tree (``--baseline-src``) beside this one.
+
+The benchmarks compare this tree with another one (e.g. a ``git archive`` of the previous
+commit) in one process, so that both run under the same load. The other tree is imported as
+the package ``liteloc_baseline``; its modules are then ``liteloc_baseline.<module>``.
+"""
+
+import importlib
+import importlib.util
+from pathlib import Path
+import sys
+from types import ModuleType
+
+NAME = 'liteloc_baseline'
+
+
+def import_tree(src: Path) -> ModuleType:
+    """
+    Import ``src/liteloc_ros`` as the package :data:`NAME` (once per process).
+
+    :param src: root of the other source tree.
+    :return: the package; import its modules with ``importlib.import_module(NAME + '.x')``.
+    :raises SystemExit: naming the missing ``__init__.py``.
+    """
+    if NAME in sys.modules:
+        return sys.modules[NAME]
+    init = Path(src) / 'liteloc_ros' / '__init__.py'
+    if not init.is_file():
+        raise SystemExit(f'--baseline-src: {init} does not exist')
+    spec = importlib.util.spec_from_file_location(
+        NAME, init, submodule_search_locations=[str(init.parent)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[NAME] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def module(src: Path, name: str) -> ModuleType:
+    """Import module ``name`` (e.g. ``'localization'``) of the tree at ``src``."""
+    import_tree(src)
+    return importlib.import_module(f'{NAME}.{name}')
