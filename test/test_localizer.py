@@ -26,7 +26,8 @@ from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
 from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, Localizer,
                                       LocalizerConfig, PriorConf, Tracker, with_overrides)
-from liteloc_ros.localization.localizer import TIME_KEYS, validate_pose
+from liteloc_ros.localization.localizer import _Trial, QueryFeatures, TIME_KEYS, validate_pose
+from liteloc_ros.localization.pnp import PnPResult
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.networks.detector import SceneDetector
 from liteloc_ros.networks.features import DescriptorExtractor
@@ -158,6 +159,42 @@ def test_prior_always_without_agreement_fails(random_map, first_radius):
     assert not res.success and 'rejected' in res.reason
     with pytest.raises(ValueError):
         loc.refine(q, np.eye(4), first_radius=-1)
+
+
+@pytest.mark.parametrize('stop_shift_px', [0.0, 0.5])
+def test_refine_stop_shift_px_skips_renders_that_would_not_move(random_map, monkeypatch,
+                                                                 stop_shift_px):
+    # Scripted iterations: the first moves the camera 5 cm (the render's content about 2 px),
+    # the later ones 0.1 mm (hundredths of a pixel). Only the shift criterion may stop early.
+    loc = Localizer(random_map, with_overrides(LocalizerConfig(), {
+        'dense.iters': 4, 'dense.stop_step_m': 0.0, 'dense.stop_step_deg': 0.0}))
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-1, -1, 2], [1, 1, 4], (200, 3))
+    renders, steps = [], iter([0.05, 1e-4, 1e-4, 1e-4])
+    render_view = loc._render_view
+
+    def counting_render(T_cw, grid):
+        renders.append(T_cw)
+        return render_view(T_cw, grid)
+
+    def scripted(query_coarse, query_fine, view, grid, radius, offset, centroids, cam_w, px,
+                 times):
+        T = view.T_cw @ make_pose(np.eye(3), [-next(steps), 0.0, 0.0])
+        q_uv, _ = cam_w.project(X @ T[:3, :3].T + T[:3, 3])
+        res = PnPResult(True, T, np.ones(len(X), bool), len(X))
+        return _Trial('', res, q_uv, X, np.arange(len(X)), None)
+
+    monkeypatch.setattr(loc, '_render_view', counting_render)
+    monkeypatch.setattr(loc, '_match_and_solve', scripted)
+    q = QueryFeatures(CAM, torch.zeros(64, 60, 80), 0.0)
+    res = loc.refine(q, np.eye(4), stop_shift_px=stop_shift_px)
+    assert res.success
+    # off: every iteration renders; 0.5 px: the 0.1 mm step ends it before a third render
+    expected = 4 if stop_shift_px == 0 else 2
+    assert res.dense_iterations == len(renders) == expected
+    assert np.isclose(res.T_cw[0, 3], -(0.05 + 1e-4 * (expected - 1)))
+    with pytest.raises(ValueError, match='stop_shift_px'):
+        loc.refine(q, np.eye(4), stop_shift_px=-1.0)
 
 
 @pytest.fixture(scope='module')

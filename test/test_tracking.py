@@ -61,7 +61,7 @@ def test_image_motion_px():
 def test_tracking_conf_validation():
     for path, value in (('tracking.motion_model', 'kalman'), ('tracking.max_gap_s', 0.0),
                         ('tracking.min_radius', 0), ('tracking.max_jump_m', -1.0),
-                        ('tracking.margin_px', -1.0)):
+                        ('tracking.margin_px', -1.0), ('tracking.stop_shift_px', -0.5)):
         with pytest.raises(ValueError, match=path):
             with_overrides(LocalizerConfig(), {path: value})
     with pytest.raises(ValueError, match='max_radius'):
@@ -88,9 +88,10 @@ class FakeLocalizer(Localizer):
                                   scene_depth_m=2.0, view=f'view at {T[0, 3]:.2f}')
 
     def refine(self, query, T_start, first_radius=None, max_iters=None, first_view=None,
-               max_offset=None):
+               max_offset=None, stop_shift_px=0.0):
         self.calls.append(('refine', T_start.copy(), first_radius, first_view))
         assert max_offset == (self.config.tracking.max_jump_m, self.config.tracking.max_jump_deg)
+        assert stop_shift_px == self.config.tracking.stop_shift_px
         assert max_iters == self.config.tracking.dense_iters
         if not self.refine_ok:
             return LocalizationResult(False, 'dense stage rejected the start pose', None, None,
@@ -161,7 +162,8 @@ def test_tracker_falls_back_with_reasons():
 
 
 def test_tracker_prior_and_few_inliers():
-    loc = FakeLocalizer(with_overrides(LocalizerConfig(), {'tracking.min_inliers': 600}))
+    loc = FakeLocalizer(with_overrides(LocalizerConfig(), {'tracking.min_inliers': 600,
+                                                           'tracking.stop_shift_px': 0.5}))
     tr = Tracker(loc)
     tr.step(IMAGE, CAM, 0.0)
     prior = _pose(t=(0.01, 0.0, 0.0))
@@ -190,3 +192,16 @@ def test_dense_view_image_shift():
     empty = DenseView(np.eye(4), cam, torch.zeros(120, 160, 4), torch.zeros(120, 160),
                       torch.zeros(120, 160))
     assert empty.image_shift(np.eye(4), 2)[1] == np.inf
+
+
+def test_dense_view_shift_px():
+    from liteloc_ros.localization import DenseView
+    cam = Camera.pinhole(160, 120, 131.25, 131.25, 80.0, 60.0)
+    view = DenseView(np.eye(4), cam, torch.zeros(120, 160, 4), torch.ones(120, 160),
+                     torch.full((120, 160), 2.0))
+    assert view.shift_px(np.eye(4), 2) == 0.0
+    # 12 cm sideways at 2 m: every rendered point moves f * 0.12 / 2 = 7.875 render pixels
+    assert np.isclose(view.shift_px(_pose(t=(-0.12, 0.0, 0.0)), 2), 7.875)
+    empty = DenseView(np.eye(4), cam, torch.zeros(120, 160, 4), torch.zeros(120, 160),
+                      torch.zeros(120, 160))
+    assert empty.shift_px(np.eye(4), 2) == np.inf

@@ -283,6 +283,29 @@ class DenseView:
     alpha: torch.Tensor
     depth: torch.Tensor
 
+    def _surface_motion(self, T_cw: np.ndarray, stride: int) -> Optional[np.ndarray]:
+        """
+        Image displacement of the rendered surface points when seen from ``T_cw`` instead.
+
+        :param T_cw: the other world-to-camera pose (4x4)
+        :param stride: sample the depth at the centres of cells of ``stride`` render pixels
+        :return: rendered position minus position seen ``[N, 2]`` (render pixels, u then v),
+            None when fewer than 10 rendered points are usable (in front of both cameras)
+        """
+        depth = self.depth.detach().cpu().numpy()[stride // 2::stride, stride // 2::stride]
+        ii, jj = np.nonzero(depth > 0)
+        if ii.size < 10:
+            return None
+        uv = np.stack([jj * stride + stride // 2 + 0.5, ii * stride + stride // 2 + 0.5], 1)
+        X = self.camera.unproject(uv, depth[ii, jj])
+        D = T_cw @ np.linalg.inv(self.T_cw)
+        Y = X @ D[:3, :3].T + D[:3, 3]
+        front = Y[:, 2] > 1e-6
+        if front.sum() < 10:
+            return None
+        uv2, _ = self.camera.project(Y[front])
+        return uv[front] - uv2
+
     def image_shift(self, T_cw: np.ndarray, stride: int) -> Tuple[Tuple[int, int], float]:
         """
         Shift of the rendered content when seen from another pose (cells).
@@ -296,22 +319,29 @@ class DenseView:
             columns) and the 90th percentile of their distance to it, in cells; ``((0, 0),
             inf)`` when nothing usable is rendered
         """
-        depth = self.depth.detach().cpu().numpy()[stride // 2::stride, stride // 2::stride]
-        ii, jj = np.nonzero(depth > 0)
-        if ii.size < 10:
+        d = self._surface_motion(T_cw, stride)
+        if d is None:
             return (0, 0), float('inf')
-        uv = np.stack([jj * stride + stride // 2 + 0.5, ii * stride + stride // 2 + 0.5], 1)
-        X = self.camera.unproject(uv, depth[ii, jj])
-        D = T_cw @ np.linalg.inv(self.T_cw)
-        Y = X @ D[:3, :3].T + D[:3, 3]
-        front = Y[:, 2] > 1e-6
-        if front.sum() < 10:
-            return (0, 0), float('inf')
-        uv2, _ = self.camera.project(Y[front])
-        d = uv[front] - uv2                       # rendered position minus position seen
         med = np.median(d, axis=0)
         spread = float(np.percentile(np.linalg.norm(d - med, axis=1), 90)) / stride
         return (int(np.round(med[1] / stride)), int(np.round(med[0] / stride))), spread
+
+    def shift_px(self, T_cw: np.ndarray, stride: int) -> float:
+        """
+        How far the rendered content moves when seen from another pose (render pixels).
+
+        A render at ``T_cw`` would differ from this one by about this much, so when it is
+        small the render need not be redone.
+
+        :param T_cw: the other world-to-camera pose (4x4)
+        :param stride: sample the rendered surface every ``stride`` render pixels
+        :return: the 90th percentile of the rendered surface points' displacement (render
+            pixels); inf when nothing usable is rendered
+        """
+        d = self._surface_motion(T_cw, stride)
+        if d is None:
+            return float('inf')
+        return float(np.percentile(np.linalg.norm(d, axis=1), 90))
 
 
 @dataclass
@@ -519,7 +549,8 @@ class Localizer:
     def refine(self, query: QueryFeatures, T_start: np.ndarray,
                first_radius: Optional[int] = None, max_iters: Optional[int] = None,
                first_view: Optional['DenseView'] = None,
-               max_offset: Optional[Tuple[float, float]] = None) -> LocalizationResult:
+               max_offset: Optional[Tuple[float, float]] = None,
+               stop_shift_px: float = 0.0) -> LocalizationResult:
         """
         Dense stage only, from a given pose (no sparse stage): tracking's step.
 
@@ -536,9 +567,13 @@ class Localizer:
             moves (:meth:`DenseView.image_shift`). Ignored when rendered for another camera.
         :param max_offset: ``(metres, degrees)``: an iteration whose pose is further than this
             from ``T_start`` is not kept (so a tracker's jump gate ends a lost attempt early)
+        :param stop_shift_px: stop after a kept iteration whose pose moves the content of the
+            render it matched by less than this (render pixels, 90th percentile,
+            :meth:`DenseView.shift_px`): a render at the new pose would be nearly the same,
+            and so would its matches and pose (0: off)
         :return: the result (``source='prior'`` on success, ``view`` set to the last render);
             ``times`` has no descriptor time
-        :raises ValueError: on an invalid pose, radius or cap
+        :raises ValueError: on an invalid pose, radius, cap or shift
         """
         t0 = time.perf_counter()
         T_start = validate_pose(T_start, 'T_start')
@@ -550,12 +585,15 @@ class Localizer:
         iters = self.config.dense.iters if max_iters is None else int(max_iters)
         if iters < 1:
             raise ValueError(f'refine needs at least one dense iteration, got {iters}')
+        if not stop_shift_px >= 0:
+            raise ValueError(f'stop_shift_px must be >= 0, got {stop_shift_px!r}')
         times = {k: 0.0 for k in TIME_KEYS}
         px = max(query.camera.width, query.camera.height) / REFERENCE_LONG_SIDE
         with torch.inference_mode():
             out = self._dense(query.desc, query.camera, T_start, px, times,
                               first_radius=first_radius, iters=iters, retry_all=False,
-                              first_view=first_view, max_offset=max_offset)
+                              first_view=first_view, max_offset=max_offset,
+                              stop_shift_px=stop_shift_px)
             if out.best is None:
                 result = self._failure(f'dense stage rejected the start pose ({out.reason})')
             else:
@@ -750,7 +788,8 @@ class Localizer:
                times: Dict[str, float], first_radius: Optional[int] = None,
                iters: Optional[int] = None, retry_all: bool = True,
                first_view: Optional[DenseView] = None,
-               max_offset: Optional[Tuple[float, float]] = None) -> _DenseOutcome:
+               max_offset: Optional[Tuple[float, float]] = None,
+               stop_shift_px: float = 0.0) -> _DenseOutcome:
         """
         Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
@@ -762,6 +801,8 @@ class Localizer:
         :param first_view: a render the first iteration matches against instead of rendering
             at ``T_start`` (see :meth:`refine`)
         :param max_offset: largest distance ``(m, deg)`` of a kept pose from ``T_start``
+        :param stop_shift_px: stop after a kept iteration that moves its render's content by
+            less than this (render pixels; 0: off; see :meth:`refine`)
         :return: the outcome (:class:`_DenseOutcome`)
         """
         cfg = self.config.dense
@@ -774,9 +815,10 @@ class Localizer:
         n_iters = cfg.iters if iters is None else iters
         radius = cfg.coarse.first_radius if first_radius is None else first_radius
         it, why, n_run, view, last_render, offset = 0, '', 0, None, None, (0, 0)
+        cell = self.stride // cfg.render_downsample                 # render pixels per cell
         if first_view is not None and first_view.camera == grid.cam_render:
             view = first_view
-            offset, spread = first_view.image_shift(T, self.stride // cfg.render_downsample)
+            offset, spread = first_view.image_shift(T, cell)
             if not np.isfinite(spread):
                 view, offset = None, (0, 0)
             elif radius > 0:
@@ -818,6 +860,12 @@ class Localizer:
                 best, best_ratio = trial.estimate(), ratio
             it += 1
             radius, offset = cfg.coarse.radius, (0, 0)
+            if stop_shift_px > 0 and it < n_iters and \
+                    view.shift_px(T, cell) < stop_shift_px:
+                logger.debug('dense iteration %d: render shift below %g px', it - 1,
+                             stop_shift_px)
+                why = ''
+                break
             if view is first_view:
                 view = None                           # render at the new pose next
             if step_m < cfg.stop_step_m and step_deg < cfg.stop_step_deg:

@@ -180,7 +180,8 @@ class Tracker:
             tracked = self.localizer.refine(
                 query, T_pred, first_radius=radius, max_iters=self.conf.dense_iters or None,
                 first_view=self._view if self.conf.reuse_render else None,
-                max_offset=(self.conf.max_jump_m, self.conf.max_jump_deg))
+                max_offset=(self.conf.max_jump_m, self.conf.max_jump_deg),
+                stop_shift_px=self.conf.stop_shift_px)
             reason = self._rejection(tracked, T_pred)
             if not reason:
                 tracked.mode = 'tracking'
