@@ -35,7 +35,8 @@ shared machine whose load drifts: compare ratios. Rows (:data:`VARIANTS`):
   JSON, e.g. ``mutual:sparse.mutual=true``), single-shot unless NAME starts with
   ``tracking``, for one-change-at-a-time ablations.
 
-Per variant: accuracy (median errors, recalls at 5 cm / 5 deg and 2 cm / 2 deg), median and
+Per variant: accuracy (median errors, recalls at 5 cm / 5 deg and 2 cm / 2 deg), covariance
+coverage (``covariance``: the 95 % ellipsoid, as ``liteloc-eval``), median and
 mean seconds per query (wall) and CPU seconds per query, per-stage median times, mean dense
 iterations, tracked frames and fall-back reasons; with ``--profile``, the cProfile functions
 with the most own time.
@@ -61,7 +62,8 @@ import time
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import pose_error, recall
 from liteloc_ros.localization import get_conf, Localizer, Tracker, with_overrides
-from liteloc_ros.localization.evaluate import frame_stamps
+from liteloc_ros.localization.covariance import pose_error_vector
+from liteloc_ros.localization.evaluate import covariance_report, frame_stamps
 from liteloc_ros.localization.localizer import TIME_KEYS
 from liteloc_ros.mapfile import load_map
 import numpy as np
@@ -146,7 +148,9 @@ class Runner:
                        dense_iterations=getattr(res, 'dense_iterations', 0),
                        dense_pnp_input=res.condensed_matches, dense_matches=res.dense_matches)
         t, r = pose_error(T_cw, frame.T_cw) if ok else (math.inf, math.inf)
-        rec.update(t_err_cm=t, r_err_deg=r)
+        cov = getattr(res, 'covariance', None) if ok else None
+        rec.update(t_err_cm=t, r_err_deg=r, covariance=cov,
+                   error6=pose_error_vector(T_cw, frame.T_cw) if cov is not None else None)
         self.records.append(rec)
 
     def summary(self, top: int = 25) -> dict:
@@ -168,6 +172,7 @@ class Runner:
             'median_cpu_s': float(np.median([r['cpu_s'] for r in recs])),
             'mean_dense_iterations': float(np.mean([r['dense_iterations'] for r in recs])),
             'tracked': int(sum(r['mode'] == 'tracking' for r in recs)),
+            'covariance': covariance_report(recs),
             'fallback_reasons': dict(Counter(
                 r['fallback_reason'].split(':')[0].split(' (')[0] for r in recs
                 if r['fallback_reason'])),

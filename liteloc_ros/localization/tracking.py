@@ -31,7 +31,9 @@ Per frame (options: :class:`~liteloc_ros.localization.config.TrackingConf`,
    motion, scaled to the time step, or the caller's ``prior_T_cw``) starts the dense stage
    (:meth:`Localizer.refine`); its first iteration searches a window around each query cell
    sized from the predicted image motion, in the previous frame's last render
-   (``reuse_render``) or in one at the prediction. The sparse stage does not run.
+   (``reuse_render``) or in one at the prediction. The sparse stage does not run. With
+   ``stop_shift_px`` the iterations end once a pose would move the matched render's content
+   by less than that many render pixels.
 3. The frame is relocalized single-shot (:meth:`Localizer.localize_features`, on the same
    descriptors) when there is no pose to track (first frame, after :meth:`reset` or a loss),
    the last pose is older than ``max_gap_s``, the dense stage rejected the prediction, it kept
