@@ -162,8 +162,8 @@ def test_prior_always_without_agreement_fails(random_map, first_radius):
 
 
 @pytest.mark.parametrize('stop_shift_px', [0.0, 0.5])
-def test_refine_stop_shift_px_skips_renders_that_would_not_move(random_map, monkeypatch,
-                                                                 stop_shift_px):
+def test_refine_stop_shift_px_skips_renders_that_would_not_move(
+        random_map, monkeypatch, stop_shift_px):
     # Scripted iterations: the first moves the camera 5 cm (the render's content about 2 px),
     # the later ones 0.1 mm (hundredths of a pixel). Only the shift criterion may stop early.
     loc = Localizer(random_map, with_overrides(LocalizerConfig(), {
