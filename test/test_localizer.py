@@ -197,6 +197,44 @@ def test_refine_stop_shift_px_skips_renders_that_would_not_move(
         loc.refine(q, np.eye(4), stop_shift_px=-1.0)
 
 
+@pytest.mark.parametrize('warp_px', [0.0, 0.5, 10.0])
+def test_refine_warp_px_warps_the_last_render_for_small_moves(random_map, monkeypatch, warp_px):
+    # Scripted iterations as above (5 cm, then 0.1 mm steps), always 4: iterations whose pose
+    # moves the last render's content by less than warp_px match it warped, not a new render.
+    loc = Localizer(random_map, with_overrides(LocalizerConfig(), {
+        'dense.iters': 4, 'dense.stop_step_m': 0.0, 'dense.stop_step_deg': 0.0}))
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-1, -1, 2], [1, 1, 4], (200, 3))
+    renders, matched, steps = [], [], iter([0.05, 1e-4, 1e-4, 1e-4])
+    render_view = loc._render_view
+
+    def counting_render(T_cw, grid):
+        renders.append(T_cw)
+        return render_view(T_cw, grid)
+
+    def scripted(query_coarse, query_fine, view, grid, radius, offset, centroids, cam_w, px,
+                 times):
+        matched.append(view)
+        T = view.T_cw @ make_pose(np.eye(3), [-next(steps), 0.0, 0.0])
+        q_uv, _ = cam_w.project(X @ T[:3, :3].T + T[:3, 3])
+        res = PnPResult(True, T, np.ones(len(X), bool), len(X))
+        return _Trial('', res, q_uv, X, np.arange(len(X)), None)
+
+    monkeypatch.setattr(loc, '_render_view', counting_render)
+    monkeypatch.setattr(loc, '_match_and_solve', scripted)
+    q = QueryFeatures(CAM, torch.zeros(64, 60, 80), 0.0)
+    res = loc.refine(q, np.eye(4), warp_px=warp_px)
+    assert res.success and res.dense_iterations == 4
+    # off: 4 renders; 0.5 px: the 5 cm step (about 2 px) renders, the 0.1 mm ones warp;
+    # 10 px: only the start pose is rendered
+    assert len(renders) == {0.0: 4, 0.5: 2, 10.0: 1}[warp_px]
+    # every iteration matched a view at the pose it starts from, rendered or warped
+    assert np.allclose([v.T_cw[0, 3] for v in matched], [0.0, -0.05, -0.0501, -0.0502])
+    assert res.view is not None and any(res.view.T_cw is T for T in renders)  # a real render
+    with pytest.raises(ValueError, match='warp_px'):
+        loc.refine(q, np.eye(4), warp_px=-1.0)
+
+
 @pytest.fixture(scope='module')
 def synthetic_map(tmp_path_factory):
     """Build a synthetic scene and its map with the mapping pipeline's fast preset, once."""

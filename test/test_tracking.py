@@ -16,8 +16,9 @@
 
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
-from liteloc_ros.localization import (LocalizationResult, Localizer, LocalizerConfig,
-                                      QueryFeatures, Tracker, TrackingConf, with_overrides)
+from liteloc_ros.localization import (DenseView, LocalizationResult, Localizer,
+                                      LocalizerConfig, QueryFeatures, Tracker, TrackingConf,
+                                      with_overrides)
 from liteloc_ros.localization.tracking import extrapolate, image_motion_px
 import numpy as np
 import pytest
@@ -61,7 +62,8 @@ def test_image_motion_px():
 def test_tracking_conf_validation():
     for path, value in (('tracking.motion_model', 'kalman'), ('tracking.max_gap_s', 0.0),
                         ('tracking.min_radius', 0), ('tracking.max_jump_m', -1.0),
-                        ('tracking.margin_px', -1.0), ('tracking.stop_shift_px', -0.5)):
+                        ('tracking.margin_px', -1.0), ('tracking.stop_shift_px', -0.5),
+                        ('tracking.warp_px', -1.0)):
         with pytest.raises(ValueError, match=path):
             with_overrides(LocalizerConfig(), {path: value})
     with pytest.raises(ValueError, match='max_radius'):
@@ -88,10 +90,11 @@ class FakeLocalizer(Localizer):
                                   scene_depth_m=2.0, view=f'view at {T[0, 3]:.2f}')
 
     def refine(self, query, T_start, first_radius=None, max_iters=None, first_view=None,
-               max_offset=None, stop_shift_px=0.0):
+               max_offset=None, stop_shift_px=0.0, warp_px=0.0):
         self.calls.append(('refine', T_start.copy(), first_radius, first_view))
         assert max_offset == (self.config.tracking.max_jump_m, self.config.tracking.max_jump_deg)
         assert stop_shift_px == self.config.tracking.stop_shift_px
+        assert warp_px == self.config.tracking.warp_px
         assert max_iters == self.config.tracking.dense_iters
         if not self.refine_ok:
             return LocalizationResult(False, 'dense stage rejected the start pose', None, None,
@@ -163,7 +166,8 @@ def test_tracker_falls_back_with_reasons():
 
 def test_tracker_prior_and_few_inliers():
     loc = FakeLocalizer(with_overrides(LocalizerConfig(), {'tracking.min_inliers': 600,
-                                                           'tracking.stop_shift_px': 0.5}))
+                                                           'tracking.stop_shift_px': 0.5,
+                                                           'tracking.warp_px': 0.25}))
     tr = Tracker(loc)
     tr.step(IMAGE, CAM, 0.0)
     prior = _pose(t=(0.01, 0.0, 0.0))
@@ -205,3 +209,39 @@ def test_dense_view_shift_px():
     empty = DenseView(np.eye(4), cam, torch.zeros(120, 160, 4), torch.zeros(120, 160),
                       torch.zeros(120, 160))
     assert empty.shift_px(np.eye(4), 2) == np.inf
+
+
+def _plane_view(T_cw, cam):
+    """Exact render of the textured plane z = 2 m (3 smooth feature channels) from ``T_cw``."""
+    vv, uu = np.meshgrid(np.arange(cam.height) + 0.5, np.arange(cam.width) + 0.5,
+                         indexing='ij')
+    R, t = T_cw[:3, :3], T_cw[:3, 3]
+    centre = -R.T @ t
+    rays = np.stack([(uu - cam.K[0, 2]) / cam.K[0, 0], (vv - cam.K[1, 2]) / cam.K[1, 1],
+                     np.ones_like(uu)], -1) @ R                   # world directions
+    Xw = centre + ((2.0 - centre[2]) / rays[..., 2])[..., None] * rays
+    feats = np.stack([np.sin(3 * Xw[..., 0]), np.cos(2 * Xw[..., 1]), Xw[..., 0] * Xw[..., 1]],
+                     -1)
+    depth = (Xw @ R.T + t)[..., 2]
+    return DenseView(T_cw, cam, torch.tensor(feats, dtype=torch.float32),
+                     torch.ones(cam.height, cam.width), torch.tensor(depth, dtype=torch.float32))
+
+
+def test_dense_view_warped_matches_a_render_at_the_new_pose():
+    cam = Camera.pinhole(160, 120, 131.25, 131.25, 80.0, 60.0)
+    T_new = _pose(t=(0.01, -0.005, 0.0))
+    T_new[:3, :3] = so3_exp(np.array([0.003, 0.002, 0.001]))
+    old, new = _plane_view(np.eye(4), cam), _plane_view(T_new, cam)
+    assert 1.0 < old.shift_px(T_new, 2) < 2.0                     # a pixel or so of motion
+    warped = old.warped(T_new)
+    assert np.allclose(warped.T_cw, T_new) and warped.camera == cam
+    inside = warped.alpha > 0.999                                  # not from beyond the border
+    assert inside.float().mean() > 0.95
+    # bilinear resampling of smooth features: equal to the new render within 1e-3; depth
+    # within 3 mm (each pixel takes the old depth of the same pixel to find its source)
+    assert (warped.features - new.features)[inside].abs().max() < 1e-3
+    assert (warped.depth - new.depth)[inside].abs().max() < 3e-3
+    assert not np.allclose(old.features[inside], new.features[inside], atol=1e-2)
+    # pixels whose source is outside the old render get no opacity and no depth
+    outside = warped.alpha == 0
+    assert outside.any() and torch.all(warped.depth[outside] == 0)

@@ -380,7 +380,11 @@ class TrackingConf:
         iterations to converge; as fast overall on redkitchen, so off
     :param stop_shift_px: stop the dense iterations after one whose pose moves the content of
         the render it matched by less than this many render pixels (90th percentile): the
-        render at the new pose, and so the next iteration, would change little (0: off)
+        render at the new pose, and so the next iteration, would change little (0: off;
+        on redkitchen it saves a fifth of the time but loses frames at 2 cm / 2 deg)
+    :param warp_px: an iteration whose pose moves the last render's content by less than this
+        many render pixels matches that render warped to the pose by its depth instead of a
+        new render (0: off; on redkitchen 0.5 saves 8 % but loses a frame at 2 cm / 2 deg)
     """
 
     _PATH: ClassVar[str] = 'tracking'
@@ -398,13 +402,15 @@ class TrackingConf:
     max_jump_deg: float = 15.0
     reuse_render: bool = False
     stop_shift_px: float = 0.0
+    warp_px: float = 0.0
 
     def __post_init__(self) -> None:
         _check_choice(self, 'motion_model', MOTION_MODELS)
         _check_ints(self, {'dense_iters': 0, 'min_radius': 1, 'max_radius': 1,
                            'initial_radius': 0, 'min_inliers': 4})
         _check_positive(self, ('max_gap_s', 'max_jump_m', 'max_jump_deg'))
-        _check_non_negative(self, ('motion_gain', 'margin_px', 'stop_shift_px'))
+        _check_non_negative(self, ('motion_gain', 'margin_px', 'stop_shift_px',
+                                   'warp_px'))
         if self.max_radius < self.min_radius:
             raise ValueError(f'{self._PATH}.max_radius ({self.max_radius}) is below '
                              f'{self._PATH}.min_radius ({self.min_radius})')

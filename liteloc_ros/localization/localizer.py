@@ -326,6 +326,50 @@ class DenseView:
         spread = float(np.percentile(np.linalg.norm(d - med, axis=1), 90)) / stride
         return (int(np.round(med[1] / stride)), int(np.round(med[0] / stride))), spread
 
+    def warped(self, T_cw: np.ndarray) -> 'DenseView':
+        """
+        Resample this render as seen from a nearby pose (a backward warp by its depth).
+
+        Each pixel of the new view takes its depth from the same pixel of this one (close for
+        sub-pixel to pixel motions away from occlusion edges), is moved into this view and
+        samples features, opacity and depth there bilinearly; pixels whose source is outside
+        this render get none. It costs a resampling instead of a render.
+
+        :param T_cw: the nearby world-to-camera pose (4x4)
+        :return: the warped view at ``T_cw`` (same camera; depth in the new camera)
+        """
+        H, W = self.depth.shape
+        K = self.camera.K
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        depth = self.depth.float()
+        vv, uu = torch.meshgrid(torch.arange(H, dtype=torch.float32) + 0.5,
+                                torch.arange(W, dtype=torch.float32) + 0.5, indexing='ij')
+
+        def move(u, v, z, T):
+            """Pixels with camera depth ``z`` moved by the camera-to-camera motion ``T``."""
+            R = torch.as_tensor(T[:3, :3], dtype=torch.float32)
+            t = torch.as_tensor(T[:3, 3], dtype=torch.float32)
+            X = torch.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1) @ R.T + t
+            zc = X[..., 2].clamp_min(1e-6)
+            return fx * X[..., 0] / zc + cx, fy * X[..., 1] / zc + cy, X[..., 2]
+
+        valid = depth > 0
+        z = torch.where(valid, depth, depth[valid].median() if valid.any() else
+                        torch.tensor(1.0))
+        su, sv, _ = move(uu, vv, z, self.T_cw @ np.linalg.inv(T_cw))   # new -> this view
+        grid = torch.stack([2 * su / W - 1, 2 * sv / H - 1], -1)[None]
+
+        def sample(x):
+            return F.grid_sample(x, grid, mode='bilinear', padding_mode='zeros',
+                                 align_corners=False)[0]
+
+        feats = sample(self.features.permute(2, 0, 1)[None]).permute(1, 2, 0).contiguous()
+        alpha = sample(self.alpha[None, None])[0]
+        d_src = sample(depth[None, None])[0]
+        _, _, z_new = move(su, sv, d_src, T_cw @ np.linalg.inv(self.T_cw))
+        new_depth = torch.where(d_src > 0, z_new, torch.zeros_like(z_new)).to(self.depth.dtype)
+        return DenseView(np.array(T_cw, dtype=np.float64), self.camera, feats, alpha, new_depth)
+
     def shift_px(self, T_cw: np.ndarray, stride: int) -> float:
         """
         How far the rendered content moves when seen from another pose (render pixels).
@@ -550,7 +594,7 @@ class Localizer:
                first_radius: Optional[int] = None, max_iters: Optional[int] = None,
                first_view: Optional['DenseView'] = None,
                max_offset: Optional[Tuple[float, float]] = None,
-               stop_shift_px: float = 0.0) -> LocalizationResult:
+               stop_shift_px: float = 0.0, warp_px: float = 0.0) -> LocalizationResult:
         """
         Dense stage only, from a given pose (no sparse stage): tracking's step.
 
@@ -571,6 +615,9 @@ class Localizer:
             render it matched by less than this (render pixels, 90th percentile,
             :meth:`DenseView.shift_px`): a render at the new pose would be nearly the same,
             and so would its matches and pose (0: off)
+        :param warp_px: an iteration whose pose moves the content of the last render by less
+            than this (render pixels, as ``stop_shift_px``) matches that render warped to the
+            pose (:meth:`DenseView.warped`) instead of a new render (0: off)
         :return: the result (``source='prior'`` on success, ``view`` set to the last render);
             ``times`` has no descriptor time
         :raises ValueError: on an invalid pose, radius, cap or shift
@@ -585,15 +632,16 @@ class Localizer:
         iters = self.config.dense.iters if max_iters is None else int(max_iters)
         if iters < 1:
             raise ValueError(f'refine needs at least one dense iteration, got {iters}')
-        if not stop_shift_px >= 0:
-            raise ValueError(f'stop_shift_px must be >= 0, got {stop_shift_px!r}')
+        for name, v in (('stop_shift_px', stop_shift_px), ('warp_px', warp_px)):
+            if not v >= 0:
+                raise ValueError(f'{name} must be >= 0, got {v!r}')
         times = {k: 0.0 for k in TIME_KEYS}
         px = max(query.camera.width, query.camera.height) / REFERENCE_LONG_SIDE
         with torch.inference_mode():
             out = self._dense(query.desc, query.camera, T_start, px, times,
                               first_radius=first_radius, iters=iters, retry_all=False,
                               first_view=first_view, max_offset=max_offset,
-                              stop_shift_px=stop_shift_px)
+                              stop_shift_px=stop_shift_px, warp_px=warp_px)
             if out.best is None:
                 result = self._failure(f'dense stage rejected the start pose ({out.reason})')
             else:
@@ -789,7 +837,7 @@ class Localizer:
                iters: Optional[int] = None, retry_all: bool = True,
                first_view: Optional[DenseView] = None,
                max_offset: Optional[Tuple[float, float]] = None,
-               stop_shift_px: float = 0.0) -> _DenseOutcome:
+               stop_shift_px: float = 0.0, warp_px: float = 0.0) -> _DenseOutcome:
         """
         Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
@@ -803,7 +851,9 @@ class Localizer:
         :param max_offset: largest distance ``(m, deg)`` of a kept pose from ``T_start``
         :param stop_shift_px: stop after a kept iteration that moves its render's content by
             less than this (render pixels; 0: off; see :meth:`refine`)
-        :return: the outcome (:class:`_DenseOutcome`)
+        :param warp_px: warp the last render instead of rendering when the pose moves its
+            content by less than this (render pixels; 0: off; see :meth:`refine`)
+        :return: the outcome (:class:`_DenseOutcome`; its view is the last real render)
         """
         cfg = self.config.dense
         grid = _DenseGrid.of(cam_w, self.stride, cfg.render_downsample, cfg.fine.full_res)
@@ -826,7 +876,11 @@ class Localizer:
         while it < n_iters:
             if view is None or (view.T_cw is not T and view is not first_view):
                 with _Timer(times, 'render'):
-                    view = last_render = self._render_view(T, grid)
+                    if warp_px > 0 and last_render is not None and \
+                            last_render.shift_px(T, cell) < warp_px:
+                        view = last_render.warped(T)
+                    else:
+                        view = last_render = self._render_view(T, grid)
             n_run += 1
             if query_fine is None and grid.window > 1:
                 with _Timer(times, 'fine_match'):

@@ -33,7 +33,8 @@ Per frame (options: :class:`~liteloc_ros.localization.config.TrackingConf`,
    sized from the predicted image motion, in the previous frame's last render
    (``reuse_render``) or in one at the prediction. The sparse stage does not run. With
    ``stop_shift_px`` the iterations end once a pose would move the matched render's content
-   by less than that many render pixels.
+   by less than that many render pixels; with ``warp_px`` such a small move is matched against
+   the last render warped by its depth instead of a new render.
 3. The frame is relocalized single-shot (:meth:`Localizer.localize_features`, on the same
    descriptors) when there is no pose to track (first frame, after :meth:`reset` or a loss),
    the last pose is older than ``max_gap_s``, the dense stage rejected the prediction, it kept
@@ -183,7 +184,7 @@ class Tracker:
                 query, T_pred, first_radius=radius, max_iters=self.conf.dense_iters or None,
                 first_view=self._view if self.conf.reuse_render else None,
                 max_offset=(self.conf.max_jump_m, self.conf.max_jump_deg),
-                stop_shift_px=self.conf.stop_shift_px)
+                stop_shift_px=self.conf.stop_shift_px, warp_px=self.conf.warp_px)
             reason = self._rejection(tracked, T_pred)
             if not reason:
                 tracked.mode = 'tracking'
