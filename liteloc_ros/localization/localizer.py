@@ -290,6 +290,29 @@ class DenseView:
     alpha: torch.Tensor
     depth: torch.Tensor
 
+    def _surface_motion(self, T_cw: np.ndarray, stride: int) -> Optional[np.ndarray]:
+        """
+        Image displacement of the rendered surface points when seen from ``T_cw`` instead.
+
+        :param T_cw: the other world-to-camera pose (4x4)
+        :param stride: sample the depth at the centres of cells of ``stride`` render pixels
+        :return: rendered position minus position seen ``[N, 2]`` (render pixels, u then v),
+            None when fewer than 10 rendered points are usable (in front of both cameras)
+        """
+        depth = self.depth.detach().cpu().numpy()[stride // 2::stride, stride // 2::stride]
+        ii, jj = np.nonzero(depth > 0)
+        if ii.size < 10:
+            return None
+        uv = np.stack([jj * stride + stride // 2 + 0.5, ii * stride + stride // 2 + 0.5], 1)
+        X = self.camera.unproject(uv, depth[ii, jj])
+        D = T_cw @ np.linalg.inv(self.T_cw)
+        Y = X @ D[:3, :3].T + D[:3, 3]
+        front = Y[:, 2] > 1e-6
+        if front.sum() < 10:
+            return None
+        uv2, _ = self.camera.project(Y[front])
+        return uv[front] - uv2
+
     def image_shift(self, T_cw: np.ndarray, stride: int) -> Tuple[Tuple[int, int], float]:
         """
         Shift of the rendered content when seen from another pose (cells).
@@ -303,22 +326,73 @@ class DenseView:
             columns) and the 90th percentile of their distance to it, in cells; ``((0, 0),
             inf)`` when nothing usable is rendered
         """
-        depth = self.depth.detach().cpu().numpy()[stride // 2::stride, stride // 2::stride]
-        ii, jj = np.nonzero(depth > 0)
-        if ii.size < 10:
+        d = self._surface_motion(T_cw, stride)
+        if d is None:
             return (0, 0), float('inf')
-        uv = np.stack([jj * stride + stride // 2 + 0.5, ii * stride + stride // 2 + 0.5], 1)
-        X = self.camera.unproject(uv, depth[ii, jj])
-        D = T_cw @ np.linalg.inv(self.T_cw)
-        Y = X @ D[:3, :3].T + D[:3, 3]
-        front = Y[:, 2] > 1e-6
-        if front.sum() < 10:
-            return (0, 0), float('inf')
-        uv2, _ = self.camera.project(Y[front])
-        d = uv[front] - uv2                       # rendered position minus position seen
         med = np.median(d, axis=0)
         spread = float(np.percentile(np.linalg.norm(d - med, axis=1), 90)) / stride
         return (int(np.round(med[1] / stride)), int(np.round(med[0] / stride))), spread
+
+    def warped(self, T_cw: np.ndarray) -> 'DenseView':
+        """
+        Resample this render as seen from a nearby pose (a backward warp by its depth).
+
+        Each pixel of the new view takes its depth from the same pixel of this one (close for
+        sub-pixel to pixel motions away from occlusion edges), is moved into this view and
+        samples features, opacity and depth there bilinearly; pixels whose source is outside
+        this render get none. It costs a resampling instead of a render.
+
+        :param T_cw: the nearby world-to-camera pose (4x4)
+        :return: the warped view at ``T_cw`` (same camera; depth in the new camera)
+        """
+        H, W = self.depth.shape
+        K = self.camera.K
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        depth = self.depth.float()
+        vv, uu = torch.meshgrid(torch.arange(H, dtype=torch.float32) + 0.5,
+                                torch.arange(W, dtype=torch.float32) + 0.5, indexing='ij')
+
+        def move(u, v, z, T):
+            """Pixels with camera depth ``z`` moved by the camera-to-camera motion ``T``."""
+            R = torch.as_tensor(T[:3, :3], dtype=torch.float32)
+            t = torch.as_tensor(T[:3, 3], dtype=torch.float32)
+            X = torch.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1) @ R.T + t
+            zc = X[..., 2].clamp_min(1e-6)
+            return fx * X[..., 0] / zc + cx, fy * X[..., 1] / zc + cy, X[..., 2]
+
+        valid = depth > 0
+        z = torch.where(valid, depth, depth[valid].median() if valid.any() else
+                        torch.tensor(1.0))
+        su, sv, _ = move(uu, vv, z, self.T_cw @ np.linalg.inv(T_cw))   # new -> this view
+        grid = torch.stack([2 * su / W - 1, 2 * sv / H - 1], -1)[None]
+
+        def sample(x):
+            return F.grid_sample(x, grid, mode='bilinear', padding_mode='zeros',
+                                 align_corners=False)[0]
+
+        feats = sample(self.features.permute(2, 0, 1)[None]).permute(1, 2, 0).contiguous()
+        alpha = sample(self.alpha[None, None])[0]
+        d_src = sample(depth[None, None])[0]
+        _, _, z_new = move(su, sv, d_src, T_cw @ np.linalg.inv(self.T_cw))
+        new_depth = torch.where(d_src > 0, z_new, torch.zeros_like(z_new)).to(self.depth.dtype)
+        return DenseView(np.array(T_cw, dtype=np.float64), self.camera, feats, alpha, new_depth)
+
+    def shift_px(self, T_cw: np.ndarray, stride: int) -> float:
+        """
+        How far the rendered content moves when seen from another pose (render pixels).
+
+        A render at ``T_cw`` would differ from this one by about this much, so when it is
+        small the render need not be redone.
+
+        :param T_cw: the other world-to-camera pose (4x4)
+        :param stride: sample the rendered surface every ``stride`` render pixels
+        :return: the 90th percentile of the rendered surface points' displacement (render
+            pixels); inf when nothing usable is rendered
+        """
+        d = self._surface_motion(T_cw, stride)
+        if d is None:
+            return float('inf')
+        return float(np.percentile(np.linalg.norm(d, axis=1), 90))
 
 
 @dataclass
@@ -527,7 +601,8 @@ class Localizer:
     def refine(self, query: QueryFeatures, T_start: np.ndarray,
                first_radius: Optional[int] = None, max_iters: Optional[int] = None,
                first_view: Optional['DenseView'] = None,
-               max_offset: Optional[Tuple[float, float]] = None) -> LocalizationResult:
+               max_offset: Optional[Tuple[float, float]] = None,
+               stop_shift_px: float = 0.0, warp_px: float = 0.0) -> LocalizationResult:
         """
         Dense stage only, from a given pose (no sparse stage): tracking's step.
 
@@ -544,9 +619,16 @@ class Localizer:
             moves (:meth:`DenseView.image_shift`). Ignored when rendered for another camera.
         :param max_offset: ``(metres, degrees)``: an iteration whose pose is further than this
             from ``T_start`` is not kept (so a tracker's jump gate ends a lost attempt early)
+        :param stop_shift_px: stop after a kept iteration whose pose moves the content of the
+            render it matched by less than this (render pixels, 90th percentile,
+            :meth:`DenseView.shift_px`): a render at the new pose would be nearly the same,
+            and so would its matches and pose (0: off)
+        :param warp_px: an iteration whose pose moves the content of the last render by less
+            than this (render pixels, as ``stop_shift_px``) matches that render warped to the
+            pose (:meth:`DenseView.warped`) instead of a new render (0: off)
         :return: the result (``source='prior'`` on success, ``view`` set to the last render);
             ``times`` has no descriptor time
-        :raises ValueError: on an invalid pose, radius or cap
+        :raises ValueError: on an invalid pose, radius, cap or shift
         """
         t0 = time.perf_counter()
         T_start = validate_pose(T_start, 'T_start')
@@ -558,12 +640,16 @@ class Localizer:
         iters = self.config.dense.iters if max_iters is None else int(max_iters)
         if iters < 1:
             raise ValueError(f'refine needs at least one dense iteration, got {iters}')
+        for name, v in (('stop_shift_px', stop_shift_px), ('warp_px', warp_px)):
+            if not v >= 0:
+                raise ValueError(f'{name} must be >= 0, got {v!r}')
         times = {k: 0.0 for k in TIME_KEYS}
         px = max(query.camera.width, query.camera.height) / REFERENCE_LONG_SIDE
         with torch.inference_mode():
             out = self._dense(query.desc, query.camera, T_start, px, times,
                               first_radius=first_radius, iters=iters, retry_all=False,
-                              first_view=first_view, max_offset=max_offset)
+                              first_view=first_view, max_offset=max_offset,
+                              stop_shift_px=stop_shift_px, warp_px=warp_px)
             if out.best is None:
                 result = self._failure(f'dense stage rejected the start pose ({out.reason})')
             else:
@@ -761,7 +847,8 @@ class Localizer:
                times: Dict[str, float], first_radius: Optional[int] = None,
                iters: Optional[int] = None, retry_all: bool = True,
                first_view: Optional[DenseView] = None,
-               max_offset: Optional[Tuple[float, float]] = None) -> _DenseOutcome:
+               max_offset: Optional[Tuple[float, float]] = None,
+               stop_shift_px: float = 0.0, warp_px: float = 0.0) -> _DenseOutcome:
         """
         Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
@@ -773,7 +860,11 @@ class Localizer:
         :param first_view: a render the first iteration matches against instead of rendering
             at ``T_start`` (see :meth:`refine`)
         :param max_offset: largest distance ``(m, deg)`` of a kept pose from ``T_start``
-        :return: the outcome (:class:`_DenseOutcome`)
+        :param stop_shift_px: stop after a kept iteration that moves its render's content by
+            less than this (render pixels; 0: off; see :meth:`refine`)
+        :param warp_px: warp the last render instead of rendering when the pose moves its
+            content by less than this (render pixels; 0: off; see :meth:`refine`)
+        :return: the outcome (:class:`_DenseOutcome`; its view is the last real render)
         """
         cfg = self.config.dense
         grid = _DenseGrid.of(cam_w, self.stride, cfg.render_downsample, cfg.fine.full_res)
@@ -785,9 +876,10 @@ class Localizer:
         n_iters = cfg.iters if iters is None else iters
         radius = cfg.coarse.first_radius if first_radius is None else first_radius
         it, why, n_run, view, last_render, offset = 0, '', 0, None, None, (0, 0)
+        cell = self.stride // cfg.render_downsample                 # render pixels per cell
         if first_view is not None and first_view.camera == grid.cam_render:
             view = first_view
-            offset, spread = first_view.image_shift(T, self.stride // cfg.render_downsample)
+            offset, spread = first_view.image_shift(T, cell)
             if not np.isfinite(spread):
                 view, offset = None, (0, 0)
             elif radius > 0:
@@ -795,7 +887,11 @@ class Localizer:
         while it < n_iters:
             if view is None or (view.T_cw is not T and view is not first_view):
                 with _Timer(times, 'render'):
-                    view = last_render = self._render_view(T, grid)
+                    if warp_px > 0 and last_render is not None and \
+                            last_render.shift_px(T, cell) < warp_px:
+                        view = last_render.warped(T)
+                    else:
+                        view = last_render = self._render_view(T, grid)
             n_run += 1
             if query_fine is None and grid.window > 1:
                 with _Timer(times, 'fine_match'):
@@ -829,6 +925,12 @@ class Localizer:
                 best, best_ratio = trial.estimate(), ratio
             it += 1
             radius, offset = cfg.coarse.radius, (0, 0)
+            if stop_shift_px > 0 and it < n_iters and \
+                    view.shift_px(T, cell) < stop_shift_px:
+                logger.debug('dense iteration %d: render shift below %g px', it - 1,
+                             stop_shift_px)
+                why = ''
+                break
             if view is first_view:
                 view = None                           # render at the new pose next
             if step_m < cfg.stop_step_m and step_deg < cfg.stop_step_deg:
