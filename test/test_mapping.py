@@ -242,8 +242,6 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
 
 
 def test_unreadable_dataset_is_one_line_and_status_2(tmp_path, capsys):
-    with pytest.raises(SystemExit) as e:
-        pipeline.cli(['--dataset', str(tmp_path / 'missing'), '--out', str(tmp_path / 'm')])
-    assert e.value.code == 2
+    assert pipeline.cli(['--dataset', str(tmp_path / 'missing'), '--out', str(tmp_path / 'm')]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count('\n') == 0 and 'missing' in err and 'Traceback' not in err

@@ -161,44 +161,44 @@ def test_depth_is_placed_by_tf(scene, tmp_path):
         assert f.depth_camera == f.camera
 
 
-def _cli_error(caplog, args) -> str:
-    caplog.clear()
-    with caplog.at_level(logging.ERROR):
-        assert pipeline.cli(args) == 2
-    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
-    assert len(errors) == 1 and '\n' not in errors[0] and 'Traceback' not in caplog.text
-    return errors[0]
+def _cli_error(capsys, args) -> str:
+    capsys.readouterr()
+    assert pipeline.cli(args) == 2
+    err = capsys.readouterr().err                   # progress bars, then the error line
+    lines = [x for x in err.replace('\r', '\n').splitlines() if x.startswith('liteloc-map:')]
+    assert len(lines) == 1 and 'Traceback' not in err, err
+    return lines[0]
 
 
-def test_bad_input_is_one_line_and_exit_status_2(scene, bag, tmp_path, caplog):
+def test_bad_input_is_one_line_and_exit_status_2(scene, bag, tmp_path, capsys):
     _, frames = scene
     out = tmp_path / 'm.liteloc'
     base = ['--bag', str(bag), '--out', str(out), '--work-dir', str(tmp_path / 'w')]
-    msg = _cli_error(caplog, base + ['--image-topic', '/nope'])
+    msg = _cli_error(capsys, base + ['--image-topic', '/nope'])
     assert "'/nope' is not in the bag" in msg and '/camera/camera_info [' in msg
-    msg = _cli_error(caplog, base + ['--image-topic', IMAGES, '--camera-info-topic', '/ci'])
+    msg = _cli_error(capsys, base + ['--image-topic', IMAGES, '--camera-info-topic', '/ci'])
     assert "CameraInfo topic '/ci' is not in the bag" in msg
-    msg = _cli_error(caplog, base + ['--image-topic', DEPTH_TOPIC])
+    msg = _cli_error(capsys, base + ['--image-topic', DEPTH_TOPIC])
     assert "unsupported image encoding '16UC1'" in msg
-    msg = _cli_error(caplog, base + ['--image-topic', IMAGES, '--map-frame', 'world'])
+    msg = _cli_error(capsys, base + ['--image-topic', IMAGES, '--map-frame', 'world'])
     assert "frame 'world' is not in the TF tree" in msg
     broken = write_robot_bag(frames, tmp_path / 'broken', drop_edges=['base_link'])
-    msg = _cli_error(caplog, ['--bag', str(broken), '--out', str(out), '--image-topic', IMAGES])
+    msg = _cli_error(capsys, ['--bag', str(broken), '--out', str(out), '--image-topic', IMAGES])
     assert "chain up from 'camera_optical_frame' ends at 'base_link'" in msg
     no_map = write_robot_bag(frames, tmp_path / 'no_map', drop_edges=['odom'], odometry=True)
-    msg = _cli_error(caplog, ['--bag', str(no_map), '--out', str(out), '--image-topic', IMAGES,
+    msg = _cli_error(capsys, ['--bag', str(no_map), '--out', str(out), '--image-topic', IMAGES,
                               '--pose-topic', '/odom'])
     assert "gives poses in 'odom', not in --map-frame 'map'" in msg
     tum = tmp_path / 'far.txt'
     tum.write_text('12.5 0 0 0 0 0 0 1\n13.5 0 0 0 0 0 0 1\n')
-    msg = _cli_error(caplog, base + ['--image-topic', IMAGES, '--poses-tum', str(tum)])
+    msg = _cli_error(capsys, base + ['--image-topic', IMAGES, '--poses-tum', str(tum)])
     assert 'has a pose within 0.05 s' in msg
     tum.write_text('12.5 0 0 0 0 0 0 1\n13.5 0 0 x 0 0 0 1\n')
-    msg = _cli_error(caplog, base + ['--image-topic', IMAGES, '--poses-tum', str(tum)])
+    msg = _cli_error(capsys, base + ['--image-topic', IMAGES, '--poses-tum', str(tum)])
     assert f'{tum}:2' in msg
-    msg = _cli_error(caplog, base + ['--image-topic', IMAGES, '--pose-topic', '/tf'])
+    msg = _cli_error(capsys, base + ['--image-topic', IMAGES, '--pose-topic', '/tf'])
     assert "pose topic '/tf' has type tf2_msgs/msg/TFMessage" in msg
-    msg = _cli_error(caplog, ['--bag', str(tmp_path / 'none'), '--out', str(out),
+    msg = _cli_error(capsys, ['--bag', str(tmp_path / 'none'), '--out', str(out),
                               '--image-topic', IMAGES])
     assert 'bag not found' in msg
     assert not out.exists()
