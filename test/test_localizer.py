@@ -161,46 +161,15 @@ def test_prior_always_without_agreement_fails(random_map, first_radius):
         loc.refine(q, np.eye(4), first_radius=-1)
 
 
-@pytest.mark.parametrize('stop_shift_px', [0.0, 0.5])
-def test_refine_stop_shift_px_skips_renders_that_would_not_move(
-        random_map, monkeypatch, stop_shift_px):
-    # Scripted iterations: the first moves the camera 5 cm (the render's content about 2 px),
-    # the later ones 0.1 mm (hundredths of a pixel). Only the shift criterion may stop early.
-    loc = Localizer(random_map, with_overrides(LocalizerConfig(), {
-        'dense.iters': 4, 'dense.stop_step_m': 0.0, 'dense.stop_step_deg': 0.0}))
-    rng = np.random.default_rng(3)
-    X = rng.uniform([-1, -1, 2], [1, 1, 4], (200, 3))
-    renders, steps = [], iter([0.05, 1e-4, 1e-4, 1e-4])
-    render_view = loc._render_view
+def _scripted_refine(random_map, monkeypatch):
+    """
+    Make a 4-iteration localizer whose match-and-solve steps are scripted.
 
-    def counting_render(T_cw, grid):
-        renders.append(T_cw)
-        return render_view(T_cw, grid)
+    The first step moves the camera 5 cm (the render's content about 2 px), the later ones
+    0.1 mm (hundredths of a pixel).
 
-    def scripted(query_coarse, query_fine, view, grid, radius, offset, centroids, cam_w, px,
-                 times):
-        T = view.T_cw @ make_pose(np.eye(3), [-next(steps), 0.0, 0.0])
-        q_uv, _ = cam_w.project(X @ T[:3, :3].T + T[:3, 3])
-        res = PnPResult(True, T, np.ones(len(X), bool), len(X))
-        return _Trial('', res, q_uv, X, np.arange(len(X)), None)
-
-    monkeypatch.setattr(loc, '_render_view', counting_render)
-    monkeypatch.setattr(loc, '_match_and_solve', scripted)
-    q = QueryFeatures(CAM, torch.zeros(64, 60, 80), 0.0)
-    res = loc.refine(q, np.eye(4), stop_shift_px=stop_shift_px)
-    assert res.success
-    # off: every iteration renders; 0.5 px: the 0.1 mm step ends it before a third render
-    expected = 4 if stop_shift_px == 0 else 2
-    assert res.dense_iterations == len(renders) == expected
-    assert np.isclose(res.T_cw[0, 3], -(0.05 + 1e-4 * (expected - 1)))
-    with pytest.raises(ValueError, match='stop_shift_px'):
-        loc.refine(q, np.eye(4), stop_shift_px=-1.0)
-
-
-@pytest.mark.parametrize('warp_px', [0.0, 0.5, 10.0])
-def test_refine_warp_px_warps_the_last_render_for_small_moves(random_map, monkeypatch, warp_px):
-    # Scripted iterations as above (5 cm, then 0.1 mm steps), always 4: iterations whose pose
-    # moves the last render's content by less than warp_px match it warped, not a new render.
+    :return: the localizer, a query, the list of rendered poses and the list of matched views
+    """
     loc = Localizer(random_map, with_overrides(LocalizerConfig(), {
         'dense.iters': 4, 'dense.stop_step_m': 0.0, 'dense.stop_step_deg': 0.0}))
     rng = np.random.default_rng(3)
@@ -222,7 +191,29 @@ def test_refine_warp_px_warps_the_last_render_for_small_moves(random_map, monkey
 
     monkeypatch.setattr(loc, '_render_view', counting_render)
     monkeypatch.setattr(loc, '_match_and_solve', scripted)
-    q = QueryFeatures(CAM, torch.zeros(64, 60, 80), 0.0)
+    return loc, QueryFeatures(CAM, torch.zeros(64, 60, 80), 0.0), renders, matched
+
+
+@pytest.mark.parametrize('stop_shift_px', [0.0, 0.5])
+def test_refine_stop_shift_px_skips_renders_that_would_not_move(
+        random_map, monkeypatch, stop_shift_px):
+    # Only the shift criterion may stop the scripted iterations early.
+    loc, q, renders, _ = _scripted_refine(random_map, monkeypatch)
+    res = loc.refine(q, np.eye(4), stop_shift_px=stop_shift_px)
+    assert res.success
+    # off: every iteration renders; 0.5 px: the 0.1 mm step ends it before a third render
+    expected = 4 if stop_shift_px == 0 else 2
+    assert res.dense_iterations == len(renders) == expected
+    assert np.isclose(res.T_cw[0, 3], -(0.05 + 1e-4 * (expected - 1)))
+    with pytest.raises(ValueError, match='stop_shift_px'):
+        loc.refine(q, np.eye(4), stop_shift_px=-1.0)
+
+
+@pytest.mark.parametrize('warp_px', [0.0, 0.5, 10.0])
+def test_refine_warp_px_warps_the_last_render_for_small_moves(random_map, monkeypatch, warp_px):
+    # The scripted iterations always run 4 times: those whose pose moves the last render's
+    # content by less than warp_px match it warped, not a new render.
+    loc, q, renders, matched = _scripted_refine(random_map, monkeypatch)
     res = loc.refine(q, np.eye(4), warp_px=warp_px)
     assert res.success and res.dense_iterations == 4
     # off: 4 renders; 0.5 px: the 5 cm step (about 2 px) renders, the 0.1 mm ones warp;
