@@ -242,6 +242,7 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
 
 
 def test_unreadable_dataset_is_one_line_and_status_2(tmp_path, capsys):
-    assert pipeline.cli(['--dataset', str(tmp_path / 'missing'), '--out', str(tmp_path / 'm')]) == 2
+    argv = ['--dataset', str(tmp_path / 'missing'), '--out', str(tmp_path / 'm')]
+    assert pipeline.cli(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.count('\n') == 0 and 'missing' in err and 'Traceback' not in err
