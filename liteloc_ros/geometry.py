@@ -124,15 +124,16 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vector (axis times angle, radians) of a rotation matrix; inverse of so3_exp."""
     R = np.asarray(R, dtype=np.float64)
     cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(cos)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * w
+    w = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin = np.linalg.norm(w)
+    angle = np.arctan2(sin, cos)     # accurate at small angles, where arccos is not
+    if sin < 1e-12 and cos > 0:
+        return w
     if np.pi - angle < 1e-6:         # near pi: axis from the symmetric part
         M = 0.5 * (R + np.eye(3))
         axis = M[:, int(np.argmax(np.diag(M)))]
         return angle * axis / np.linalg.norm(axis)
-    return angle * w / (2.0 * np.sin(angle))
+    return w * (angle / sin)
 
 
 def interpolate_pose(T_a: np.ndarray, T_b: np.ndarray, s: float) -> np.ndarray:

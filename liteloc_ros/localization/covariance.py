@@ -61,7 +61,7 @@ from typing import Any, Dict, Sequence
 import numpy as np
 
 from ..camera import Camera
-from ..geometry import camera_center, skew
+from ..geometry import camera_center, skew, so3_log
 
 logger = logging.getLogger(__name__)
 
@@ -216,21 +216,6 @@ def attached_frame_covariance(cov: np.ndarray, camera_centre: np.ndarray,
 CHI2 = {6: (12.5916, 5.3481), 3: (7.8147, 2.3660)}
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle, radians) of a rotation matrix."""
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    w = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    sin = np.linalg.norm(w)
-    angle = np.arctan2(sin, cos)
-    if sin < 1e-12:
-        if cos > 0:
-            return w
-        M = 0.5 * (R + np.eye(3))                    # angle pi: axis from the symmetric part
-        axis = M[:, int(np.argmax(np.diag(M)))]
-        return np.pi * axis / np.linalg.norm(axis)
-    return w * (angle / sin)
-
-
 def pose_error_vector(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
     """
     6-D error of an estimated pose in this module's parameters (ROS ``PoseWithCovariance``).
@@ -245,7 +230,7 @@ def pose_error_vector(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
     """
     R_est, R_gt = T_est[:3, :3].T, T_gt[:3, :3].T
     c_est, c_gt = camera_center(T_est), camera_center(T_gt)
-    return np.concatenate([c_est - c_gt, _rotvec(R_est @ R_gt.T)])
+    return np.concatenate([c_est - c_gt, so3_log(R_est @ R_gt.T)])
 
 
 def _nees(e: np.ndarray, cov: np.ndarray) -> float:
