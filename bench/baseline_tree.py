@@ -28,29 +28,37 @@ from types import ModuleType
 
 NAME = 'liteloc_baseline'
 
+#: Resolved source root -> package name, one package per tree imported in this process.
+_TREES = {}
+
 
 def import_tree(src: Path) -> ModuleType:
     """
-    Import ``src/liteloc_ros`` as the package :data:`NAME` (once per process).
+    Import ``src/liteloc_ros`` as a package of its own (once per tree and process).
+
+    The first tree is the package :data:`NAME`, further ones ``NAME_1``, ``NAME_2``, ...: a
+    benchmark can hold several trees side by side (one row per commit of an ablation).
 
     :param src: root of the other source tree.
-    :return: the package; import its modules with ``importlib.import_module(NAME + '.x')``.
+    :return: the package; import its modules with :func:`module`.
     :raises SystemExit: naming the missing ``__init__.py``.
     """
-    if NAME in sys.modules:
-        return sys.modules[NAME]
-    init = Path(src) / 'liteloc_ros' / '__init__.py'
+    root = Path(src).resolve()
+    if root in _TREES:
+        return sys.modules[_TREES[root]]
+    init = root / 'liteloc_ros' / '__init__.py'
     if not init.is_file():
         raise SystemExit(f'--baseline-src: {init} does not exist')
+    name = NAME if not _TREES else f'{NAME}_{len(_TREES)}'
     spec = importlib.util.spec_from_file_location(
-        NAME, init, submodule_search_locations=[str(init.parent)])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[NAME] = module
-    spec.loader.exec_module(module)
-    return module
+        name, init, submodule_search_locations=[str(init.parent)])
+    package = importlib.util.module_from_spec(spec)
+    sys.modules[name] = package
+    _TREES[root] = name
+    spec.loader.exec_module(package)
+    return package
 
 
 def module(src: Path, name: str) -> ModuleType:
     """Import module ``name`` (e.g. ``'localization'``) of the tree at ``src``."""
-    import_tree(src)
-    return importlib.import_module(f'{NAME}.{name}')
+    return importlib.import_module(f'{import_tree(src).__name__}.{name}')

@@ -58,11 +58,14 @@ import sys
 import time
 
 import baseline_tree
+from liteloc_ros import localization
+from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import pose_error, recall
-from liteloc_ros.localization import get_conf, Localizer, Tracker, with_overrides
+from liteloc_ros.localization import get_conf, with_overrides
 from liteloc_ros.localization.covariance import pose_error_vector
-from liteloc_ros.localization.evaluate import covariance_report, frame_stamps
+from liteloc_ros.localization.evaluate import (attempt_records, covariance_report,
+                                               frame_stamps, refusal_report)
 from liteloc_ros.localization.localizer import TIME_KEYS
 from liteloc_ros.mapfile import load_map
 import numpy as np
@@ -98,13 +101,42 @@ def parse_extra(spec: str):
     return name, ('default', kw, name.startswith('tracking'))
 
 
-def load_baseline(src: Path):
-    """
-    Import the ``liteloc_ros`` package of another source tree (:mod:`baseline_tree`).
+def parse_tree_row(spec: str):
+    """``'row=/src:a.b=1'`` -> ``('row', (Path('/src'), {'a.b': 1}, tracking))``."""
+    name, _, rest = spec.partition('=')
+    src, _, over = rest.partition(':')
+    if not name or not src:
+        raise SystemExit(f'--tree-row {spec!r}: expected ROW=SRC[:PATH=VALUE,...]')
+    kw = parse_extra(f'{name}:{over}')[1][1] if over else {}
+    return name, (Path(src), kw, name.startswith('tracking'))
 
-    :return: its ``localization`` module and its ``Camera`` class
+
+def make_localize(loc_module, camera_cls, map_arg, conf, tracking: bool):
     """
-    return baseline_tree.module(src, 'localization'), baseline_tree.module(src, 'camera').Camera
+    One row's ``localize(image, frame, stamp)`` with a package's own localizer.
+
+    :param loc_module: a ``localization`` module (this tree's or another tree's,
+        :mod:`baseline_tree`), with its ``Localizer``, ``Tracker``
+    :param camera_cls: that package's ``Camera`` (frames carry this tree's)
+    :param map_arg: a loaded map of this tree, or the map path for another tree
+    :return: ``(localize, reset)``; ``reset`` is ``None`` for single-shot rows
+    """
+    loc = loc_module.Localizer(map_arg, conf)
+
+    def cam(fr):
+        c = fr.camera
+        return c if isinstance(c, camera_cls) else camera_cls(c.width, c.height, c.K, c.dist)
+    if not tracking:
+        return (lambda image, fr, stamp: loc.localize(image, cam(fr))), None
+    tracker = loc_module.Tracker(loc)
+
+    def step(image, fr, stamp, seq=[None]):
+        s = fr.name.rpartition('/')[0]
+        if s != seq[0]:
+            tracker.reset()
+            seq[0] = s
+        return tracker.step(image, cam(fr), stamp)
+    return step, tracker.reset
 
 
 class Runner:
@@ -136,7 +168,9 @@ class Runner:
                        mode=getattr(res, 'mode', 'single_shot'),
                        fallback_reason=getattr(res, 'fallback_reason', ''),
                        dense_iterations=getattr(res, 'dense_iterations', 0),
-                       dense_pnp_input=res.condensed_matches, dense_matches=res.dense_matches)
+                       dense_pnp_input=res.condensed_matches, dense_matches=res.dense_matches,
+                       attempts=attempt_records(res, frame.T_cw) if hasattr(res, 'attempts')
+                       else [])
         t, r = pose_error(T_cw, frame.T_cw) if ok else (math.inf, math.inf)
         cov = getattr(res, 'covariance', None) if ok else None
         rec.update(t_err_cm=t, r_err_deg=r, covariance=cov,
@@ -163,6 +197,7 @@ class Runner:
             'mean_dense_iterations': float(np.mean([r['dense_iterations'] for r in recs])),
             'tracked': int(sum(r['mode'] == 'tracking' for r in recs)),
             'covariance': covariance_report(recs),
+            'refusals': refusal_report(recs),
             'fallback_reasons': dict(Counter(
                 r['fallback_reason'].split(':')[0].split(' (')[0] for r in recs
                 if r['fallback_reason'])),
@@ -185,7 +220,8 @@ class Runner:
                              'r_err_deg': fin(r['r_err_deg']), 'wall_s': r['wall_s'],
                              'mode': r['mode'], 'fallback_reason': r['fallback_reason'],
                              'dense_iterations': r['dense_iterations'],
-                             **{k: r[k] for k in ('reason', 'source', 'sparse_inliers') if k in r}}
+                             **{k: r[k] for k in ('reason', 'source', 'sparse_inliers', 'attempts')
+                                if k in r}}
                             for r in recs]
         return out
 
@@ -210,6 +246,9 @@ def main() -> None:
     p.add_argument('--fps', type=float, default=30.0, help='source frame rate (tracking)')
     p.add_argument('--baseline-src', type=Path, default=None,
                    help='source tree whose liteloc_ros default localizer is the baseline row')
+    p.add_argument('--tree-row', nargs='+', default=[], metavar='ROW=SRC[:PATH=VALUE,...]',
+                   help='rows of other source trees (their default preset with these '
+                   'overrides; tracking when ROW starts with "tracking")')
     p.add_argument('--profile', action='store_true', help='cProfile every variant')
     p.add_argument('--backend', default='auto', help='renderer backend (render_backend)')
     p.add_argument('--device', default='cpu')
@@ -234,28 +273,18 @@ def main() -> None:
     for name, (preset, kw, tracking) in specs.items():
         cfg = with_overrides(get_conf(preset), dict(kw, device=args.device,
                                                     render_backend=args.backend))
-        loc = Localizer(m, cfg)
-        if tracking:
-            tracker = Tracker(loc)
-
-            def step(image, fr, stamp, tracker=tracker, seq=[None]):
-                s = fr.name.rpartition('/')[0]
-                if s != seq[0]:
-                    tracker.reset()
-                    seq[0] = s
-                return tracker.step(image, fr.camera, stamp)
-            runners.append(Runner(name, step, args.profile, reset=tracker.reset))
-        else:
-            runners.append(Runner(name, lambda image, fr, stamp, loc=loc:
-                                  loc.localize(image, fr.camera), args.profile))
+        localize, reset = make_localize(localization, Camera, m, cfg, tracking)
+        runners.append(Runner(name, localize, args.profile, reset=reset))
+    trees = dict(parse_tree_row(spec) for spec in args.tree_row)
     if args.baseline_src is not None:
-        base, BaseCamera = load_baseline(args.baseline_src)
-        bloc = base.Localizer(str(args.map), base.LocalizerConfig())
-
-        def baseline(image, fr, stamp):
-            c = fr.camera
-            return bloc.localize(image, BaseCamera(c.width, c.height, c.K, c.dist))
-        runners.insert(0, Runner('baseline', baseline, args.profile))
+        trees = {'baseline': (args.baseline_src, {}, False), **trees}
+    for i, (name, (src, kw, tracking)) in enumerate(trees.items()):
+        tloc = baseline_tree.module(src, 'localization')
+        cfg = tloc.with_overrides(tloc.get_conf('default'),
+                                  dict(kw, device=args.device, render_backend=args.backend))
+        localize, reset = make_localize(tloc, baseline_tree.module(src, 'camera').Camera,
+                                        str(args.map), cfg, tracking)
+        runners.insert(i, Runner(name, localize, args.profile, reset=reset))
     sift = None
     if not args.no_sift:
         sys.path.insert(0, str(Path(__file__).resolve().parent))

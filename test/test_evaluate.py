@@ -22,7 +22,8 @@ from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import make_pose
 from liteloc_ros.localization import evaluate, plots
-from liteloc_ros.localization.localizer import LocalizationResult, TIME_KEYS
+from liteloc_ros.localization.localizer import (DenseAttempt, LocalizationResult,
+                                                TIME_KEYS)
 import numpy as np
 import pytest
 
@@ -59,6 +60,37 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
     assert seen['tracking'] is False and seen['fps'] == 30.0
     assert seen['dataset_format'] == 'auto' and seen['split'] == 'test' and seen['out'] is None
     assert seen['config'] == evaluate.LocalizerConfig()
+    evaluate.cli(['--map', 'm', '--dataset', 'd', '--set', 'dense.require=false',
+                  'sparse.hypotheses=2'])
+    assert seen['config'].dense.require is False and seen['config'].sparse.hypotheses == 2
+    with pytest.raises(SystemExit):
+        evaluate.cli(['--map', 'm', '--dataset', 'd', '--set', 'dense.nope=1'])
+
+
+def test_refusal_report_tells_a_refused_good_start_from_a_missing_pose():
+    gt = np.eye(4)
+    near = SimpleNamespace(attempts=[DenseAttempt(make_pose(np.eye(3), [0.03, 0, 0]), 'sparse',
+                                                  40, 400, False, False, 'dense PnP: 12 inliers')])
+    far = SimpleNamespace(attempts=[DenseAttempt(make_pose(np.eye(3), [0.5, 0, 0]), 'sparse',
+                                                 35, 400, True, False, 'dense PnP: 3 inliers')])
+    a = evaluate.attempt_records(near, gt)
+    assert a[0]['t_err_cm'] == pytest.approx(3.0) and a[0]['kept'] is False
+    assert a[0]['sparse_inliers'] == 40 and a[0]['reason'] == 'dense PnP: 12 inliers'
+    recs = [dict(_record(math.inf, math.inf, ok=False), reason='dense stage did not confirm '
+                 'the sparse pose (x)', attempts=a),
+            dict(_record(math.inf, math.inf, ok=False), reason='dense stage did not confirm '
+                 '3 sparse poses (x)', attempts=evaluate.attempt_records(far, gt)),
+            dict(_record(math.inf, math.inf, ok=False), reason='12 sparse matches, fewer than '
+                 '30', attempts=[]),
+            _record(1.5, 0.2), dict(_record(7.0, 0.4), source='sparse'),
+            _record(math.inf, math.inf, ok=False)]               # dropped: no reason
+    r = evaluate.summarize(recs)['refusals']
+    assert r['refused'] == 3 and r['refused_first_start_within_cm'] == 1
+    assert r['reasons'] == {'dense stage did not confirm the sparse pose': 1,
+                            'dense stage did not confirm N sparse poses': 1,
+                            'N sparse matches, fewer than N': 1}
+    assert r['worst_accepted_t_cm'] == 7.0
+    assert r['accepted_by_source'] == {'dense': 1, 'sparse': 1}
 
 
 def test_summary_counts_failures_as_failures():

@@ -157,6 +157,13 @@ def test_prior_always_without_agreement_fails(random_map, first_radius):
     q = loc.describe(img, CAM)
     res = loc.refine(q, np.eye(4), first_radius=first_radius or None)
     assert not res.success and 'rejected' in res.reason
+    assert res.dense_iterations == 1
+    # unless asked to: the same render once more, all-vs-all (no second render)
+    if first_radius:
+        renders, render_view = [], loc._render_view
+        loc._render_view = lambda T, grid: renders.append(T) or render_view(T, grid)
+        res = loc.refine(q, np.eye(4), first_radius=first_radius, retry_all=True)
+        assert not res.success and res.dense_iterations == 2 and len(renders) == 1
     with pytest.raises(ValueError):
         loc.refine(q, np.eye(4), first_radius=-1)
 
@@ -385,10 +392,18 @@ def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
     res = loc.localize_features(query)
     assert len(starts) >= 2 and not np.allclose(starts[0], starts[1])
     assert (res.success and res.source == 'dense') or 'did not confirm' in res.reason
+    # each start is on the result, for a diagnosis: the refused one with its reason
+    first = res.attempts[0]
+    assert len(res.attempts) == len(starts) and np.allclose(first.T_start, starts[0])
+    assert (first.source, first.kept, first.reason, first.weak) == ('sparse', False, 'forced',
+                                                                    hyps[0].weak)
+    assert first.sparse_inliers == hyps[0].estimate.num_inliers
+    assert res.attempts[-1].kept == res.success
     loc._dense = lambda desc, cam, T_start, *a, **kw: real(desc, cam, T_start, *a, **kw)._replace(
         best=None, reason='forced')
     res = loc.localize_features(query)
     assert not res.success and f'did not confirm {len(hyps)} sparse poses (forced)' in res.reason
+    assert [a.kept for a in res.attempts] == [False] * len(hyps)
 
 
 @pytest.mark.slow

@@ -208,6 +208,27 @@ def test_presets_and_overrides():
         {'cuda'}
     with pytest.raises(ValueError):
         pipeline.get_conf('nope')
+    # any field by its dotted path, applied after the named overrides
+    c = pipeline.with_overrides(pipeline.get_conf('indoor'), steps=7,
+                                fields={'train.depth_weight': 0.2, 'train.steps': 9})
+    assert c.train.depth_weight == 0.2 and c.train.steps == 9
+    with pytest.raises(ValueError, match='train.nope'):
+        pipeline.with_overrides(pipeline.get_conf('indoor'), fields={'train.nope': 1})
+
+
+def test_set_reaches_the_preset_and_a_bad_path_is_one_line(monkeypatch, tmp_path, capsys):
+    seen = {}
+    monkeypatch.setattr(pipeline, 'main', lambda conf, *a, **kw: seen.update(conf=conf))
+    rc = pipeline.cli(['--dataset', str(tmp_path), '--out', str(tmp_path / 'x.liteloc'),
+                       '--conf', 'fast', '--set', 'train.depth_weight=0.5',
+                       'init.source="triangulate"'])
+    assert rc == 0 and seen['conf'].train.depth_weight == 0.5
+    assert seen['conf'].init.source == 'triangulate'
+    capsys.readouterr()
+    rc = pipeline.cli(['--dataset', str(tmp_path), '--out', str(tmp_path / 'x.liteloc'),
+                       '--conf', 'fast', '--set', 'train.nope=1'])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and 'train.nope' in err[0]
 
 
 def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):

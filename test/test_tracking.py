@@ -90,8 +90,9 @@ class FakeLocalizer(Localizer):
                                   scene_depth_m=2.0, view=f'view at {T[0, 3]:.2f}')
 
     def refine(self, query, T_start, first_radius=None, max_iters=None, first_view=None,
-               max_offset=None, stop_shift_px=0.0, warp_px=0.0):
+               max_offset=None, stop_shift_px=0.0, warp_px=0.0, retry_all=False):
         self.calls.append(('refine', T_start.copy(), first_radius, first_view))
+        assert retry_all == self.config.tracking.retry_all
         assert max_offset == (self.config.tracking.max_jump_m, self.config.tracking.max_jump_deg)
         assert stop_shift_px == self.config.tracking.stop_shift_px
         assert warp_px == self.config.tracking.warp_px

@@ -25,10 +25,11 @@ stages (sparse matching, dense matching, condensing, PnP, covariance) are module
 from .config import (CoarseConf, CondenseConf, confs, DenseConf, FineConf, get_conf,
                      LocalizerConfig, PnPConf, PriorConf, SparseConf, TrackingConf,
                      with_overrides)
-from .localizer import DenseView, LocalizationResult, Localizer, QueryFeatures
+from .localizer import (DenseAttempt, DenseView, LocalizationResult, Localizer,
+                        QueryFeatures)
 from .tracking import Tracker
 
-__all__ = ['CoarseConf', 'CondenseConf', 'confs', 'DenseConf', 'DenseView', 'FineConf',
-           'get_conf', 'LocalizationResult', 'Localizer', 'LocalizerConfig', 'PnPConf',
-           'PriorConf', 'QueryFeatures', 'SparseConf', 'Tracker', 'TrackingConf',
+__all__ = ['CoarseConf', 'CondenseConf', 'confs', 'DenseAttempt', 'DenseConf', 'DenseView',
+           'FineConf', 'get_conf', 'LocalizationResult', 'Localizer', 'LocalizerConfig',
+           'PnPConf', 'PriorConf', 'QueryFeatures', 'SparseConf', 'Tracker', 'TrackingConf',
            'with_overrides']

@@ -32,13 +32,14 @@ adaptive stopping, STDLoc's 7-Scenes setting). Why the defaults are what they
 are: ``docs/decisions/localization.md``.
 """
 
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar, Dict, Iterable, Mapping, Optional
 
 import numpy as np
 
 from .condense import BACKENDS as CONDENSE_BACKENDS
 from ..cpu import PRECISIONS
+from ..overrides import get_field, with_overrides  # noqa: F401 (this module's API)
 
 PRIOR_MODES = ('auto', 'always', 'never')
 MOTION_MODELS = ('constant_velocity', 'static')
@@ -386,6 +387,9 @@ class TrackingConf:
     :param warp_px: an iteration whose pose moves the last render's content by less than this
         many render pixels matches that render warped to the pose by its depth instead of a
         new render (0: off; on redkitchen 0.5 saves 8 % but loses a frame at 2 cm / 2 deg)
+    :param retry_all: when the local first iteration is not kept (the prediction was off,
+        e.g. after dropped frames), match the same render all-vs-all before relocalizing:
+        one coarse pass instead of a whole single shot
     """
 
     _PATH: ClassVar[str] = 'tracking'
@@ -404,6 +408,7 @@ class TrackingConf:
     reuse_render: bool = False
     stop_shift_px: float = 0.0
     warp_px: float = 0.0
+    retry_all: bool = True
 
     def __post_init__(self) -> None:
         _check_choice(self, 'motion_model', MOTION_MODELS)
@@ -460,55 +465,6 @@ class LocalizerConfig:
         _check_positive(self, ('pose_min_sigma_px',))
         if self.precision not in PRECISIONS:
             raise ValueError(f'precision must be one of {PRECISIONS}, got {self.precision!r}')
-
-
-def with_overrides(conf: Any, overrides: Mapping[str, Any]) -> Any:
-    """
-    Copy of a configuration with some fields replaced, named by dotted paths.
-
-    Every sub-config on a changed path is rebuilt, so its validation runs again.
-
-    :param conf: a :class:`LocalizerConfig` (or one of its sub-configs)
-    :param overrides: path -> new value, e.g. ``{'dense.iters': 1, 'prior.mode': 'never'}``
-    :return: the new configuration
-    :raises ValueError: for an unknown path or a value the sub-config rejects
-    """
-    for path in overrides:
-        get_field(conf, path)
-    return _replace(conf, overrides)
-
-
-def _replace(conf: Any, overrides: Mapping[str, Any]) -> Any:
-    direct: Dict[str, Any] = {}
-    nested: Dict[str, Dict[str, Any]] = {}
-    for path, value in overrides.items():
-        head, _, rest = path.partition('.')
-        if rest:
-            nested.setdefault(head, {})[rest] = value
-        else:
-            direct[head] = value
-    for head, sub in nested.items():
-        if head in direct:
-            raise ValueError(f'{head!r} is overridden both whole and in part')
-        direct[head] = _replace(getattr(conf, head), sub)
-    return replace(conf, **direct) if direct else conf
-
-
-def get_field(conf: Any, path: str) -> Any:
-    """
-    Value of a configuration field named by a dotted path.
-
-    :param conf: a :class:`LocalizerConfig` (or one of its sub-configs)
-    :param path: e.g. ``'dense.condense.k'``
-    :return: the value
-    :raises ValueError: for an unknown path
-    """
-    value = conf
-    for name in path.split('.'):
-        if not is_dataclass(value) or name not in {f.name for f in fields(value)}:
-            raise ValueError(f'{type(conf).__name__} has no field {path!r}')
-        value = getattr(value, name)
-    return value
 
 
 def _default() -> LocalizerConfig:

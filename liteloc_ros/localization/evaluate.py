@@ -59,6 +59,7 @@ from .plots import error_cdf, trajectory_top_view
 from .tracking import Tracker
 from ..datasets import FORMATS, load_dataset, read_image
 from ..geometry import camera_center, pose_error, recall
+from ..overrides import parse_overrides
 
 logger = logging.getLogger(__name__)
 
@@ -87,6 +88,56 @@ def frame_stamps(frames: Sequence, fps: float = 30.0) -> List[Tuple[str, float]]
         m = re.search(r'(\d+)\D*$', base)
         out.append((seq, (int(m.group(1)) if m else i) / fps))
     return out
+
+
+def attempt_records(result, T_cw_gt: np.ndarray) -> List[Dict[str, Any]]:
+    """
+    Return the dense stage's start poses of a result (``result.attempts``) with their errors.
+
+    :param result: a :class:`~liteloc_ros.localization.localizer.LocalizationResult`
+    :param T_cw_gt: the query's true world-to-camera pose
+    :return: per start: ``source``, ``sparse_inliers``, ``sparse_matches``, ``weak``,
+        ``kept``, ``reason`` and the start's ``t_err_cm`` / ``r_err_deg``
+    """
+    out = []
+    for a in result.attempts:
+        t_err, r_err = pose_error(a.T_start, T_cw_gt)
+        out.append({'source': a.source, 'sparse_inliers': a.sparse_inliers,
+                    'sparse_matches': a.sparse_matches, 'weak': a.weak, 'kept': a.kept,
+                    'reason': a.reason, 't_err_cm': t_err, 'r_err_deg': r_err})
+    return out
+
+
+def refusal_report(records: Sequence[Dict[str, Any]], near_cm: float = 10.0
+                   ) -> Dict[str, Any]:
+    """
+    Report what the refused queries' start poses were, and the worst accepted pose.
+
+    A refused query whose first start lay within ``near_cm`` of the truth was refused by the
+    acceptance rule, not for want of a pose; this is what tells the two apart.
+
+    :param records: records with ``attempts`` (:func:`attempt_records`); a failed record
+        without a ``reason`` (a frame a node dropped) is not a refusal
+    :return: ``refused``, ``refused_first_start_within_cm`` (count), the refusal reasons
+        (counts by their first words), ``worst_accepted_t_cm`` (None without a success) and,
+        per pose source, the accepted count
+    """
+    refused = [r for r in records if not r['success'] and r.get('reason')]
+    near = [r for r in refused if r.get('attempts')
+            and r['attempts'][0]['t_err_cm'] <= near_cm]
+    reasons: Dict[str, int] = {}
+    for r in refused:
+        key = re.sub(r'\d+(\.\d+)?', 'N', r['reason'].split(' (')[0])
+        reasons[key] = reasons.get(key, 0) + 1
+    ok = [r['t_err_cm'] for r in records if r['success']]
+    sources: Dict[str, int] = {}
+    for r in records:
+        if r['success']:
+            sources[r.get('source', '')] = sources.get(r.get('source', ''), 0) + 1
+    return {'refused': len(refused), 'near_cm': near_cm,
+            'refused_first_start_within_cm': len(near), 'reasons': reasons,
+            'worst_accepted_t_cm': float(max(ok)) if ok else None,
+            'accepted_by_source': sources}
 
 
 def evaluate_frames(localizer, frames: Sequence, progress: bool = True, tracking: bool = False,
@@ -133,7 +184,7 @@ def evaluate_frames(localizer, frames: Sequence, progress: bool = True, tracking
             'fallback_reason': res.fallback_reason, 'times': dict(res.times),
             'T_cw': None if res.T_cw is None else np.asarray(res.T_cw).tolist(),
             'T_cw_gt': np.asarray(fr.T_cw).tolist(),
-            'error6': error6, 'covariance': cov,
+            'error6': error6, 'covariance': cov, 'attempts': attempt_records(res, fr.T_cw),
         })
         logger.debug('%s: success=%s %.2f cm %.3f deg %.2f s', fr.name, res.success, t_err,
                      r_err, res.times['total'])
@@ -148,7 +199,8 @@ def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
     :return: counts, median errors (None when more than half failed), recalls (fractions),
         median and mean per-stage times (s), ``covariance``: :func:`covariance_report`,
         ``mean_dense_iterations`` and ``tracked`` over the records that carry
-        ``dense_iterations`` / ``mode`` (None when none does)
+        ``dense_iterations`` / ``mode`` (None when none does), ``refusals``:
+        :func:`refusal_report`
     """
     t = np.array([r['t_err_cm'] for r in records], dtype=np.float64)
     rd = np.array([r['r_err_deg'] for r in records], dtype=np.float64)
@@ -164,6 +216,7 @@ def summarize(records: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
     out['median_times_s'] = {k: float(np.median(v)) if v else 0.0 for k, v in times.items()}
     out['mean_times_s'] = {k: float(np.mean(v)) if v else 0.0 for k, v in times.items()}
     out['covariance'] = covariance_report(records)
+    out['refusals'] = refusal_report(records)
     # only what was measured: records without the count or the mode (a frame whose status
     # never came back) are left out, and with none left the value is None
     iters = [r['dense_iterations'] for r in records if r.get('dense_iterations') is not None]
@@ -321,6 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch CPU threads (default: torch's own)")
     p.add_argument('--conf', default='default', choices=sorted(confs),
                    help="localizer preset ('fine': one more, finer dense iteration)")
+    p.add_argument('--set', nargs='+', default=[], metavar='PATH=VALUE',
+                   help='override any field of the preset, e.g. dense.require=false '
+                   '(values are JSON)')
     p.add_argument('--verbose', '-v', action='store_true', help='debug logging')
     return p
 
@@ -332,7 +388,13 @@ def cli(argv: Optional[Sequence[str]] = None) -> int:
     :param argv: arguments (``sys.argv[1:]`` when None)
     :return: process exit code
     """
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = with_overrides(get_conf(args.conf),
+                                {'device': args.device, **parse_overrides(args.set)})
+    except ValueError as e:
+        parser.error(f'--set: {e}')
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
     if args.threads is not None:
@@ -340,7 +402,7 @@ def cli(argv: Optional[Sequence[str]] = None) -> int:
     summary = main(args.map, args.dataset, out=args.out, dataset_format=args.format,
                    split=args.split, dense_iters=args.dense_iters, condense=not args.no_condense,
                    plots=args.plots, limit=args.limit,
-                   config=with_overrides(get_conf(args.conf), {'device': args.device}),
+                   config=config,
                    tracking=args.tracking,
                    fps=args.fps)
     print(json.dumps(summary, indent=1))

@@ -55,7 +55,7 @@ import logging
 from pathlib import Path
 import sys
 import time
-from typing import Dict, Iterator, NamedTuple, Optional, Tuple
+from typing import Dict, Iterator, List, NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -80,6 +80,32 @@ SOURCES = ('sparse', 'dense', 'prior', 'none')
 MODES = ('single_shot', 'tracking')
 TIME_KEYS = ('descriptors', 'detection', 'sparse_matching', 'sparse_pnp', 'render',
              'coarse_match', 'fine_match', 'clustering', 'dense_pnp', 'total')
+
+
+@dataclass
+class DenseAttempt:
+    """
+    One start pose the dense stage tried: a sparse hypothesis or the prior.
+
+    Kept on every single-shot result so that a refused query can be diagnosed (how far each
+    start was from the truth, and why the dense stage did not keep it).
+
+    :param T_start: world-to-camera start pose (4x4 float64)
+    :param source: 'sparse' or 'prior'
+    :param sparse_inliers: inliers of its sparse PnP (0 for the prior)
+    :param sparse_matches: matches that PnP saw (0 for the prior)
+    :param weak: a sparse pose below ``sparse.min_inlier_ratio``
+    :param kept: the dense stage kept an iteration from it
+    :param reason: why the dense stage kept none ('' when it kept one)
+    """
+
+    T_start: np.ndarray
+    source: str
+    sparse_inliers: int
+    sparse_matches: int
+    weak: bool
+    kept: bool
+    reason: str
 
 
 @dataclass
@@ -115,6 +141,8 @@ class LocalizationResult:
         inliers (what a debug view draws), None on failure
     :param inliers_xyz: their world points ``[N, 3]``, None on failure
     :param working_camera: the undistorted, scaled camera those pixels are in
+    :param attempts: the start poses the dense stage tried, in order (single-shot; empty while
+        tracking or with ``dense.iters=0``)
     """
 
     success: bool
@@ -135,6 +163,7 @@ class LocalizationResult:
     inliers_uv: Optional[np.ndarray] = field(default=None, repr=False)
     inliers_xyz: Optional[np.ndarray] = field(default=None, repr=False)
     working_camera: Optional[Camera] = field(default=None, repr=False)
+    attempts: List[DenseAttempt] = field(default_factory=list, repr=False)
 
 
 class _Timer:
@@ -602,7 +631,8 @@ class Localizer:
                first_radius: Optional[int] = None, max_iters: Optional[int] = None,
                first_view: Optional['DenseView'] = None,
                max_offset: Optional[Tuple[float, float]] = None,
-               stop_shift_px: float = 0.0, warp_px: float = 0.0) -> LocalizationResult:
+               stop_shift_px: float = 0.0, warp_px: float = 0.0,
+               retry_all: bool = False) -> LocalizationResult:
         """
         Dense stage only, from a given pose (no sparse stage): tracking's step.
 
@@ -611,7 +641,8 @@ class Localizer:
         :param first_radius: search radius (coarse cells) of the first iteration's coarse
             matching, 0: all-vs-all (None: ``dense.coarse.first_radius``). Later iterations
             follow ``dense.coarse.radius``. Unlike :meth:`localize`, a local first iteration
-            that is not kept is not retried all-vs-all: the caller relocalizes instead.
+            that is not kept is not retried all-vs-all unless ``retry_all``: the caller
+            relocalizes instead.
         :param max_iters: cap of dense iterations (None: ``dense.iters``; at least 1)
         :param first_view: a render to match the first iteration against instead of rendering
             at ``T_start`` (e.g. the previous frame's ``result.view``); its window is centred
@@ -626,6 +657,8 @@ class Localizer:
         :param warp_px: an iteration whose pose moves the content of the last render by less
             than this (render pixels, as ``stop_shift_px``) matches that render warped to the
             pose (:meth:`DenseView.warped`) instead of a new render (0: off)
+        :param retry_all: match a local first iteration that is not kept again all-vs-all
+            against the same render (one coarse pass, far cheaper than relocalizing)
         :return: the result (``source='prior'`` on success, ``view`` set to the last render);
             ``times`` has no descriptor time
         :raises ValueError: on an invalid pose, radius, cap or shift
@@ -647,7 +680,7 @@ class Localizer:
         px = max(query.camera.width, query.camera.height) / REFERENCE_LONG_SIDE
         with torch.inference_mode():
             out = self._dense(query.desc, query.camera, T_start, px, times,
-                              first_radius=first_radius, iters=iters, retry_all=False,
+                              first_radius=first_radius, iters=iters, retry_all=retry_all,
                               first_view=first_view, max_offset=max_offset,
                               stop_shift_px=stop_shift_px, warp_px=warp_px)
             if out.best is None:
@@ -722,15 +755,20 @@ class Localizer:
             return self._finish(first.estimate, cam_w, 'sparse', sparse_inl)
 
         if first is None:
-            source, starts = 'prior', iter([prior])
+            source, starts = 'prior', iter([None])
         else:   # the next hypotheses are computed only when the dense stage rejects one
-            source = 'sparse'
-            starts = (h.estimate.T_cw for h in itertools.chain([first], hyps))
-        iterations, outcomes = 0, []
-        for T_start in starts:
+            source, starts = 'sparse', itertools.chain([first], hyps)
+        iterations, outcomes, attempts = 0, [], []
+        for hyp in starts:
+            T_start = prior if hyp is None else hyp.estimate.T_cw
             out = self._dense(desc, cam_w, T_start, px, times)
             iterations += out.iterations
             outcomes.append(out)
+            attempts.append(DenseAttempt(
+                np.array(T_start, dtype=np.float64), source,
+                0 if hyp is None else hyp.estimate.num_inliers,
+                0 if hyp is None else hyp.estimate.num_matches,
+                False if hyp is None else hyp.weak, out.best is not None, out.reason))
             if out.best is not None:
                 result = self._finish(out.best, cam_w, 'dense' if source == 'sparse' else 'prior',
                                       sparse_inl)
@@ -743,6 +781,7 @@ class Localizer:
                 what = f'{n} {source} poses' if n > 1 else f'the {source} pose'
                 result = self._failure(f'dense stage did not confirm {what} '
                                        f'({outcomes[0].reason})', sparse_inl)
+        result.attempts = attempts
         result.dense_iterations = iterations
         result.view = outcomes[-1].view
         return result

@@ -35,6 +35,8 @@ Per frame (options: :class:`~liteloc_ros.localization.config.TrackingConf`,
    ``stop_shift_px`` the iterations end once a pose would move the matched render's content
    by less than that many render pixels; with ``warp_px`` such a small move is matched against
    the last render warped by its depth instead of a new render.
+   A local first iteration that is not kept (the prediction was off, e.g. after dropped
+   frames) is matched again all-vs-all against the same render (``retry_all``).
 3. The frame is relocalized single-shot (:meth:`Localizer.localize_features`, on the same
    descriptors) when there is no pose to track (first frame, after :meth:`reset` or a loss),
    the last pose is older than ``max_gap_s``, the dense stage rejected the prediction, it kept
@@ -184,7 +186,8 @@ class Tracker:
                 query, T_pred, first_radius=radius, max_iters=self.conf.dense_iters or None,
                 first_view=self._view if self.conf.reuse_render else None,
                 max_offset=(self.conf.max_jump_m, self.conf.max_jump_deg),
-                stop_shift_px=self.conf.stop_shift_px, warp_px=self.conf.warp_px)
+                stop_shift_px=self.conf.stop_shift_px, warp_px=self.conf.warp_px,
+                retry_all=self.conf.retry_all)
             reason = self._rejection(tracked, T_pred)
             if not reason:
                 tracked.mode = 'tracking'

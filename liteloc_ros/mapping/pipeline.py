@@ -56,7 +56,7 @@ import resource
 import shutil
 import sys
 import time
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Union
 
 import torch
 
@@ -66,7 +66,7 @@ from .init_points import InitConf
 from .landmarks import LandmarkConf
 from .train import TrainConf
 from .train_detector import DetectorConf
-from .. import mapfile
+from .. import mapfile, overrides
 from ..camera import camera_record
 from ..datasets import Dataset, DatasetError, detect_format, FORMATS, load_dataset
 from ..datasets import rosbag
@@ -146,7 +146,8 @@ def get_conf(name: str) -> MapConf:
 
 def with_overrides(conf: MapConf, backbone: Optional[str] = None,
                    weights: Optional[str] = None, steps: Optional[int] = None,
-                   device: Optional[str] = None) -> MapConf:
+                   device: Optional[str] = None,
+                   fields: Optional[Mapping[str, Any]] = None) -> MapConf:
     """
     Apply command-line overrides to a copy of ``conf`` (None keeps a value).
 
@@ -155,7 +156,10 @@ def with_overrides(conf: MapConf, backbone: Optional[str] = None,
     :param weights: descriptor weights file.
     :param steps: field training steps.
     :param device: torch device of every stage.
+    :param fields: dotted path -> value (``--set``, e.g. ``{'train.depth_weight': 0.1}``),
+        applied last (:func:`liteloc_ros.overrides.with_overrides`).
     :return: the new settings.
+    :raises ValueError: for an unknown path or a value a stage's settings reject.
     """
     d = conf.descriptors
     d = dataclasses.replace(d, backbone=backbone or d.backbone,
@@ -165,7 +169,8 @@ def with_overrides(conf: MapConf, backbone: Optional[str] = None,
     if device is not None:
         d, t = dataclasses.replace(d, device=device), dataclasses.replace(t, device=device)
         lm, det = dataclasses.replace(lm, device=device), dataclasses.replace(det, device=device)
-    return dataclasses.replace(conf, descriptors=d, train=t, landmarks=lm, detector=det)
+    conf = dataclasses.replace(conf, descriptors=d, train=t, landmarks=lm, detector=det)
+    return overrides.with_overrides(conf, fields) if fields else conf
 
 
 def peak_rss_mb() -> float:
@@ -270,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--backbone', default=None, choices=['xfeat', 'superpoint'])
     p.add_argument('--weights', default=None, help='descriptor weights file')
     p.add_argument('--steps', type=int, default=None, help='field training steps')
+    p.add_argument('--set', nargs='+', default=[], metavar='PATH=VALUE',
+                   help='override any preset field, e.g. train.depth_weight=0.1 '
+                   '(values are JSON)')
     p.add_argument('--device', default=None, choices=['cpu', 'cuda'])
     p.add_argument('--work-dir', type=Path, default=None, help='intermediate results')
     p.add_argument('--overwrite', action='store_true', help='recompute every stage')
@@ -363,8 +371,12 @@ def cli(argv: Optional[List[str]] = None) -> int:
                         'a video' if args.video is not None else
                         'a bag' if args.bag is not None else
                         'a photo folder' if args.images is not None else f'format {fmt}')
-        conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps,
-                              args.device)
+        try:
+            conf = with_overrides(get_conf(name), args.backbone, args.weights, args.steps,
+                                  args.device, overrides.parse_overrides(args.set))
+        except ValueError as e:
+            print(f'liteloc-map: error: --set: {e}', file=sys.stderr)
+            return 2
         if conf.train.device == 'cuda' and not torch.cuda.is_available():
             raise SystemExit('liteloc-map: --device cuda but CUDA is not available')
         if args.bag is not None:
