@@ -63,7 +63,7 @@ from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import pose_error, recall
 from liteloc_ros.localization import get_conf, with_overrides
-from liteloc_ros.localization.covariance import pose_error_vector
+from liteloc_ros.localization.covariance import covariance_bounds, pose_error_vector
 from liteloc_ros.localization.evaluate import (attempt_records, covariance_report,
                                                frame_stamps, refusal_report)
 from liteloc_ros.localization.localizer import TIME_KEYS
@@ -169,6 +169,7 @@ class Runner:
                        fallback_reason=getattr(res, 'fallback_reason', ''),
                        dense_iterations=getattr(res, 'dense_iterations', 0),
                        dense_pnp_input=res.condensed_matches, dense_matches=res.dense_matches,
+                       dense_inliers=res.dense_inliers,
                        attempts=attempt_records(res, frame.T_cw) if hasattr(res, 'attempts')
                        else [])
         t, r = pose_error(T_cw, frame.T_cw) if ok else (math.inf, math.inf)
@@ -220,8 +221,10 @@ class Runner:
                              'r_err_deg': fin(r['r_err_deg']), 'wall_s': r['wall_s'],
                              'mode': r['mode'], 'fallback_reason': r['fallback_reason'],
                              'dense_iterations': r['dense_iterations'],
-                             **{k: r[k] for k in ('reason', 'source', 'sparse_inliers', 'attempts')
-                                if k in r}}
+                             'bounds_m_deg': (None if r['covariance'] is None else
+                                              covariance_bounds(r['covariance'])),
+                             **{k: r[k] for k in ('reason', 'source', 'sparse_inliers', 'attempts',
+                                                  'dense_inliers', 'dense_pnp_input') if k in r}}
                             for r in recs]
         return out
 

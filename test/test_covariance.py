@@ -21,8 +21,8 @@ Tests of the pose covariance model against finite differences and Monte Carlo.
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import camera_center, invert_pose, make_pose, so3_exp
 from liteloc_ros.localization.covariance import (attached_frame_covariance, consistency,
-                                                 pose_covariance, pose_error_vector,
-                                                 pose_jacobian)
+                                                 covariance_bounds, pose_covariance,
+                                                 pose_error_vector, pose_jacobian)
 from liteloc_ros.localization.pnp import estimate_pose
 import numpy as np
 import pytest
@@ -259,3 +259,20 @@ def test_decoupling_shrinks_only_the_cross_blocks():
     np.testing.assert_allclose(half[:3, 3:], 0.5 * full[:3, 3:], rtol=1e-9, atol=1e-18)
     block = pose_covariance(T_cw, obs, X_w, CAMERA, decoupling=1.0)
     assert np.all(block[:3, 3:] == 0) and np.linalg.eigvalsh(block).min() > 0
+
+
+def test_covariance_bounds_are_the_worst_95_percent_semi_axes():
+    rng = np.random.default_rng(4)
+    Q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    pos = Q @ np.diag([0.01 ** 2, 0.02 ** 2, 0.05 ** 2]) @ Q.T
+    rot = np.diag(np.radians([0.5, 1.0, 2.0]) ** 2)
+    cov = np.zeros((6, 6))
+    cov[:3, :3], cov[3:, 3:] = pos, rot
+    m, deg = covariance_bounds(cov)
+    assert m == pytest.approx(np.sqrt(7.8147) * 0.05)
+    assert deg == pytest.approx(np.sqrt(7.8147) * 2.0)
+    # the 95 % ellipsoid's semi-axis: along that axis alone it holds 99.5 % of the errors
+    e = rng.multivariate_normal(np.zeros(3), pos, 20000) @ Q[:, 2]
+    assert np.mean(np.abs(e) <= m) > 0.99
+    cov[0, 0] = np.inf
+    assert covariance_bounds(cov)[0] == np.inf

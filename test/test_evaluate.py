@@ -70,9 +70,9 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
 def test_refusal_report_tells_a_refused_good_start_from_a_missing_pose():
     gt = np.eye(4)
     near = SimpleNamespace(attempts=[DenseAttempt(make_pose(np.eye(3), [0.03, 0, 0]), 'sparse',
-                                                  40, 400, False, False, 'dense PnP: 12 inliers')])
+                                                  40, 400, True, False, 'dense PnP: 12 inliers')])
     far = SimpleNamespace(attempts=[DenseAttempt(make_pose(np.eye(3), [0.5, 0, 0]), 'sparse',
-                                                 35, 400, True, False, 'dense PnP: 3 inliers')])
+                                                 35, 400, False, False, 'dense PnP: 3 inliers')])
     a = evaluate.attempt_records(near, gt)
     assert a[0]['t_err_cm'] == pytest.approx(3.0) and a[0]['kept'] is False
     assert a[0]['sparse_inliers'] == 40 and a[0]['reason'] == 'dense PnP: 12 inliers'

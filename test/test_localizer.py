@@ -340,26 +340,31 @@ def test_warm_up_runs_every_stage_and_changes_no_result(random_localizer):
 
 
 @pytest.mark.slow
-def test_weak_sparse_pose_is_a_result_only_after_dense_confirmation(synthetic_map):
+def test_unconfirmed_sparse_pose_stands_only_when_supported(synthetic_map):
     path, scene = synthetic_map
     fr = load_dataset(scene).split('test')[0]
     image = read_image(fr.image_path)
-    weak = {'sparse.min_inlier_ratio': 0.99, 'sparse.weak_inlier_ratio': 0.0}
-    res = Localizer(path, with_overrides(LocalizerConfig(), weak)).localize(image, fr.camera)
-    assert res.success and res.source == 'dense', res.reason
-    assert pose_error(res.T_cw, fr.T_cw)[0] < 2 * MAX_T_CM
-    # nothing confirms it: no dense stage, or one that keeps no iteration
-    res = Localizer(path, with_overrides(LocalizerConfig(), dict(weak, **{'dense.iters': 0}))
-                    ).localize(image, fr.camera)
-    assert not res.success and 'weak sparse pose' in res.reason
-    loose = with_overrides(LocalizerConfig(), dict(weak, **{'dense.require': False,
-                                                            'dense.max_step_m': 1e-9}))
-    res = Localizer(path, loose).localize(image, fr.camera)
+
+    def run(**kw):
+        cfg = with_overrides(LocalizerConfig(), {k.replace('__', '.'): v for k, v in kw.items()})
+        return Localizer(path, cfg).localize(image, fr.camera)
+    # no dense stage: the sparse pose stands when its covariance pins it down
+    res = run(dense__iters=0)
+    assert res.success and res.source == 'sparse', res.reason
+    assert pose_error(res.T_cw, fr.T_cw)[0] < 5 * MAX_T_CM
+    # the same pose under bounds it cannot meet is not supported
+    res = run(dense__iters=0, sparse__support_max_m=1e-6)
+    assert not res.success and 'not supported' in res.reason
+    # a dense stage that keeps no iteration: required, nothing stands ...
+    res = run(dense__max_step_m=1e-9, dense__require=True)
     assert not res.success and 'did not confirm' in res.reason
-    # the same pose above the ratio gate stands on its own when the dense stage may fail
-    strong = with_overrides(LocalizerConfig(), {'dense.require': False, 'dense.max_step_m': 1e-9})
-    res = Localizer(path, strong).localize(image, fr.camera)
+    # ... not required: the first sparse pose stands if supported
+    res = run(dense__max_step_m=1e-9, dense__require=False)
     assert res.success and res.source == 'sparse'
+    assert res.attempts[0].supported and not res.attempts[0].kept
+    res = run(dense__max_step_m=1e-9, dense__require=False, sparse__support_max_deg=1e-6)
+    assert not res.success and 'did not confirm' in res.reason
+    assert not res.attempts[0].supported
 
 
 @pytest.mark.slow
@@ -368,7 +373,7 @@ def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
     fr = load_dataset(scene).split('test')[0]
     cfg = with_overrides(LocalizerConfig(), {
         'sparse.hypotheses': 3, 'sparse.candidates': 3, 'sparse.min_inliers': 6,
-        'sparse.weak_inlier_ratio': 0.0})
+        'sparse.min_inlier_ratio': 0.0})
     loc = Localizer(path, cfg)
     query = loc.describe(read_image(fr.image_path), fr.camera)
     px = max(query.camera.width, query.camera.height) / 640.0
@@ -395,15 +400,22 @@ def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
     # each start is on the result, for a diagnosis: the refused one with its reason
     first = res.attempts[0]
     assert len(res.attempts) == len(starts) and np.allclose(first.T_start, starts[0])
-    assert (first.source, first.kept, first.reason, first.weak) == ('sparse', False, 'forced',
-                                                                    hyps[0].weak)
+    assert (first.source, first.kept, first.reason) == ('sparse', False, 'forced')
+    assert first.supported == hyps[0].supported
+    assert np.allclose(first.covariance, hyps[0].covariance)
     assert first.sparse_inliers == hyps[0].estimate.num_inliers
     assert res.attempts[-1].kept == res.success
     loc._dense = lambda desc, cam, T_start, *a, **kw: real(desc, cam, T_start, *a, **kw)._replace(
         best=None, reason='forced')
+    loc.config = with_overrides(cfg, {'dense.require': True})
     res = loc.localize_features(query)
     assert not res.success and f'did not confirm {len(hyps)} sparse poses (forced)' in res.reason
     assert [a.kept for a in res.attempts] == [False] * len(hyps)
+    # not required (the default): the first sparse pose stands, being supported
+    loc.config = cfg
+    res = loc.localize_features(query)
+    assert hyps[0].supported and res.success and res.source == 'sparse'
+    assert np.allclose(res.T_cw, hyps[0].estimate.T_cw)
 
 
 @pytest.mark.slow

@@ -105,16 +105,24 @@ class SparseConf:
     :param ratio: distance ratio test of the matches (1.0 disables it)
     :param threshold_px: RANSAC threshold of the PnP (pixels at 640 px)
     :param min_inliers: fewest inliers for a coarse pose (and fewest matches to try PnP)
-    :param min_inlier_ratio: fewest inliers as a fraction of the matches
+    :param min_inlier_ratio: fewest inliers of a pose as a fraction of the matches
     :param candidates: landmarks matched per keypoint, most similar first (all go to one
         PnP-RANSAC)
     :param mutual: keep a keypoint-landmark pair only when the keypoint is also the
         landmark's most similar keypoint
     :param hypotheses: most sparse poses tried in turn: after a pose the dense stage does not
         confirm, PnP-RANSAC runs again on the matches that were not its inliers
-    :param weak_inlier_ratio: a pose whose inlier ratio is below ``min_inlier_ratio`` but at
-        least this is kept as a weak hypothesis, which only a dense confirmation can turn
-        into a result (>= ``min_inlier_ratio`` disables weak hypotheses)
+    :param support_min_ratio: a sparse pose is *supported* when its inliers are more than a
+        wrong pose gathers (at least this fraction of the matches: images of other scenes
+        reach 0.03) and pin it down (the 95 % bounds of its covariance, camera-centre radius
+        and rotation angle, within ``support_max_m`` and ``support_max_deg``); only a
+        supported pose becomes a result that no dense iteration confirmed
+        (``dense.require=False``, ``dense.iters=0``)
+    :param support_max_m: see ``support_min_ratio`` (metres)
+    :param support_max_deg: see ``support_min_ratio`` (degrees)
+    :param covariance_scale: variance factor of a sparse pose's covariance over the dense
+        model's: landmarks carry larger errors than the rendered points the model was
+        calibrated on (``docs/decisions/localization.md``)
     """
 
     _PATH: ClassVar[str] = 'sparse'
@@ -125,16 +133,20 @@ class SparseConf:
     ratio: float = 1.0
     threshold_px: float = 12.0
     min_inliers: int = 30
-    min_inlier_ratio: float = 0.05
+    min_inlier_ratio: float = 0.02
     candidates: int = 1
     mutual: bool = False
     hypotheses: int = 3
-    weak_inlier_ratio: float = 0.02
+    support_min_ratio: float = 0.05
+    support_max_m: float = 0.15
+    support_max_deg: float = 5.0
+    covariance_scale: float = 3.0
 
     def __post_init__(self) -> None:
         _check_ints(self, {'top_k': 1, 'min_inliers': 4, 'candidates': 1, 'hypotheses': 1})
         _check_positive(self, ('threshold_px', 'nms_radius_px'))
-        _check_unit(self, ('min_inlier_ratio', 'weak_inlier_ratio'))
+        _check_unit(self, ('min_inlier_ratio', 'support_min_ratio'))
+        _check_positive(self, ('support_max_m', 'support_max_deg', 'covariance_scale'))
         if not -1.0 <= self.min_similarity < 1.0:
             raise ValueError(f'{self._PATH}.min_similarity must be in [-1, 1), got '
                              f'{self.min_similarity!r}')
@@ -249,7 +261,9 @@ class DenseConf:
     :param condense: condensing of the lifted matches
     :param threshold_px: RANSAC threshold of the PnP (pixels at 640 px)
     :param min_inliers: fewest inliers (and fewest lifted matches) for an iteration to be kept
-    :param min_inlier_ratio: fewest inliers as a fraction of the PnP input
+    :param min_inlier_ratio: fewest inliers as a fraction of the PnP input (a right pose
+        keeps most of its condensed matches; from a wrong start outside the map's coverage
+        the dense stage can settle on a pose that keeps a third or less)
     :param min_inlier_ratio_local: fewest inliers as a fraction of the PnP input for a first
         iteration that matched locally (``coarse.first_radius``, tracking): a local search
         around any pose finds a consistent-looking quarter of inliers even on a random map,
@@ -259,7 +273,8 @@ class DenseConf:
     :param keep_best: return the kept iteration with the highest inlier ratio instead of the
         last one (later iterations can drift on an imperfect map)
     :param require: with ``iters > 0``, fail when no iteration is kept (the dense stage then
-        verifies the sparse pose; a wrong sparse pose rarely survives)
+        verifies the sparse pose; a wrong sparse pose rarely survives); False: the first
+        sparse pose then stands when it is supported (``sparse.support_max_m``)
     :param stop_step_m: stop after a kept iteration whose camera-centre step is below this
         and whose rotation step is below ``stop_step_deg`` (0 with 0: always run ``iters``)
     :param stop_step_deg: see ``stop_step_m`` (degrees)
@@ -280,12 +295,12 @@ class DenseConf:
     condense: CondenseConf = field(default_factory=CondenseConf)
     threshold_px: float = 8.0
     min_inliers: int = 50
-    min_inlier_ratio: float = 0.1
+    min_inlier_ratio: float = 0.3
     min_inlier_ratio_local: float = 0.5
     max_step_m: float = 1.0
     max_step_deg: float = 20.0
     keep_best: bool = True
-    require: bool = True
+    require: bool = False
     stop_step_m: float = 0.001
     stop_step_deg: float = 0.05
     stop_no_gain: bool = False

@@ -56,7 +56,8 @@ Few or clustered inliers give a large result.
 """
 
 import logging
-from typing import Any, Dict, Sequence
+import math
+from typing import Any, Dict, Sequence, Tuple
 
 import numpy as np
 
@@ -214,6 +215,28 @@ def attached_frame_covariance(cov: np.ndarray, camera_centre: np.ndarray,
 
 #: chi-square quantiles used by :func:`consistency`: dof -> (95 % quantile, median).
 CHI2 = {6: (12.5916, 5.3481), 3: (7.8147, 2.3660)}
+
+
+def covariance_bounds(cov: np.ndarray) -> Tuple[float, float]:
+    """
+    95 % bounds of a pose covariance: ``(camera-centre radius in m, rotation angle in deg)``.
+
+    Each is the semi-axis of the 95 % ellipsoid of its 3x3 block along its worst direction
+    (``sqrt(chi2_3(0.95) * largest eigenvalue)``), what a gate on "is this pose pinned down"
+    compares with a tolerance.
+
+    :param cov: ``[6, 6]`` covariance in :func:`pose_covariance`'s order.
+    :return: the two bounds (inf for a block that is not finite).
+    """
+    cov = np.asarray(cov, dtype=np.float64)
+    out = []
+    for sl in (slice(0, 3), slice(3, 6)):
+        block = cov[sl, sl]
+        if not np.all(np.isfinite(block)):
+            out.append(math.inf)
+            continue
+        out.append(math.sqrt(CHI2[3][0] * max(float(np.linalg.eigvalsh(block)[-1]), 0.0)))
+    return out[0], math.degrees(out[1])
 
 
 def pose_error_vector(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:

@@ -96,15 +96,21 @@ def attempt_records(result, T_cw_gt: np.ndarray) -> List[Dict[str, Any]]:
 
     :param result: a :class:`~liteloc_ros.localization.localizer.LocalizationResult`
     :param T_cw_gt: the query's true world-to-camera pose
-    :return: per start: ``source``, ``sparse_inliers``, ``sparse_matches``, ``weak``,
-        ``kept``, ``reason`` and the start's ``t_err_cm`` / ``r_err_deg``
+    :return: per start: ``source``, ``sparse_inliers``, ``sparse_matches``, ``supported``,
+        ``kept``, ``reason``, the start's ``t_err_cm`` / ``r_err_deg`` and, for a sparse
+        start, its ``covariance`` and 6-D ``error6`` (:func:`covariance_report` reads them)
     """
     out = []
     for a in result.attempts:
         t_err, r_err = pose_error(a.T_start, T_cw_gt)
+        cov = None if a.covariance is None else np.asarray(a.covariance).tolist()
         out.append({'source': a.source, 'sparse_inliers': a.sparse_inliers,
-                    'sparse_matches': a.sparse_matches, 'weak': a.weak, 'kept': a.kept,
-                    'reason': a.reason, 't_err_cm': t_err, 'r_err_deg': r_err})
+                    'sparse_matches': a.sparse_matches, 'supported': a.supported,
+                    'kept': a.kept,
+                    'reason': a.reason, 't_err_cm': t_err, 'r_err_deg': r_err,
+                    'covariance': cov,
+                    'error6': None if cov is None else
+                    pose_error_vector(a.T_start, T_cw_gt).tolist()})
     return out
 
 

@@ -24,8 +24,9 @@ sub-config of :class:`~liteloc_ros.localization.config.LocalizerConfig` named in
 2. Sparse stage [``sparse``]: scene detector keypoints on the query descriptor map,
    descriptors sampled there, cosine top-k against the map's landmarks, PnP-RANSAC -> up to
    ``sparse.hypotheses`` coarse poses (each next one from the matches the previous ones did
-   not explain), tried in turn by the dense stage; a weak pose (inlier ratio below
-   ``sparse.min_inlier_ratio``) becomes a result only through a dense confirmation.
+   not explain), tried in turn by the dense stage; without a dense confirmation a sparse pose
+   is a result only when its inliers pin it down (``sparse.support_max_m``, and
+   ``dense.require`` off).
 3. Dense stage [``dense``], at most ``dense.iters`` times from the sparse pose (or the prior,
    [``prior``]): render features, depth and alpha at the current pose, coarse dual-softmax MNN
    on the 1/8 grids [``dense.coarse``], fine MNN in the windows under the coarse matches
@@ -65,7 +66,7 @@ import torch.nn.functional as F
 from . import matching
 from .condense import condense
 from .config import LocalizerConfig, REFERENCE_LONG_SIDE
-from .covariance import pose_covariance
+from .covariance import covariance_bounds, pose_covariance
 from .pnp import estimate_pose, PnPResult
 from ..camera import Camera
 from ..gaussians.rendering import EPS2D, render
@@ -94,18 +95,21 @@ class DenseAttempt:
     :param source: 'sparse' or 'prior'
     :param sparse_inliers: inliers of its sparse PnP (0 for the prior)
     :param sparse_matches: matches that PnP saw (0 for the prior)
-    :param weak: a sparse pose below ``sparse.min_inlier_ratio``
+    :param supported: a sparse pose that meets ``sparse.support_*``
     :param kept: the dense stage kept an iteration from it
     :param reason: why the dense stage kept none ('' when it kept one)
+    :param covariance: 6x6 covariance of a sparse start from its PnP inliers (as a result's;
+        None for the prior)
     """
 
     T_start: np.ndarray
     source: str
     sparse_inliers: int
     sparse_matches: int
-    weak: bool
+    supported: bool
     kept: bool
     reason: str
+    covariance: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -471,13 +475,15 @@ class _Hypothesis(NamedTuple):
     One sparse pose for the dense stage to start from.
 
     :param estimate: the PnP pose with its inliers
-    :param weak: its inlier ratio is below ``sparse.min_inlier_ratio``: only a dense
-        confirmation makes it a result
-    :param reason: its inlier count, for messages
+    :param covariance: its covariance from those inliers
+    :param supported: its inlier ratio and that covariance's 95 % bounds meet
+        ``sparse.support_*``: it may be a result without a dense confirmation
+    :param reason: its inlier count and bounds, for messages
     """
 
     estimate: '_Estimate'
-    weak: bool
+    covariance: np.ndarray
+    supported: bool
     reason: str
 
 
@@ -749,8 +755,8 @@ class Localizer:
         if cfg.dense.iters == 0:
             if first is None:
                 return self._failure('dense.iters is 0: nothing refines the prior', sparse_inl)
-            if first.weak:
-                return self._failure(f'dense.iters is 0: nothing confirms the weak sparse pose '
+            if not first.supported:
+                return self._failure(f'dense.iters is 0 and the sparse pose is not supported '
                                      f'({first.reason})', sparse_inl)
             return self._finish(first.estimate, cam_w, 'sparse', sparse_inl)
 
@@ -768,13 +774,14 @@ class Localizer:
                 np.array(T_start, dtype=np.float64), source,
                 0 if hyp is None else hyp.estimate.num_inliers,
                 0 if hyp is None else hyp.estimate.num_matches,
-                False if hyp is None else hyp.weak, out.best is not None, out.reason))
+                False if hyp is None else hyp.supported, out.best is not None, out.reason,
+                None if hyp is None else hyp.covariance))
             if out.best is not None:
                 result = self._finish(out.best, cam_w, 'dense' if source == 'sparse' else 'prior',
                                       sparse_inl)
                 break
         else:
-            if source == 'sparse' and not cfg.dense.require and not first.weak:
+            if source == 'sparse' and not cfg.dense.require and first.supported:
                 result = self._finish(first.estimate, cam_w, 'sparse', sparse_inl)
             else:
                 n = len(outcomes)
@@ -789,8 +796,9 @@ class Localizer:
     def _finish(self, est: _Estimate, cam_w: Camera, source: str,
                 sparse_inliers: int) -> LocalizationResult:
         """Build the result of a sparse (``source='sparse'``) or dense stage estimate."""
-        cov = pose_covariance(est.T_cw, est.inliers_2d, est.inliers_3d, cam_w,
-                              min_sigma_px=self.config.pose_min_sigma_px)
+        cov = self._covariance(est, cam_w)
+        if source == 'sparse':
+            cov = cov * self.config.sparse.covariance_scale
         z = est.inliers_3d @ est.T_cw[2, :3] + est.T_cw[2, 3]
         depth = float(np.median(z)) if z.size else 0.0
         inliers = {'inliers_uv': est.inliers_2d, 'inliers_xyz': est.inliers_3d,
@@ -801,6 +809,11 @@ class Localizer:
         return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers,
                                   est.num_inliers, est.num_matches, est.num_pnp,
                                   scene_depth_m=depth, **inliers)
+
+    def _covariance(self, est: _Estimate, cam_w: Camera) -> np.ndarray:
+        """Covariance of an estimate's pose from its inliers (:func:`pose_covariance`)."""
+        return pose_covariance(est.T_cw, est.inliers_2d, est.inliers_3d, cam_w,
+                               min_sigma_px=self.config.pose_min_sigma_px)
 
     def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, cam: Camera, threshold: float,
              min_inliers: int, min_ratio: float) -> PnPResult:
@@ -864,21 +877,23 @@ class Localizer:
         n = len(p2d)
         if len(left) < cfg.min_inliers:
             return None, f'{len(left)} sparse matches left', left, 0
-        floor = min(cfg.weak_inlier_ratio, cfg.min_inlier_ratio)
-        with _Timer(times, 'sparse_pnp'):    # the ratio gates below count every match
+        with _Timer(times, 'sparse_pnp'):    # the ratio gate below counts every match
             res = self._pnp(p2d[left], p3d[left], cam_w, cfg.threshold_px * px,
                             cfg.min_inliers, 0.0)
         n_inl = int(res.num_inliers)
         if not res.success:
             return None, f'sparse PnP: {res.reason}', left, n_inl
-        if n_inl < floor * n:
-            return (None, f'sparse PnP: {n_inl} inliers of {n} matches, below the ratio {floor}',
-                    left, n_inl)
+        if n_inl < cfg.min_inlier_ratio * n:
+            return (None, f'sparse PnP: {n_inl} inliers of {n} matches, below the ratio '
+                    f'{cfg.min_inlier_ratio}', left, n_inl)
         inl = left[res.inliers]
         est = _Estimate(res.T_cw, p2d[inl], p3d[inl], n_inl, n, n)
-        weak = n_inl < cfg.min_inlier_ratio * n
-        return (_Hypothesis(est, weak, f'{n_inl} inliers of {n} matches'), '', left[~res.inliers],
-                n_inl)
+        cov = self._covariance(est, cam_w) * cfg.covariance_scale
+        bound_m, bound_deg = covariance_bounds(cov)
+        supported = (n_inl >= cfg.support_min_ratio * n and bound_m <= cfg.support_max_m
+                     and bound_deg <= cfg.support_max_deg)
+        why = f'{n_inl} inliers of {n} matches, 95 % bounds {bound_m:.3f} m / {bound_deg:.2f} deg'
+        return _Hypothesis(est, cov, supported, why), '', left[~res.inliers], n_inl
 
     # ------------------------------------------------------------------ dense stage
 
