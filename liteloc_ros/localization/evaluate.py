@@ -38,6 +38,7 @@ Example::
 """
 
 import argparse
+from collections import Counter
 from dataclasses import asdict
 import json
 import logging
@@ -131,19 +132,12 @@ def refusal_report(records: Sequence[Dict[str, Any]], near_cm: float = 10.0
     refused = [r for r in records if not r['success'] and r.get('reason')]
     near = [r for r in refused if r.get('attempts')
             and r['attempts'][0]['t_err_cm'] <= near_cm]
-    reasons: Dict[str, int] = {}
-    for r in refused:
-        key = re.sub(r'\d+(\.\d+)?', 'N', r['reason'].split(' (')[0])
-        reasons[key] = reasons.get(key, 0) + 1
-    ok = [r['t_err_cm'] for r in records if r['success']]
-    sources: Dict[str, int] = {}
-    for r in records:
-        if r['success']:
-            sources[r.get('source', '')] = sources.get(r.get('source', ''), 0) + 1
+    reasons = Counter(re.sub(r'\d+(\.\d+)?', 'N', r['reason'].split(' (')[0]) for r in refused)
+    ok = [r for r in records if r['success']]
     return {'refused': len(refused), 'near_cm': near_cm,
-            'refused_first_start_within_cm': len(near), 'reasons': reasons,
-            'worst_accepted_t_cm': float(max(ok)) if ok else None,
-            'accepted_by_source': sources}
+            'refused_first_start_within_cm': len(near), 'reasons': dict(reasons),
+            'worst_accepted_t_cm': float(max(r['t_err_cm'] for r in ok)) if ok else None,
+            'accepted_by_source': dict(Counter(r.get('source', '') for r in ok))}
 
 
 def evaluate_frames(localizer, frames: Sequence, progress: bool = True, tracking: bool = False,

@@ -758,7 +758,7 @@ class Localizer:
             if not first.supported:
                 return self._failure(f'dense.iters is 0 and the sparse pose is not supported '
                                      f'({first.reason})', sparse_inl)
-            return self._finish(first.estimate, cam_w, 'sparse', sparse_inl)
+            return self._finish(first.estimate, cam_w, 'sparse', sparse_inl, first.covariance)
 
         if first is None:
             source, starts = 'prior', iter([None])
@@ -782,7 +782,8 @@ class Localizer:
                 break
         else:
             if source == 'sparse' and not cfg.dense.require and first.supported:
-                result = self._finish(first.estimate, cam_w, 'sparse', sparse_inl)
+                result = self._finish(first.estimate, cam_w, 'sparse', sparse_inl,
+                                      first.covariance)
             else:
                 n = len(outcomes)
                 what = f'{n} {source} poses' if n > 1 else f'the {source} pose'
@@ -793,12 +794,16 @@ class Localizer:
         result.view = outcomes[-1].view
         return result
 
-    def _finish(self, est: _Estimate, cam_w: Camera, source: str,
-                sparse_inliers: int) -> LocalizationResult:
-        """Build the result of a sparse (``source='sparse'``) or dense stage estimate."""
-        cov = self._covariance(est, cam_w)
-        if source == 'sparse':
-            cov = cov * self.config.sparse.covariance_scale
+    def _finish(self, est: _Estimate, cam_w: Camera, source: str, sparse_inliers: int,
+                cov: Optional[np.ndarray] = None) -> LocalizationResult:
+        """
+        Build the result of a sparse (``source='sparse'``) or dense stage estimate.
+
+        :param cov: the estimate's covariance when it is already known (a sparse hypothesis
+            carries its own, scaled by ``sparse.covariance_scale``); else computed here
+        """
+        if cov is None:
+            cov = self._covariance(est, cam_w)
         z = est.inliers_3d @ est.T_cw[2, :3] + est.T_cw[2, 3]
         depth = float(np.median(z)) if z.size else 0.0
         inliers = {'inliers_uv': est.inliers_2d, 'inliers_xyz': est.inliers_3d,
