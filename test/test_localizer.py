@@ -23,10 +23,12 @@ from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField
+from liteloc_ros.gaussians.render_types import RenderOutput
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
 from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, Localizer,
                                       LocalizerConfig, PriorConf, Tracker, with_overrides)
-from liteloc_ros.localization.localizer import _Trial, QueryFeatures, TIME_KEYS, validate_pose
+from liteloc_ros.localization.localizer import (_Trial, lifting_depth, QueryFeatures,
+                                                TIME_KEYS, validate_pose)
 from liteloc_ros.localization.pnp import PnPResult
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.networks.detector import SceneDetector
@@ -70,7 +72,7 @@ def test_config_validation():
                         ('dense.condense.backend', 'sklearn'), ('sparse.top_k', 2.5),
                         ('sparse.ratio', 0.0), ('dense.coarse.temperature', -0.1),
                         ('dense.stop_step_m', -0.001), ('dense.coarse.first_radius', -1),
-                        ('dense.min_inlier_ratio_local', 1.0)):
+                        ('dense.min_inlier_ratio_local', 1.0), ('dense.lift_depth', 'mean')):
         with pytest.raises(ValueError, match=re.escape(path)):
             with_overrides(LocalizerConfig(), {path: value})
     # sub-configs validate themselves, also when built directly
@@ -279,6 +281,28 @@ def test_end_to_end_synthetic(synthetic_map):
     t_cm, r_deg = pose_error(res.T_cw, fr.T_cw)
     print('synthetic error from a prior (cm, deg):', round(t_cm, 3), round(r_deg, 3))
     assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG
+
+
+def test_lifting_depth_modes():
+    expected = torch.tensor([[2.0, 3.0, 0.0, 1.2]])
+    median = torch.tensor([[2.05, 4.0, 0.0, 0.0]])
+    out = RenderOutput(torch.zeros(1, 4, 2), expected, torch.ones(1, 4), None, median)
+    assert torch.equal(lifting_depth(out, 'expected'), expected)
+    assert torch.equal(lifting_depth(out, 'median'), median)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('mode', ['expected', 'median'])
+def test_lift_depth_modes_localize_the_synthetic_scene(synthetic_map, mode):
+    path, scene = synthetic_map
+    loc = Localizer(path, with_overrides(LocalizerConfig(), {'dense.lift_depth': mode}))
+    errors = []
+    for fr in load_dataset(scene).split('test'):
+        res = loc.localize(read_image(fr.image_path), fr.camera)
+        assert res.success and res.source == 'dense', res.reason
+        errors.append(pose_error(res.T_cw, fr.T_cw))
+    t_cm, r_deg = np.median(errors, axis=0)
+    assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG, errors
 
 
 @pytest.mark.slow

@@ -267,3 +267,45 @@ def test_unreadable_dataset_is_one_line_and_status_2(tmp_path, capsys):
     assert pipeline.cli(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.count('\n') == 0 and 'missing' in err and 'Traceback' not in err
+
+
+def test_shape_prior_prefers_flat_opaque_gaussians():
+    def field(log_scales, logits):
+        n = len(logits)
+        return GaussianField(means=torch.zeros(n, 3), quats=torch.tensor([[1.0, 0, 0, 0]] * n),
+                             log_scales=torch.tensor(log_scales), features=torch.ones(n, 4),
+                             opacity_logits=torch.tensor(logits))
+    ball, disc = [[-2.0, -2.0, -2.0]], [[-2.0, -2.0, -6.0]]
+    assert float(train.shape_prior(field(disc, [0.0]), 1.0, 0.0)) < 0.02
+    assert float(train.shape_prior(field(ball, [0.0]), 1.0, 0.0)) == pytest.approx(1.0)
+    # binary entropy: ln 2 at opacity 0.5, near 0 at either end
+    assert float(train.shape_prior(field(ball, [0.0]), 0.0, 1.0)) == pytest.approx(np.log(2))
+    assert float(train.shape_prior(field(ball * 2, [8.0, -8.0]), 0.0, 1.0)) < 0.01
+    assert float(train.shape_prior(field(ball, [0.0]), 0.0, 0.0)) == 0.0
+    f = field(ball, [1.0]).requires_grad_()
+    train.shape_prior(f, 1.0, 1.0).backward()
+    assert float(f.opacity_logits.grad[0]) < 0       # pushes an opacity above 0.5 up
+    assert float(f.log_scales.grad[0].sum()) == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ValueError, match='flat_weight'):
+        train.TrainConf(flat_weight=-1.0)
+
+
+def test_depth_of_a_second_camera_reaches_the_colour_grid_through_its_extrinsic(tmp_path):
+    # depth rendered from a camera 4 cm right, 2 cm up and 1 cm forward of the colour one
+    # (unregistered, as a Kinect's); the same scene with registered depth is the truth
+    T_cd = np.eye(4)
+    T_cd[:3, 3] = [0.04, -0.02, 0.01]
+    kw = {'seed': 1, 'n_train': 2, 'n_test': 1, 'width': 160, 'height': 120}
+    frame = load_dataset(generate_scene(tmp_path / 'kinect', T_color_depth=T_cd,
+                                        **kw)).split('train')[0]
+    ref = load_dataset(generate_scene(tmp_path / 'ref', **kw)).split('train')[0]
+    assert frame.depth_camera is not None and ref.depth_camera is None
+    cam = Camera.pinhole(80, 60, 131.25 / 2, 131.25 / 2, 40.0, 30.0)
+    true = train.grid_depth(ref, cam)
+
+    def error(depth):
+        m = (depth > 0) & (true > 0)
+        assert m.mean() > 0.8
+        return float(np.median(np.abs(depth[m] - true[m])))
+    registered = error(train.grid_depth(replace(frame, T_color_depth=T_cd), cam))
+    assert registered < 0.3 * error(train.grid_depth(frame, cam))

@@ -70,8 +70,14 @@ def make_field(n, dim, seed=0, dtype=torch.float64, z=(2.0, 5.0), spread=1.2,
         features=torch.randn(n, dim, generator=g, dtype=torch.float64)).to(dtype=dtype)
 
 
-def reference(field, K, T_cw, width, height, near=0.01, far=1000.0, eps2d=0.3):
-    """Brute force: every pixel x every Gaussian, float64, autograd for the gradients."""
+def reference(field, K, T_cw, width, height, near=0.01, far=1000.0, eps2d=0.3,
+              median=False):
+    """
+    Brute force: every pixel x every Gaussian, float64, autograd for the gradients.
+
+    With ``median``, also the median depth (the depth of the blended Gaussian after which the
+    transmittance first falls below 0.5, zero where it never does).
+    """
     K = torch.as_tensor(K, dtype=torch.float64)
     T = torch.as_tensor(T_cw, dtype=torch.float64)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -122,8 +128,13 @@ def reference(field, K, T_cw, width, height, near=0.01, far=1000.0, eps2d=0.3):
     feats = fsum / fsum.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     depth = torch.where(acc > 0, (w @ z) / torch.where(acc > 0, acc, torch.ones_like(acc)),
                         torch.zeros_like(acc))
-    return (feats.reshape(height, width, -1), depth.reshape(height, width),
-            acc.reshape(height, width))
+    out = (feats.reshape(height, width, -1), depth.reshape(height, width),
+           acc.reshape(height, width))
+    if not median:
+        return out
+    cross = (t_excl >= 0.5) & (t_incl < 0.5) & (t_incl >= 1e-4)
+    med = torch.where(cross, z.detach()[None].expand_as(alpha), torch.zeros_like(alpha)).sum(1)
+    return out + (med.detach().reshape(height, width),)
 
 
 def loss_of(feats, depth, alpha, seed=1):
@@ -429,6 +440,63 @@ def test_numba_inference_render_matches_reference(case, dtype):
         assert float((ra == 0).float().mean()) > 0.5 and float(ra.max()) > 0.1
     if name == 'behind camera':
         assert bool((field.means[out.info.visible_ids, 2] > near).all())
+
+
+def _assert_median_close(got, want, tol):
+    # a pixel whose transmittance passes 0.5 within round-off may pick the neighbouring
+    # Gaussian in float32: allow that at a few pixels, exact depths everywhere else
+    same = torch.isclose(got.double(), want, rtol=tol, atol=tol)
+    assert float((~same).float().mean()) <= (0.0 if tol < 1e-6 else 0.01)
+
+
+@pytest.mark.parametrize('backend', ['torch', pytest.param('numba', marks=pytest.mark.skipif(
+    not has_numba(), reason='numba not installed'))])
+@pytest.mark.parametrize('grad', [False, True], ids=['no_grad', 'autograd'])
+@pytest.mark.parametrize('dtype', [torch.float64, torch.float32])
+@pytest.mark.parametrize('case', range(len(_inference_cases())),
+                         ids=[c[0] for c in _inference_cases()])
+def test_median_depth_matches_reference(case, dtype, grad, backend):
+    # both paths of both CPU backends against the brute-force median: the first Gaussian
+    # after which the transmittance is below 0.5 gives its centre's depth, zero where none
+    name, field, K, T, w, h, near = _inference_cases()[case]
+    with torch.no_grad():
+        want = reference(field, K, T, w, h, near=near, median=True)[3]
+    f = field.to(dtype=dtype)
+    if grad:
+        f = f.clone().requires_grad_()
+    with torch.set_grad_enabled(grad):
+        out = render(f, K, T, w, h, backend=backend, near=near, median_depth=True)
+        plain = render(f, K, T, w, h, backend=backend, near=near)
+    assert plain.median_depth is None
+    assert out.median_depth.shape == (h, w) and not out.median_depth.requires_grad
+    _assert_median_close(out.median_depth, want, 1e-9 if dtype == torch.float64 else 1e-5)
+    torch.testing.assert_close(out.depth, plain.depth)
+    if name in ('d64', 'early termination'):
+        assert float((want > 0).float().mean()) > 0.3
+
+
+def test_median_depth_is_the_first_surface():
+    # two opaque walls at 2 m and 4 m, half the pixels see both: the expected depth mixes
+    # them only where the front wall is thin, the median depth stays on the front wall
+    n = 200
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-1.0, 1.0, (n, 2))
+    means = np.concatenate([np.c_[xy, np.full(n, 2.0)], np.c_[2 * xy, np.full(n, 4.0)]])
+    logits = np.r_[np.full(n, -1.0), np.full(n, 6.0)]
+    quats = torch.tensor([[1.0, 0, 0, 0]] * 2 * n, dtype=torch.float64)
+    field = GaussianField(means=torch.tensor(means), quats=quats,
+                          log_scales=torch.full((2 * n, 3), -1.5, dtype=torch.float64),
+                          opacity_logits=torch.tensor(logits),
+                          features=torch.ones(2 * n, 4, dtype=torch.float64))
+    K, T = make_camera(32, 24), look_pose()
+    with torch.no_grad():
+        out = render(field, K, T, 32, 24, backend='torch', median_depth=True)
+    med = out.median_depth[out.median_depth > 0]
+    assert med.numel() > 0.5 * 32 * 24
+    assert bool(((med - 2.0).abs() < 1e-9).logical_or((med - 4.0).abs() < 1e-9).all())
+    front = (out.median_depth - 2.0).abs() < 1e-9
+    mixed = front & (out.depth > 2.1)
+    assert bool(mixed.any()) and bool((out.depth[mixed] < 3.99).all())
 
 
 @pytest.mark.skipif(not has_numba(), reason='numba not installed')

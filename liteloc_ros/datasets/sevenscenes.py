@@ -24,8 +24,9 @@ Layout of a scene root:
   ``.depth.png`` (uint16 millimetres, 0 = invalid).
 - ``camera-intrinsics-color.txt`` (optional): 3x3 colour ``K``; otherwise f = 525,
   c = (320, 240) for 640x480, scaled to the actual image size.
-- ``camera-intrinsics-depth.txt`` (optional): 3x3 depth ``K``; otherwise f = 585,
-  c = (320, 240) for 640x480. The depth camera's offset from the colour camera is not modelled.
+- ``camera-intrinsics-depth.txt`` (optional): 3x3 depth ``K`` for the size of the depth
+  images; otherwise f = 585, c = (320, 240) for 640x480, scaled to their size. The depth
+  camera's offset from the colour camera is not modelled (``Frame.T_color_depth`` stays None).
 - ``registered_depth.txt`` (optional marker, any content): depth images are registered to the
   colour images, so frames get ``depth_camera=None`` (the colour camera).
 """
@@ -157,9 +158,9 @@ def load_7scenes(root: Path, camera: Optional[Camera] = None,
                                        f'{pose_file} not found')
                 if camera is None:
                     camera = _colour_camera(root, image)
-                if depth_camera is None and not registered_depth:
-                    depth_camera = _depth_camera(root)
                 depth = root / seq / f'{stem}.depth.png'
+                if depth_camera is None and not registered_depth:
+                    depth_camera = _depth_camera(root, depth if depth.is_file() else None)
                 frames.append(Frame(
                     name=f'{seq}/{stem}', image_path=image, camera=camera,
                     T_cw=read_pose_file(pose_file), split=split,
@@ -180,8 +181,10 @@ def _colour_camera(root: Path, first_image: Path) -> Camera:
     return _default_camera(COLOR_F, w, h)
 
 
-def _depth_camera(root: Path) -> Camera:
+def _depth_camera(root: Path, first_depth: Optional[Path]) -> Camera:
+    """Depth intrinsics for the size of the depth images (640x480 when there are none yet)."""
+    w, h = DEFAULT_SIZE if first_depth is None else image_size(first_depth)
     path = root / 'camera-intrinsics-depth.txt'
     if path.is_file():
-        return read_intrinsics_file(path, *DEFAULT_SIZE)
-    return _default_camera(DEPTH_F, *DEFAULT_SIZE)
+        return read_intrinsics_file(path, w, h)
+    return _default_camera(DEPTH_F, w, h)

@@ -30,7 +30,8 @@ from .render_types import RenderInfo, RenderOutput
 
 
 def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
-                near: float, far: float, eps2d: float, tile_size: int) -> RenderOutput:
+                near: float, far: float, eps2d: float, tile_size: int,
+                median: bool = False) -> RenderOutput:
     """
     Render with ``gsplat.rasterization`` (packed mode, expected depth).
 
@@ -43,8 +44,12 @@ def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, heigh
     :param far: far plane
     :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
     :param tile_size: tile side in pixels
+    :param median: refused: gsplat composites no median depth
     :return: :class:`~liteloc_ros.gaussians.render_types.RenderOutput`
     """
+    if median:
+        raise ValueError('the gsplat backend renders no median depth; use the numba or torch '
+                         'backend')
     from gsplat import rasterization  # optional dependency: this module imports without it
 
     d = field.dim

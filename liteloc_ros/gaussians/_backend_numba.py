@@ -33,8 +33,9 @@ import torch
 from torch import Tensor
 from torch.utils.weak import WeakIdKeyDictionary
 
+from ._backend_torch import median_depth
 from ._tile_pipeline import _empty_output, render_tiles
-from .constants import ALPHA_MAX, ALPHA_MIN, T_MIN
+from .constants import ALPHA_MAX, ALPHA_MIN, MEDIAN_T, T_MIN
 from .gaussian_field import GaussianField
 from .render_types import RenderInfo, RenderOutput
 
@@ -149,7 +150,7 @@ def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, he
 
 @numba.njit(parallel=True, cache=True, fastmath={'contract'})
 def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids, offsets,
-                          width, height, ts, order, normalise, out, zsum, wsum
+                          width, height, ts, order, normalise, out, zsum, wsum, zmed
                           ):  # pragma: no cover - compiled
     """
     Composite like :func:`_forward_kernel` (no backward state), Gaussian by Gaussian.
@@ -164,13 +165,15 @@ def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids
     field's normalised features are read in place, not gathered per render); ``out`` [H, W, C]
     receives the channel sums, ``zsum`` and ``wsum`` [H, W] the depth and weight sums, or, with
     ``normalise``, ``out`` the L2-normalised sums, ``zsum`` the expected depth (zero where
-    nothing is hit) and ``wsum`` the alpha. Tiles are processed in the given ``order``
-    (interleaved, so that the threads' static shares of the image cost about the same).
+    nothing is hit) and ``wsum`` the alpha; ``zmed`` [H, W] the depth of the Gaussian at which
+    the transmittance first falls below ``MEDIAN_T`` (zero where it never does). Tiles are
+    processed in the given ``order`` (interleaved, so that the threads' static shares of the
+    image cost about the same).
     """
     tiles_x = (width + ts - 1) // ts
     n_ch = colors.shape[1]
     ft = colors.dtype.type
-    a_min, a_max, t_min = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(T_MIN)
+    a_min, a_max, t_min, t_med = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(T_MIN), ft(MEDIAN_T)
     half, one, two, zero = ft(0.5), ft(1.0), ft(2.0), ft(0.0)
     for q in numba.prange(order.shape[0]):
         t = order[q]
@@ -181,6 +184,7 @@ def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids
         trans = np.ones(th * tw, dtype=ft)
         zs = np.zeros(th * tw, dtype=ft)
         ws = np.zeros(th * tw, dtype=ft)
+        md = np.zeros(th * tw, dtype=ft)
         alive = np.ones(th * tw, dtype=np.bool_)
         row_alive = np.full(th, tw, dtype=np.int64)
         n_alive = th * tw
@@ -235,6 +239,8 @@ def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids
                         row[c] += w * col[c]
                     zs[p] += w * z
                     ws[p] += w
+                    if test_t < t_med <= trans[p]:
+                        md[p] = z
                     trans[p] = test_t
             if n_alive == 0:
                 break
@@ -242,6 +248,7 @@ def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids
             i, j = i0 + p // tw, j0 + p % tw
             row = acc[p]
             wsum[i, j] = ws[p]
+            zmed[i, j] = md[p]
             if normalise:
                 sq = zero
                 for c in range(n_ch):
@@ -588,11 +595,11 @@ def rasterize_inference(means2d: Tensor, conics: Tensor, opac: Tensor, colors: T
     c = _np(colors)
     m = c.shape[0]
     out = np.empty((height, width, c.shape[1]), dtype=c.dtype)
-    zsum, wsum = np.empty((height, width), c.dtype), np.empty((height, width), c.dtype)
+    zsum, wsum, zmed = (np.empty((height, width), c.dtype) for _ in range(3))
     args = tuple(_np(x.to(colors.dtype)) for x in (means2d, conics, opac))
     _forward_splat_kernel(*args, c, np.arange(m), np.zeros(m, c.dtype), _np(isect_ids),
                           _np(offsets), width, height, tile_size,
-                          _tile_order(0, offsets.shape[0] - 1), False, out, zsum, wsum)
+                          _tile_order(0, offsets.shape[0] - 1), False, out, zsum, wsum, zmed)
     return torch.from_numpy(out)
 
 
@@ -638,43 +645,53 @@ _normalised_features = _NormalisedFeatures()
 
 def _render_inference(field: GaussianField, K: Tensor, T_cw: Tensor, width: int,
                       height: int, near: float, far: float, eps2d: float,
-                      tile_size: int) -> RenderOutput:
+                      tile_size: int, median: bool) -> RenderOutput:
     """Render one view without autograd: compiled projection, binning and compositing."""
     proj = project(field, K, T_cw, width, height, near, far, eps2d)
     if proj['ids'].shape[0] == 0:
-        return _empty_output(field, width, height, 'numba', tile_size)
+        out = _empty_output(field, width, height, 'numba', tile_size)
+        if median:
+            out.median_depth = out.depth.clone()
+        return out
     m2d, con, op = (_np(proj[k]) for k in ('means2d', 'conics', 'opac'))
     isect_ids, offsets = _bin_kernel(m2d.astype(np.float64), _np(proj['ext']), width, height,
                                      tile_size)
     colors = _normalised_features(field.features)
     dt = colors.dtype
     feats = np.empty((height, width, colors.shape[1]), dt)
-    depth, alpha = np.empty((height, width), dt), np.empty((height, width), dt)
+    depth, alpha, zmed = (np.empty((height, width), dt) for _ in range(3))
     _forward_splat_kernel(m2d.astype(dt, copy=False), con.astype(dt, copy=False),
                           op.astype(dt, copy=False), colors, _np(proj['ids']),
                           _np(proj['depths']).astype(dt, copy=False), isect_ids, offsets,
                           width, height, tile_size, _tile_order(0, offsets.shape[0] - 1), True,
-                          feats, depth, alpha)
+                          feats, depth, alpha, zmed)
     info = RenderInfo(width, height, 'numba', field.num, proj['ids'], proj['means2d'],
                       torch.ceil(proj['ext']).int(), proj['depths'], proj['conics'],
                       proj['opac'], int(isect_ids.shape[0]), tile_size)
     return RenderOutput(torch.from_numpy(feats), torch.from_numpy(depth),
-                        torch.from_numpy(alpha), info)
+                        torch.from_numpy(alpha), info,
+                        torch.from_numpy(zmed) if median else None)
 
 
 def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
-                near: float, far: float, eps2d: float, tile_size: int) -> RenderOutput:
+                near: float, far: float, eps2d: float, tile_size: int,
+                median: bool = False) -> RenderOutput:
     """
     Render one view; same contract as :func:`._backend_torch.render_view` (CPU tensors).
 
     With autograd the projection, colours and normalisation are torch's (differentiable) and
     the compositing is the pixel-major kernel pair; without, every step is compiled and
     compositing walks each tile Gaussian by Gaussian (:func:`_forward_splat_kernel`), reading
-    the field's normalised features from a cache.
+    the field's normalised features from a cache; the splat kernel also gives the median depth,
+    which the autograd path takes from the torch reference (:func:`median_depth`).
     """
     needs_grad = torch.is_grad_enabled() and (
         T_cw.requires_grad or any(v.requires_grad for v in field.tensors().values()))
     if not needs_grad:
-        return _render_inference(field, K, T_cw, width, height, near, far, eps2d, tile_size)
-    return render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'numba',
-                        bin_tiles=bin_tiles, rasterize=rasterize)
+        return _render_inference(field, K, T_cw, width, height, near, far, eps2d, tile_size,
+                                 median)
+    out = render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'numba',
+                       bin_tiles=bin_tiles, rasterize=rasterize)
+    if median:
+        out.median_depth = median_depth(out.info, tile_size)
+    return out

@@ -28,9 +28,9 @@ import torch
 from torch import Tensor
 
 from ._tile_pipeline import render_tiles
-from .constants import ALPHA_MAX, ALPHA_MIN, T_MIN
+from .constants import ALPHA_MAX, ALPHA_MIN, MEDIAN_T, T_MIN
 from .gaussian_field import GaussianField
-from .render_types import RenderOutput
+from .render_types import RenderInfo, RenderOutput
 
 # Upper bound on the elements of one [tiles, pixels, K] chunk (memory vs kernel launches).
 _CHUNK_ELEMS = 1 << 22
@@ -247,8 +247,42 @@ def bin_tiles(means2d: Tensor, ext: Tensor, width: int, height: int,
     return gid[perm], offsets
 
 
+@torch.no_grad()
+def median_depth(info: RenderInfo, tile_size: int) -> Tensor:
+    """
+    Median depth of a render from its visible Gaussians (the reference of every backend).
+
+    Binning with the integer half extents of ``info.radii`` (at least the exact ones) only adds
+    Gaussians to tiles where their alpha test fails, so the result is that of the render.
+
+    :param info: the render's visible Gaussians, in depth order
+    :param tile_size: tile side in pixels
+    :return: camera z of the Gaussian at which each pixel's transmittance first falls below
+        ``MEDIAN_T``, zero where it never does [H, W]
+    """
+    width, height, ts = info.width, info.height, tile_size
+    tiles_x, tiles_y = -(-width // ts), -(-height // ts)
+    out = info.depths.new_zeros(tiles_y * tiles_x, ts * ts, 1)
+    if info.visible_ids.shape[0] == 0:
+        return out.new_zeros(height, width)
+    means2d, conics, opac = info.means2d.detach(), info.conics, info.opacities
+    isect_ids, offsets = bin_tiles(means2d, info.radii.to(means2d.dtype), width, height, ts)
+    counts = offsets[1:] - offsets[:-1]
+    for tiles, k in _chunks(counts, ts * ts):
+        gid, valid = _gather_lists(tiles, k, offsets, isect_ids)
+        uv = _tile_pixels(tiles, tiles_x, ts, means2d.dtype)
+        alpha, *_ = _alphas(uv, means2d[gid], conics[gid], opac[gid], valid)
+        _, t_excl, keep = _weights(alpha)
+        t_incl = t_excl * (1.0 - alpha)
+        cross = keep & (t_excl >= MEDIAN_T) & (t_incl < MEDIAN_T)
+        z = info.depths[gid][:, None, :].expand_as(alpha)
+        out[tiles] = torch.where(cross, z, torch.zeros_like(z)).sum(-1, keepdim=True)
+    return _from_tiles(out, tiles_y, tiles_x, ts, height, width)[..., 0]
+
+
 def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, height: int,
-                near: float, far: float, eps2d: float, tile_size: int) -> RenderOutput:
+                near: float, far: float, eps2d: float, tile_size: int,
+                median: bool = False) -> RenderOutput:
     """
     Render one view: the contract every backend module shares (checked by ``render``).
 
@@ -261,7 +295,11 @@ def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, heigh
     :param far: far plane (camera z, metres)
     :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
     :param tile_size: tile side in pixels
+    :param median: also composite the median depth (:func:`median_depth`)
     :return: the render, as :func:`liteloc_ros.gaussians.rendering.render` documents it
     """
-    return render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'torch',
-                        bin_tiles=bin_tiles, rasterize=rasterize)
+    out = render_tiles(field, K, T_cw, width, height, near, far, eps2d, tile_size, 'torch',
+                       bin_tiles=bin_tiles, rasterize=rasterize)
+    if median:
+        out.median_depth = median_depth(out.info, tile_size)
+    return out

@@ -29,5 +29,8 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 #: Compositing of a pixel stops once its transmittance would fall below this (3DGS).
 T_MIN = 1e-4
+#: Median depth: the camera z of the Gaussian after which a pixel's transmittance first falls
+#: below this (the surface the ray meets, where an expected depth averages across surfaces).
+MEDIAN_T = 0.5
 #: Default tile side (pixels) per backend (gsplat's own default for gsplat).
 TILE_SIZE = {'torch': 8, 'numba': 16, 'gsplat': 16}

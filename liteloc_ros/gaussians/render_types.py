@@ -15,6 +15,7 @@
 """What :func:`~liteloc_ros.gaussians.rendering.render` returns, whichever backend rasterized."""
 
 from dataclasses import dataclass
+from typing import Optional
 
 from torch import Tensor
 
@@ -66,9 +67,13 @@ class RenderOutput:
     :param depth: expected camera z, sum w_i z_i / sum w_i, zero where nothing is hit [H, W]
     :param alpha: accumulated opacity sum w_i [H, W]
     :param info: what densification needs
+    :param median_depth: camera z of the Gaussian at which the transmittance first falls
+        below ``MEDIAN_T`` (0.5), zero where it never does [H, W]; only when asked for
+        (``render(..., median_depth=True)``), else None; no gradient
     """
 
     features: Tensor
     depth: Tensor
     alpha: Tensor
     info: RenderInfo
+    median_depth: Optional[Tensor] = None

@@ -48,7 +48,8 @@ class BackendSpec:
     One rasterizer backend: a private module with a ``render_view`` function.
 
     Every such function has the contract of :func:`._backend_torch.render_view`:
-    ``render_view(field, K, T_cw, width, height, near, far, eps2d, tile_size) -> RenderOutput``.
+    ``render_view(field, K, T_cw, width, height, near, far, eps2d, tile_size, median_depth)
+    -> RenderOutput``.
 
     :param module: the module, relative to this package; imported on first use, since numba and
         gsplat are optional
@@ -130,7 +131,7 @@ def _as_tensor(x: ArrayLike, shape: Tuple[int, ...], name: str, like: Tensor) ->
 def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width: int,
            height: int, *, near: float = 0.01, far: float = 1000.0,
            backend: str = 'auto', tile_size: Optional[int] = None,
-           eps2d: float = EPS2D) -> RenderOutput:
+           eps2d: float = EPS2D, median_depth: bool = False) -> RenderOutput:
     """
     Render the feature map, expected depth and alpha of a Gaussian field in one view.
 
@@ -153,8 +154,12 @@ def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width:
     :param tile_size: tile side in pixels (default per backend, :data:`TILE_SIZE`)
     :param eps2d: low-pass dilation added to the 2D covariances, pixels^2 (:data:`EPS2D`;
         scale it by ``k^2`` to render at ``k`` times the resolution the field was trained at)
-    :return: features [H, W, D], depth [H, W], alpha [H, W] and its
-        :class:`~liteloc_ros.gaussians.render_types.RenderInfo`
+    :param median_depth: also return the median depth [H, W] (no gradient; the numba and
+        torch backends): the depth of the surface a ray meets, where the expected depth
+        averages the surfaces it crosses
+    :return: features [H, W, D], depth [H, W], alpha [H, W], its
+        :class:`~liteloc_ros.gaussians.render_types.RenderInfo` and, when asked for, the
+        median depth [H, W]
     """
     width, height = int(width), int(height)
     if width <= 0 or height <= 0:
@@ -168,4 +173,4 @@ def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width:
     T = _as_tensor(cam_from_world, (4, 4), 'cam_from_world', field.means)
     ts = int(tile_size or TILE_SIZE[backend])
     return _backend_module(backend).render_view(field, Kt, T, width, height, near, far, eps2d,
-                                                ts)
+                                                ts, bool(median_depth))

@@ -44,6 +44,7 @@ from ..overrides import get_field, with_overrides  # noqa: F401 (this module's A
 PRIOR_MODES = ('auto', 'always', 'never')
 MOTION_MODELS = ('constant_velocity', 'static')
 RENDER_DOWNSAMPLES = (1, 2, 4, 8)
+LIFT_DEPTHS = ('expected', 'median')
 #: Pixel thresholds of :class:`LocalizerConfig` are for this long side.
 REFERENCE_LONG_SIDE = 640.0
 
@@ -256,6 +257,10 @@ class DenseConf:
     :param min_alpha: rendered pixels with a lower accumulated opacity are not matched
     :param depth_max_rel_spread: a rendered depth sample is refused when its four neighbours
         spread by more than this fraction (an occlusion edge)
+    :param lift_depth: the rendered depth that lifts matches to 3D: ``'median'`` (the
+        Gaussian where the transmittance crosses 0.5: the surface the ray meets) or
+        ``'expected'`` (the blend of every Gaussian along the ray, which semi-transparent
+        Gaussians in front of a distant facade pull towards the camera)
     :param coarse: coarse matching
     :param fine: fine matching
     :param condense: condensing of the lifted matches
@@ -290,6 +295,7 @@ class DenseConf:
     final_downsample: int = 0
     min_alpha: float = 0.05
     depth_max_rel_spread: float = 0.1
+    lift_depth: str = 'median'
     coarse: CoarseConf = field(default_factory=CoarseConf)
     fine: FineConf = field(default_factory=FineConf)
     condense: CondenseConf = field(default_factory=CondenseConf)
@@ -308,6 +314,7 @@ class DenseConf:
     def __post_init__(self) -> None:
         _check_types(self, {'coarse': CoarseConf, 'fine': FineConf, 'condense': CondenseConf})
         _check_choice(self, 'render_downsample', RENDER_DOWNSAMPLES)
+        _check_choice(self, 'lift_depth', LIFT_DEPTHS)
         if self.final_downsample:
             _check_choice(self, 'final_downsample', RENDER_DOWNSAMPLES)
         _check_ints(self, {'min_inliers': 4, 'iters': 0})

@@ -69,6 +69,7 @@ from .config import LocalizerConfig, REFERENCE_LONG_SIDE
 from .covariance import covariance_bounds, pose_covariance
 from .pnp import estimate_pose, PnPResult
 from ..camera import Camera
+from ..gaussians.render_types import RenderOutput
 from ..gaussians.rendering import EPS2D, render
 from ..geometry import make_pose, rotation_angle_deg
 from ..mapfile import load_map
@@ -234,6 +235,18 @@ def validate_pose(T: np.ndarray, name: str = 'pose', tol: float = 1e-4) -> np.nd
     return T
 
 
+def lifting_depth(out: RenderOutput, mode: str) -> torch.Tensor:
+    """
+    Return the depth of a render that lifts dense matches (``dense.lift_depth``).
+
+    :param out: a render, with its median depth when ``mode`` is ``'median'``
+    :param mode: ``'expected'`` or ``'median'`` (:class:`DenseConf`)
+    :return: ``[H, W]`` metres, 0 where nothing is hit (and, for the median depth, where the
+        transmittance stays above 0.5)
+    """
+    return out.median_depth if mode == 'median' else out.depth
+
+
 def _pose_step(T_a: np.ndarray, T_b: np.ndarray) -> Tuple[float, float]:
     """Camera-centre distance (m) and rotation angle (deg) between two poses."""
     c_a = -T_a[:3, :3].T @ T_a[:3, 3]
@@ -314,7 +327,8 @@ class DenseView:
         working camera)
     :param features: rendered features, channel last ``[H, W, D]`` float32
     :param alpha: accumulated opacity ``[H, W]`` float32
-    :param depth: rendered depth ``[H, W]`` (metres, 0 where nothing is hit)
+    :param depth: rendered depth that lifts matches (``dense.lift_depth``) ``[H, W]``
+        (metres, 0 where nothing is hit)
     """
 
     T_cw: np.ndarray
@@ -1030,15 +1044,18 @@ class Localizer:
         return trial.estimate()
 
     def _render_view(self, T_cw: np.ndarray, grid: _DenseGrid) -> DenseView:
-        """Render features, alpha and depth at ``T_cw`` at the render resolution."""
+        """Render features, alpha and the lifting depth at ``T_cw`` at the render resolution."""
         cam = grid.cam_render
         # The field was fitted to renders on the descriptor grid (1 / stride of the working
         # image), dilation included: rendering k times finer needs a k^2 larger dilation to
         # reproduce those renders rather than sharper, untrained ones.
         k = cam.width / grid.w
+        dense = self.config.dense
         out = render(self.field, cam.K, T_cw, cam.width, cam.height,
-                     backend=self.config.render_backend, eps2d=EPS2D * k * k)
-        return DenseView(T_cw, cam, out.features.float(), out.alpha.float(), out.depth)
+                     backend=self.config.render_backend, eps2d=EPS2D * k * k,
+                     median_depth=dense.lift_depth == 'median')
+        return DenseView(T_cw, cam, out.features.float(), out.alpha.float(),
+                         lifting_depth(out, dense.lift_depth))
 
     def _match_and_solve(self, query_coarse: torch.Tensor, query_fine: Optional[torch.Tensor],
                          view: DenseView, grid: _DenseGrid, radius: int,

@@ -19,7 +19,12 @@ Each step renders one training view (seeded order, a new permutation every epoch
 descriptor resolution (1/8 of the network input, e.g. 80x60 for 640x480: this is what makes
 2-core CPU training feasible) and minimises ``L1(F_gt - F)`` between the descriptor map and the
 rendered L2-normalised feature map, plus optionally ``depth_weight * L1`` between rendered and
-measured depth where the dataset has depth. Adam with one optimizer per parameter group
+measured depth where the dataset has depth, and optionally two shape priors over all
+Gaussians: ``flat_weight`` times the mean ratio of each Gaussian's smallest to largest axis
+(flat discs lie on the surface, so a view off the training path sees them where they are) and
+``opacity_weight`` times the mean binary entropy of the opacities (opaque or gone, so no
+semi-transparent haze blends depths and features across surfaces). Adam with one optimizer
+per parameter group
 (features ``lr_features = 1e-3`` as in LiteLoc; positions ``lr_means`` times the scene extent,
 decayed exponentially to 1 % as 3DGS). Adaptive density control comes from
 :mod:`liteloc_ros.gaussians.strategy`, driven by the feature loss, capped at ``max_gaussians``.
@@ -75,6 +80,8 @@ class TrainConf:
     :param lr_features: feature learning rate (LiteLoc: 1e-3).
     :param init_opacity: initial opacity of every Gaussian.
     :param depth_weight: weight of the relative depth L1 term (0 disables).
+    :param flat_weight: weight of the flatness prior (smallest over largest axis; 0 disables)
+    :param opacity_weight: weight of the opacity entropy prior (0 disables)
     :param depth_source: where the depth of that term comes from: ``'sensor'`` (the dataset's
         depth images), ``'points'`` (the initial points, z-buffered into each view: sparse
         depth for datasets without a depth sensor, e.g. triangulated or SfM points) or
@@ -106,6 +113,8 @@ class TrainConf:
     lr_features: float = 1e-3
     init_opacity: float = 0.1
     depth_weight: float = 0.0
+    flat_weight: float = 0.0
+    opacity_weight: float = 0.0
     depth_source: str = 'auto'
     densify: bool = True
     densify_start: int = 300
@@ -127,6 +136,9 @@ class TrainConf:
             raise ValueError(f'depth_source {self.depth_source!r} is not one of {DEPTH_SOURCES}')
         if self.max_gaussians_per_cell < 0:
             raise ValueError('max_gaussians_per_cell must be >= 0')
+        for name in ('depth_weight', 'flat_weight', 'opacity_weight'):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
 
 
 @dataclass
@@ -144,8 +156,9 @@ def grid_depth(frame: Frame, cam: Camera) -> Optional[np.ndarray]:
     """
     Measured depth of a frame resampled onto the grid camera ``cam`` (nearest surface wins).
 
-    Depth that is not registered to colour is lifted with the depth camera's intrinsics and
-    reprojected (same pose) into ``cam``.
+    Depth that is not registered to colour is lifted with the depth camera's intrinsics,
+    moved into the colour camera by ``frame.T_color_depth`` (when it has one) and reprojected
+    into ``cam``.
 
     :return: ``[h, w]`` float32 metres, 0 where no measurement falls, or None without depth.
     """
@@ -157,7 +170,8 @@ def grid_depth(frame: Frame, cam: Camera) -> Optional[np.ndarray]:
         dcam = dcam.scaled(depth.shape[1], depth.shape[0])
     ii, jj = np.nonzero(depth > 0)
     X = dcam.unproject(np.stack([jj + 0.5, ii + 0.5], 1), depth[ii, jj])
-    return points_depth(X, cam, np.eye(4))
+    T = np.eye(4) if frame.T_color_depth is None else frame.T_color_depth
+    return points_depth(X, cam, T)
 
 
 def points_depth(points: np.ndarray, cam: Camera, T_cw: np.ndarray) -> np.ndarray:
@@ -285,6 +299,7 @@ class Trainer:
             if bool(m.any()):
                 loss_d = ((out.depth - d).abs() / d.clamp_min(0.1))[m].mean()
                 loss = loss + self.conf.depth_weight * loss_d
+        loss = loss + shape_prior(f, self.conf.flat_weight, self.conf.opacity_weight)
         loss.backward()
         if self.strategy is not None:
             # reads the image-plane gradients before the optimizer step (strategy.py)
@@ -331,6 +346,24 @@ class Trainer:
                 elif isinstance(v, torch.Generator) and f'strategy_rng.{k}' in t:
                     v.set_state(t[f'strategy_rng.{k}'])
         self.step = step
+
+
+def shape_prior(field: GaussianField, flat_weight: float,
+                opacity_weight: float) -> torch.Tensor:
+    """
+    Flatness and opacity priors over every Gaussian (see the module doc).
+
+    :return: ``flat_weight * mean(min scale / max scale) + opacity_weight * mean(H(opacity))``
+        with ``H`` the binary entropy in nats; a zero tensor when both weights are 0
+    """
+    out = field.log_scales.new_zeros(())
+    if flat_weight > 0:
+        ls = field.log_scales
+        out = out + flat_weight * torch.exp(ls.min(dim=1).values - ls.max(dim=1).values).mean()
+    if opacity_weight > 0:
+        o = torch.sigmoid(field.opacity_logits).clamp(1e-6, 1 - 1e-6)
+        out = out - opacity_weight * (o * o.log() + (1 - o) * (1 - o).log()).mean()
+    return out
 
 
 def _save_checkpoint(trainer: Trainer, out_dir: Path, record: Dict) -> None:
