@@ -101,6 +101,20 @@ def _alphas(uv: Tensor, means2d: Tensor, conics: Tensor, opac: Tensor, valid: Te
     return alpha, used, free, dx, dy, power
 
 
+def _tile_alphas(means2d: Tensor, conics: Tensor, opac: Tensor, isect_ids: Tensor,
+                 offsets: Tensor, tiles_x: int, ts: int) -> Iterator[Tuple[Tensor, Tensor, tuple]]:
+    """
+    Walk the non-empty tiles in chunks (:func:`_chunks`) with the alphas of each chunk.
+
+    :return: iterator of (tile ids [Tc], Gaussian ids [Tc, K], the :func:`_alphas` tuple)
+    """
+    counts = offsets[1:] - offsets[:-1]
+    for tiles, k in _chunks(counts, ts * ts):
+        gid, valid = _gather_lists(tiles, k, offsets, isect_ids)
+        uv = _tile_pixels(tiles, tiles_x, ts, means2d.dtype)
+        yield tiles, gid, _alphas(uv, means2d[gid], conics[gid], opac[gid], valid)
+
+
 def _weights(alpha: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     """
     Blending weights with early termination.
@@ -140,11 +154,8 @@ class RasterizeTorch(torch.autograd.Function):
         ts = tile_size
         tiles_x, tiles_y = -(-width // ts), -(-height // ts)
         out = colors.new_zeros(tiles_y * tiles_x, ts * ts, colors.shape[1])
-        counts = offsets[1:] - offsets[:-1]
-        for tiles, k in _chunks(counts, ts * ts):
-            gid, valid = _gather_lists(tiles, k, offsets, isect_ids)
-            uv = _tile_pixels(tiles, tiles_x, ts, means2d.dtype)
-            alpha, *_ = _alphas(uv, means2d[gid], conics[gid], opac[gid], valid)
+        for tiles, gid, (alpha, *_) in _tile_alphas(means2d, conics, opac, isect_ids, offsets,
+                                                    tiles_x, ts):
             w, _, _ = _weights(alpha)
             out[tiles] = torch.bmm(w, colors[gid])
         ctx.save_for_backward(means2d, conics, opac, colors, isect_ids, offsets)
@@ -161,12 +172,9 @@ class RasterizeTorch(torch.autograd.Function):
         d_conics = torch.zeros_like(conics)
         d_opac = torch.zeros_like(opac)
         d_colors = torch.zeros_like(colors)
-        counts = offsets[1:] - offsets[:-1]
-        for tiles, k in _chunks(counts, ts * ts):
-            gid, valid = _gather_lists(tiles, k, offsets, isect_ids)
-            uv = _tile_pixels(tiles, tiles_x, ts, means2d.dtype)
+        for tiles, gid, (alpha, used, free, dx, dy, _) in _tile_alphas(
+                means2d, conics, opac, isect_ids, offsets, tiles_x, ts):
             op = opac[gid]
-            alpha, used, free, dx, dy, _ = _alphas(uv, means2d[gid], conics[gid], op, valid)
             w, t_excl, keep = _weights(alpha)
             g = g_tiles[tiles]                                  # [Tc, P, C]
             col = colors[gid]                                   # [Tc, K, C]
@@ -267,11 +275,8 @@ def median_depth(info: RenderInfo, tile_size: int) -> Tensor:
         return out.new_zeros(height, width)
     means2d, conics, opac = info.means2d.detach(), info.conics, info.opacities
     isect_ids, offsets = bin_tiles(means2d, info.radii.to(means2d.dtype), width, height, ts)
-    counts = offsets[1:] - offsets[:-1]
-    for tiles, k in _chunks(counts, ts * ts):
-        gid, valid = _gather_lists(tiles, k, offsets, isect_ids)
-        uv = _tile_pixels(tiles, tiles_x, ts, means2d.dtype)
-        alpha, *_ = _alphas(uv, means2d[gid], conics[gid], opac[gid], valid)
+    for tiles, gid, (alpha, *_) in _tile_alphas(means2d, conics, opac, isect_ids, offsets,
+                                                tiles_x, ts):
         _, t_excl, keep = _weights(alpha)
         t_incl = t_excl * (1.0 - alpha)
         cross = keep & (t_excl >= MEDIAN_T) & (t_incl < MEDIAN_T)
