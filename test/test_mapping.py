@@ -20,7 +20,7 @@ from pathlib import Path
 from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
-from liteloc_ros.gaussians.gaussian_field import GaussianField
+from liteloc_ros.gaussians.gaussian_field import GaussianField, load_field
 from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import descriptors, init_points, pipeline, train
@@ -309,3 +309,24 @@ def test_depth_of_a_second_camera_reaches_the_colour_grid_through_its_extrinsic(
         return float(np.median(np.abs(depth[m] - true[m])))
     registered = error(train.grid_depth(replace(frame, T_color_depth=T_cd), cam))
     assert registered < 0.3 * error(train.grid_depth(frame, cam))
+
+
+def test_validation_views_steer_the_schedule(mapped, tmp_path):
+    # every 4th training view is held out; the output is the field that scored best on them
+    root, out, conf = mapped
+    work = Path(str(out) + '.work')
+    desc = work / 'descriptors' / 'xfeat-64d-160'
+    c = replace(conf.train, steps=60, validation_every=20, validation_stride=4,
+                checkpoint_every=0)
+    field_path = train.main(c, root, desc, work / 'init_points.safetensors', tmp_path / 'val')
+    s = train.summary(tmp_path / 'val')
+    assert [step for step, _ in s['validation']] == [20, 40, 60]
+    best_step, best = max(s['validation'], key=lambda r: r[1])
+    assert s['selected_step'] == best_step
+    frames = load_dataset(root).split('train')
+    held = train.load_views(frames[::4], descriptors.DescriptorCache(desc), None)
+    field = load_field(field_path)
+    assert train.validation_score(field, held) == pytest.approx(best, abs=1e-5)
+    assert not (tmp_path / 'val' / 'field_best.safetensors').exists()
+    with pytest.raises(ValueError, match='validation_stride'):
+        train.TrainConf(validation_every=10, validation_stride=1)

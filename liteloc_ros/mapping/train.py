@@ -29,6 +29,12 @@ per parameter group
 decayed exponentially to 1 % as 3DGS). Adaptive density control comes from
 :mod:`liteloc_ros.gaussians.strategy`, driven by the feature loss, capped at ``max_gaussians``.
 
+With ``validation_every``, every ``validation_stride``-th training view is held out of the
+optimisation, and every ``validation_every`` steps the field is scored on those views (mean
+cosine of the rendered features and the descriptors where the render is opaque); the field
+of the best score is the output: the schedule is steered by mapping frames the field did not
+fit, not by the queries.
+
 Resumable: every ``checkpoint_every`` steps the parameters, the Adam moments and the strategy
 state are written to ``checkpoint.safetensors`` and the step, losses and timings to
 ``checkpoint.json``; a rerun continues from there. Each step seeds torch with
@@ -56,7 +62,7 @@ from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache
 from ..camera import Camera
 from ..datasets import Dataset, Frame, read_depth
-from ..gaussians.gaussian_field import GaussianField, PARAM_NAMES, save_field
+from ..gaussians.gaussian_field import GaussianField, load_field, PARAM_NAMES, save_field
 from ..gaussians.rendering import render
 from ..gaussians.strategy import DefaultStrategy
 from ..geometry import camera_center
@@ -98,6 +104,9 @@ class TrainConf:
         (training views x grid cells; 0 disables): few training views cannot constrain more
         Gaussians than they have cells, and the excess over-fits them.
     :param checkpoint_every: checkpoint period in steps (0 disables).
+    :param validation_every: score held-out training views every this many steps and keep the
+        best field (0: off, every view trains and the last field is kept)
+    :param validation_stride: every this many-th training view is held out for that
     :param snapshot_steps: steps after which the field is also saved as
         ``field_<step>.safetensors`` (for fidelity-against-steps curves).
     :param seed: random seed.
@@ -126,6 +135,8 @@ class TrainConf:
     max_gaussians: int = 70000
     max_gaussians_per_cell: float = 0.0
     checkpoint_every: int = 500
+    validation_every: int = 0
+    validation_stride: int = 10
     snapshot_steps: Tuple[int, ...] = ()
     seed: int = 0
     device: str = 'cpu'
@@ -136,6 +147,8 @@ class TrainConf:
             raise ValueError(f'depth_source {self.depth_source!r} is not one of {DEPTH_SOURCES}')
         if self.max_gaussians_per_cell < 0:
             raise ValueError('max_gaussians_per_cell must be >= 0')
+        if self.validation_every < 0 or self.validation_stride < 2:
+            raise ValueError('validation_every must be >= 0 and validation_stride >= 2')
         for name in ('depth_weight', 'flat_weight', 'opacity_weight'):
             if not getattr(self, name) >= 0:
                 raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
@@ -366,6 +379,28 @@ def shape_prior(field: GaussianField, flat_weight: float,
     return out
 
 
+@torch.no_grad()
+def validation_score(field: GaussianField, views: List[View], backend: str = 'auto') -> float:
+    """
+    Mean cosine of rendered features and descriptors over the views' opaque cells.
+
+    :param field: the field
+    :param views: held-out views
+    :param backend: renderer backend
+    :return: the mean over every cell whose rendered alpha exceeds 0.5 (0 when none does)
+    """
+    total, n = 0.0, 0
+    for v in views:
+        cam = v.camera
+        out = render(field, cam.K, v.T_cw, cam.width, cam.height, backend=backend)
+        m = out.alpha > 0.5
+        if bool(m.any()):
+            desc = torch.nn.functional.normalize(v.desc.float(), dim=-1)
+            total += float((out.features[m].float() * desc[m]).sum())
+            n += int(m.sum())
+    return total / max(n, 1)
+
+
 def _save_checkpoint(trainer: Trainer, out_dir: Path, record: Dict) -> None:
     tmp = out_dir / 'checkpoint.tmp'
     save_file(trainer.state_tensors(), str(tmp))
@@ -413,10 +448,17 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
                                       features=feats, seed=conf.seed)
     extent = scene_extent(frames)
     trainer = Trainer(conf, field, extent)
-    record = {'losses': [], 'train_s': 0.0}
+    held = conf.validation_stride if conf.validation_every > 0 else 0
+    val_views = views[::held] if held else []
+    if held:
+        views = [v for i, v in enumerate(views) if i % held]
+    record = {'losses': [], 'train_s': 0.0, 'validation': [], 'best_step': None}
+    best_path = out_dir / 'field_best.safetensors'
     ckpt = out_dir / 'checkpoint.safetensors'
     if ckpt.is_file() and not overwrite:
         record = json.loads((out_dir / 'checkpoint.json').read_text())
+        record.setdefault('validation', [])
+        record.setdefault('best_step', None)
         trainer.load_state_tensors(load_file(str(ckpt)), int(record['step']))
         logger.info('train: resuming from step %d (%s)', trainer.step, ckpt)
     t1 = time.perf_counter()
@@ -429,6 +471,15 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
             record['losses'].append([trainer.step, ema, r['depth_loss']])
             bar.set_postfix(loss=f'{ema:.4f}', n=trainer.field.num)
         bar.update(1)
+        if val_views and (trainer.step % conf.validation_every == 0
+                          or trainer.step == conf.steps):
+            score = validation_score(trainer.field, val_views, conf.backend)
+            best = max((sc for _, sc in record['validation']), default=-np.inf)
+            record['validation'].append([trainer.step, score])
+            if score > best:
+                record['best_step'] = trainer.step
+                save_field(trainer.field.detach(), best_path,
+                           meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
         if trainer.step in conf.snapshot_steps:
             save_field(trainer.field.detach(), out_dir / f'field_{trainer.step:06d}.safetensors',
                        meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
@@ -440,13 +491,19 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
     bar.close()
     record['train_s'] += time.perf_counter() - t1
     final = trainer.field.detach()
+    if val_views:
+        final = load_field(best_path)
+        logger.info('train: held-out views scored best at step %d of %d', record['best_step'],
+                    conf.steps)
     summary = {'steps': conf.steps, 'final_loss': ema if ema is not None else float('nan'),
                'num_gaussians': final.num, 'num_init': int(means.shape[0]),
                'scene_extent': extent, 'load_s': t_load, 'train_s': record['train_s'],
-               'losses': record['losses'], 'conf': asdict(conf)}
+               'losses': record['losses'], 'validation': record['validation'],
+               'selected_step': record['best_step'] if val_views else conf.steps,
+               'conf': asdict(conf)}
     save_field(final, out, meta={'num': str(final.num)})
     (out_dir / 'train.json').write_text(json.dumps(summary, indent=1))
-    for p in (ckpt, out_dir / 'checkpoint.json'):
+    for p in (ckpt, out_dir / 'checkpoint.json', best_path):
         p.unlink(missing_ok=True)
     logger.info('train: %d steps, loss %.4f, %d Gaussians (from %d), %.1f s -> %s', conf.steps,
                 summary['final_loss'], final.num, means.shape[0], record['train_s'], out)
