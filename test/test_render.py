@@ -22,8 +22,10 @@ all Gaussian parameters, and every other backend must agree with the torch backe
 runs.
 """
 
+from dataclasses import replace
 import math
 
+from liteloc_ros.gaussians._backend_torch import median_depth
 from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.gaussians.rendering import available, BACKENDS as TABLE, has_numba, render
 import numpy as np
@@ -604,3 +606,17 @@ def test_gather_normalize_matches_autograd_of_normalize():
     for a, b in zip(*grads_):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     assert float(grads_[0][1][5].abs().max()) > 0     # the clamped row still gets 1 / eps
+
+
+def test_median_depth_of_gaussians_in_another_order():
+    # the gsplat backend lists its Gaussians in packed order: sorted first, the same median
+    name, field, K, T, w, h, near = _inference_cases()[0]
+    with torch.no_grad():
+        out = render(field, K, T, w, h, backend='torch', median_depth=True)
+    info = out.info
+    perm = torch.randperm(info.visible_ids.shape[0], generator=torch.Generator().manual_seed(0))
+    shuffled = replace(info, visible_ids=info.visible_ids[perm], means2d=info.means2d[perm],
+                       radii=info.radii[perm], depths=info.depths[perm],
+                       conics=info.conics[perm], opacities=info.opacities[perm])
+    torch.testing.assert_close(median_depth(shuffled, 8, in_depth_order=False),
+                               out.median_depth)

@@ -18,12 +18,16 @@ gsplat backend: the :func:`render_view` contract of the tile backends, on CUDA, 
 Imported by :mod:`liteloc_ros.gaussians.rendering` only when ``backend='gsplat'`` (or ``'auto'`` on
 a CUDA device with gsplat installed). gsplat bounds Gaussians by 3 sigma instead of the exact
 alpha >= 1/255 box of the CPU backends, and its ``RenderInfo`` arrays are in gsplat's packed
-order rather than depth order. Not exercised by the CPU test suite (gsplat needs CUDA).
+order rather than depth order. The median depth, which gsplat does not composite, comes from
+the torch reference (:func:`._backend_torch.median_depth`) over gsplat's projected Gaussians
+in depth order, binned by gsplat's radii. Not exercised by the CPU test suite (gsplat needs
+CUDA).
 """
 
 from torch import Tensor
 import torch.nn.functional as F
 
+from ._backend_torch import median_depth
 from .constants import ALPHA_MIN
 from .gaussian_field import GaussianField
 from .render_types import RenderInfo, RenderOutput
@@ -44,12 +48,9 @@ def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, heigh
     :param far: far plane
     :param eps2d: low-pass dilation of the 2D covariances (pixels^2)
     :param tile_size: tile side in pixels
-    :param median: refused: gsplat composites no median depth
+    :param median: also return the median depth (see the module doc)
     :return: :class:`~liteloc_ros.gaussians.render_types.RenderOutput`
     """
-    if median:
-        raise ValueError('the gsplat backend renders no median depth; use the numba or torch '
-                         'backend')
     from gsplat import rasterization  # optional dependency: this module imports without it
 
     d = field.dim
@@ -70,4 +71,7 @@ def render_view(field: GaussianField, K: Tensor, T_cw: Tensor, width: int, heigh
                       means2d, radii.int(), meta['depths'].detach(), meta['conics'].detach(),
                       meta['opacities'].detach(), int(meta['isect_ids'].numel()),
                       int(meta['tile_size']))
-    return RenderOutput(F.normalize(out[..., :d], dim=-1), depth, alpha, info)
+    result = RenderOutput(F.normalize(out[..., :d], dim=-1), depth, alpha, info)
+    if median:
+        result.median_depth = median_depth(info, tile_size, in_depth_order=False)
+    return result

@@ -256,15 +256,17 @@ def bin_tiles(means2d: Tensor, ext: Tensor, width: int, height: int,
 
 
 @torch.no_grad()
-def median_depth(info: RenderInfo, tile_size: int) -> Tensor:
+def median_depth(info: RenderInfo, tile_size: int, in_depth_order: bool = True) -> Tensor:
     """
     Median depth of a render from its visible Gaussians (the reference of every backend).
 
     Binning with the integer half extents of ``info.radii`` (at least the exact ones) only adds
     Gaussians to tiles where their alpha test fails, so the result is that of the render.
 
-    :param info: the render's visible Gaussians, in depth order
+    :param info: the render's visible Gaussians
     :param tile_size: tile side in pixels
+    :param in_depth_order: whether ``info`` lists them front to back (False: sort them first,
+        equal depths in the given order)
     :return: camera z of the Gaussian at which each pixel's transmittance first falls below
         ``MEDIAN_T``, zero where it never does [H, W]
     """
@@ -273,14 +275,18 @@ def median_depth(info: RenderInfo, tile_size: int) -> Tensor:
     out = info.depths.new_zeros(tiles_y * tiles_x, ts * ts, 1)
     if info.visible_ids.shape[0] == 0:
         return out.new_zeros(height, width)
-    means2d, conics, opac = info.means2d.detach(), info.conics, info.opacities
-    isect_ids, offsets = bin_tiles(means2d, info.radii.to(means2d.dtype), width, height, ts)
+    order = slice(None) if in_depth_order else torch.sort(info.depths, stable=True).indices
+    means2d, conics, opac = info.means2d.detach()[order], info.conics[order], \
+        info.opacities[order]
+    depths = info.depths[order]
+    isect_ids, offsets = bin_tiles(means2d, info.radii[order].to(means2d.dtype), width, height,
+                                   ts)
     for tiles, gid, (alpha, *_) in _tile_alphas(means2d, conics, opac, isect_ids, offsets,
                                                 tiles_x, ts):
         _, t_excl, keep = _weights(alpha)
         t_incl = t_excl * (1.0 - alpha)
         cross = keep & (t_excl >= MEDIAN_T) & (t_incl < MEDIAN_T)
-        z = info.depths[gid][:, None, :].expand_as(alpha)
+        z = depths[gid][:, None, :].expand_as(alpha)
         out[tiles] = torch.where(cross, z, torch.zeros_like(z)).sum(-1, keepdim=True)
     return _from_tiles(out, tiles_y, tiles_x, ts, height, width)[..., 0]
 

@@ -154,9 +154,8 @@ def render(field: GaussianField, K: ArrayLike, cam_from_world: ArrayLike, width:
     :param tile_size: tile side in pixels (default per backend, :data:`TILE_SIZE`)
     :param eps2d: low-pass dilation added to the 2D covariances, pixels^2 (:data:`EPS2D`;
         scale it by ``k^2`` to render at ``k`` times the resolution the field was trained at)
-    :param median_depth: also return the median depth [H, W] (no gradient; the numba and
-        torch backends): the depth of the surface a ray meets, where the expected depth
-        averages the surfaces it crosses
+    :param median_depth: also return the median depth [H, W] (no gradient): the depth of the
+        surface a ray meets, where the expected depth averages the surfaces it crosses
     :return: features [H, W, D], depth [H, W], alpha [H, W], its
         :class:`~liteloc_ros.gaussians.render_types.RenderInfo` and, when asked for, the
         median depth [H, W]
