@@ -24,9 +24,8 @@ Gaussians: ``flat_weight`` times the mean ratio of each Gaussian's smallest to l
 (flat discs lie on the surface, so a view off the training path sees them where they are) and
 ``opacity_weight`` times the mean binary entropy of the opacities (opaque or gone, so no
 semi-transparent haze blends depths and features across surfaces). Adam with one optimizer
-per parameter group
-(features ``lr_features = 1e-3`` as in LiteLoc; positions ``lr_means`` times the scene extent,
-decayed exponentially to 1 % as 3DGS). Adaptive density control comes from
+per parameter group (features ``lr_features = 1e-3`` as in LiteLoc; positions ``lr_means``
+times the scene extent, decayed exponentially to 1 % as 3DGS). Adaptive density control comes from
 :mod:`liteloc_ros.gaussians.strategy`, driven by the feature loss, capped at ``max_gaussians``.
 
 With ``validation_every``, every ``validation_stride``-th training view is held out of the
