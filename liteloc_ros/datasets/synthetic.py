@@ -316,12 +316,10 @@ def generate_scene(out_dir: Union[str, Path], seed: int = 0, n_train: int = 60,
     if T_color_depth is None:
         (root / 'registered_depth.txt').write_text(
             'Depth images are registered to the colour images (same camera).\n')
+        depth_note = 'Depth is registered to colour (registered_depth.txt)'
     else:
         (root / 'registered_depth.txt').unlink(missing_ok=True)
         np.savetxt(root / 'camera-intrinsics-depth.txt', K, fmt='%.18e')
-    if T_color_depth is None:
-        depth_note = 'Depth is registered to colour (registered_depth.txt)'
-    else:
         t = np.round(T_color_depth[:3, 3], 4).tolist()
         depth_note = ('Depth comes from a second camera (camera-intrinsics-depth.txt), '
                       f'depth-to-colour translation {t} m')

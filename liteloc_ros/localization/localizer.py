@@ -784,13 +784,13 @@ class Localizer:
             out = self._dense(desc, cam_w, T_start, px, times)
             iterations += out.iterations
             outcomes.append(out)
-            attempts.append(DenseAttempt(
-                np.array(T_start, dtype=np.float64), source,
-                0 if hyp is None else hyp.estimate.num_inliers,
-                0 if hyp is None else hyp.estimate.num_matches,
-                False if hyp is None else hyp.supported, out.best is not None, out.reason,
-                None if hyp is None else hyp.covariance))
-            if out.best is not None:
+            kept = out.best is not None
+            T0 = np.array(T_start, dtype=np.float64)
+            attempts.append(
+                DenseAttempt(T0, 'prior', 0, 0, False, kept, out.reason) if hyp is None else
+                DenseAttempt(T0, 'sparse', hyp.estimate.num_inliers, hyp.estimate.num_matches,
+                             hyp.supported, kept, out.reason, hyp.covariance))
+            if kept:
                 result = self._finish(out.best, cam_w, 'dense' if source == 'sparse' else 'prior',
                                       sparse_inl)
                 break
