@@ -21,7 +21,10 @@ pickle). Tensors:
 - ``field.means`` [N, 3], ``field.quats`` [N, 4] (wxyz), ``field.log_scales`` [N, 3],
   ``field.opacity_logits`` [N]: float32; ``field.features`` [N, D]: float32 or float16;
 - ``landmark_ids`` [L]: int64 indices into the field;
-- ``detector.<name>``: the state dict of the scene-specific detector.
+- ``detector.<name>``: the state dict of the scene-specific detector;
+- optional, the mapping cameras (maps written before they were stored have none):
+  ``views.T_cw`` [V, 4, 4] float64 world-to-camera poses, ``views.K`` [V, 3, 3] float64
+  intrinsics (pixel centres at +0.5), ``views.size`` [V, 2] int64 image sizes (w, h).
 
 The safetensors metadata header (string to string) holds ``format`` = ``'liteloc-map'``,
 ``version`` (an integer, :data:`FORMAT_VERSION`) and ``meta``, a JSON object with at least
@@ -61,6 +64,10 @@ CONVENTIONS = {'quaternion': 'wxyz', 'pose': 'cam_from_world (world-to-camera)',
 _FIELD_SHAPES = {'means': 3, 'quats': 4, 'log_scales': 3, 'opacity_logits': None,
                  'features': 'D'}
 _MAX_HEADER = 100 * 1024 * 1024
+VIEWS_PREFIX = 'views.'
+#: The mapping cameras' tensors: name -> (shape after V, dtype).
+VIEW_SHAPES = {'T_cw': ((4, 4), torch.float64), 'K': ((3, 3), torch.float64),
+               'size': ((2,), torch.int64)}
 
 
 class MapFormatError(ValueError):
@@ -77,12 +84,15 @@ class LiteLocMap:
     :param detector_state: state dict of ``detector.SceneDetector``
     :param meta: JSON-serialisable metadata; ``backbone`` ``{name, dim, stride, long_side}``
         is required, ``bounds``, ``conventions``, ``training`` and others are optional
+    :param views: the mapping cameras, ``{'T_cw': [V, 4, 4], 'K': [V, 3, 3], 'size': [V, 2]}``
+        (see :data:`VIEW_SHAPES`); empty when the map has none
     """
 
     field: GaussianField
     landmark_ids: Tensor
     detector_state: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
     meta: Dict[str, Any] = dataclasses.field(default_factory=dict)
+    views: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
 
 
 def bounds_record(means: np.ndarray) -> Dict[str, List[float]]:
@@ -96,6 +106,37 @@ def bounds_record(means: np.ndarray) -> Dict[str, List[float]]:
     return {'min': means.min(0).tolist(), 'max': means.max(0).tolist(),
             'p01': np.percentile(means, 1, axis=0).tolist(),
             'p99': np.percentile(means, 99, axis=0).tolist()}
+
+
+def views_of(T_cw: Any, K: Any, sizes: Any) -> Dict[str, Tensor]:
+    """
+    Return the ``views`` of a map from its mapping cameras.
+
+    :param T_cw: world-to-camera poses ``[V, 4, 4]``.
+    :param K: intrinsics ``[V, 3, 3]``.
+    :param sizes: image sizes ``[V, 2]`` (width, height).
+    :return: ``{'T_cw', 'K', 'size'}`` tensors in :data:`VIEW_SHAPES`' dtypes.
+    """
+    views = {'T_cw': torch.as_tensor(np.asarray(T_cw, dtype=np.float64)),
+             'K': torch.as_tensor(np.asarray(K, dtype=np.float64)),
+             'size': torch.as_tensor(np.asarray(sizes, dtype=np.int64))}
+    _check_views(views, 'views')
+    return views
+
+
+def _check_views(views: Dict[str, Tensor], where: str) -> None:
+    """Validate a map's ``views``: all three tensors or none, one V, their shapes and dtypes."""
+    if not views:
+        return
+    if set(views) != set(VIEW_SHAPES):
+        raise MapFormatError(f'{where}: views must hold {sorted(VIEW_SHAPES)}, got '
+                             f'{sorted(views)}')
+    n = views['T_cw'].shape[0] if views['T_cw'].dim() else -1
+    for k, (shape, dtype) in VIEW_SHAPES.items():
+        t = views[k]
+        if tuple(t.shape) != (n,) + shape or t.dtype != dtype:
+            raise MapFormatError(f'{where}: views.{k} is {t.dtype} {tuple(t.shape)}, expected '
+                                 f'{dtype} {(n,) + shape}')
 
 
 def _check_backbone(meta: Dict[str, Any], dim: int, where: str) -> None:
@@ -146,6 +187,9 @@ def save_map(path: Union[str, Path], m: LiteLocMap, half_features: bool = False)
     tensors['landmark_ids'] = ids.contiguous()
     for k, v in m.detector_state.items():
         tensors[DETECTOR_PREFIX + k] = v.detach().cpu().contiguous()
+    _check_views(m.views, where)
+    for k, v in m.views.items():
+        tensors[VIEWS_PREFIX + k] = v.detach().cpu().contiguous()
     metadata = {'format': FORMAT_NAME, 'version': str(FORMAT_VERSION), 'meta': meta_json}
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
@@ -268,7 +312,7 @@ def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -
         raise MapFormatError(f'{path}: landmark ids outside [0, {n}) (min {int(ids.min())}, '
                              f'max {int(ids.max())})')
     unknown = [k for k in tensors if k not in {f'field.{f}' for f in _FIELD_SHAPES}
-               and k != 'landmark_ids' and not k.startswith(DETECTOR_PREFIX)]
+               and k != 'landmark_ids' and not k.startswith((DETECTOR_PREFIX, VIEWS_PREFIX))]
     if unknown:
         logger.warning('%s: ignoring unknown tensors %s', path, unknown)
     field = GaussianField(**{k: tensors[f'field.{k}'].float() for k in _FIELD_SHAPES})
@@ -277,4 +321,6 @@ def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -
     if meta.get('num_gaussians', n) != n:
         raise MapFormatError(f'{path}: meta says {meta["num_gaussians"]} Gaussians, the '
                              f'tensors hold {n}')
-    return LiteLocMap(field.to(device=device), ids.to(device), det, meta)
+    views = {k[len(VIEWS_PREFIX):]: v for k, v in tensors.items() if k.startswith(VIEWS_PREFIX)}
+    _check_views(views, str(path))
+    return LiteLocMap(field.to(device=device), ids.to(device), det, meta, views)

@@ -20,7 +20,8 @@ import pickle
 
 from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.gaussians.rendering import render
-from liteloc_ros.mapfile import FORMAT_VERSION, LiteLocMap, load_map, MapFormatError, save_map
+from liteloc_ros.mapfile import (FORMAT_VERSION, LiteLocMap, load_map, MapFormatError, save_map,
+                                 views_of)
 import numpy as np
 import pytest
 from safetensors import safe_open
@@ -62,6 +63,31 @@ def test_round_trip_renders_identically(tmp_path):
     assert torch.equal(a.features, b.features) and torch.equal(a.depth, b.depth)
     save_map(p, make_map(seed=1))                                # overwrite in place
     assert not torch.equal(load_map(p).field.means, m.field.means)
+
+
+def test_mapping_cameras_round_trip_and_old_maps_have_none(tmp_path):
+    m = make_map()
+    assert load_map(save_map(tmp_path / 'old.liteloc', m)).views == {}     # none stored
+    T = np.stack([np.eye(4), np.diag([1.0, -1.0, -1.0, 1.0])])
+    T[1, :3, 3] = [0.5, -0.2, 3.0]
+    m.views = views_of(T, [K, K * 2], [(40, 30), (80, 60)])
+    r = load_map(save_map(tmp_path / 'new.liteloc', m))
+    for k in ('T_cw', 'K', 'size'):
+        assert torch.equal(r.views[k], m.views[k])
+    assert r.views['T_cw'].dtype == torch.float64 and r.views['size'].tolist()[1] == [80, 60]
+    with pytest.raises(MapFormatError, match='views'):
+        views_of(T, [K], [(40, 30), (80, 60)])                 # V disagrees
+    m.views = {'T_cw': m.views['T_cw']}                         # one of three
+    with pytest.raises(MapFormatError, match='views must hold'):
+        save_map(tmp_path / 'bad.liteloc', m)
+    # a file whose views disagree is refused on load, naming them
+    tensors = load_file(str(tmp_path / 'new.liteloc'))
+    tensors['views.K'] = tensors['views.K'][:1].contiguous()
+    with safe_open(str(tmp_path / 'new.liteloc'), framework='pt') as fh:
+        metadata = fh.metadata()
+    save_file(tensors, str(tmp_path / 'odd.liteloc'), metadata=metadata)
+    with pytest.raises(MapFormatError, match='views.K'):
+        load_map(tmp_path / 'odd.liteloc')
 
 
 def test_saved_map_gets_umask_permissions(tmp_path):

@@ -61,6 +61,12 @@ def test_map_file_loads_with_meta(mapped):
     assert set(tr['phase_s']) == {'descriptors', 'init', 'train', 'landmarks', 'detector'}
     assert np.isfinite(tr['final_loss'])
     assert m.meta['detector']['stride'] == 4.0
+    # the mapping cameras travel with the map, in the dataset's order
+    frames = load_dataset(mapped[0]).split('train')
+    assert m.views['T_cw'].shape[0] == len(frames) == m.meta['dataset']['train_frames']
+    np.testing.assert_allclose(m.views['T_cw'][-1].numpy(), frames[-1].T_cw)
+    np.testing.assert_allclose(m.views['K'][0].numpy(), frames[0].camera.K)
+    assert m.views['size'][0].tolist() == list(frames[0].camera.size)
 
 
 def test_rendered_features_match_training_descriptors(mapped):

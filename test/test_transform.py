@@ -19,7 +19,7 @@ import math
 from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.geometry import make_pose, quat_to_rotmat
-from liteloc_ros.mapfile import LiteLocMap, load_map, save_map
+from liteloc_ros.mapfile import LiteLocMap, load_map, save_map, views_of
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.mapping.transform import Sim3, transform_map, TransformError
 import numpy as np
@@ -88,6 +88,19 @@ def test_transformed_map_renders_the_old_view_at_the_transformed_pose():
         torch.testing.assert_close(b.alpha, a.alpha, atol=1e-4, rtol=0)
         torch.testing.assert_close(b.features, a.features, atol=1e-4, rtol=0)
         torch.testing.assert_close(b.depth, a.depth * sim.scale, atol=1e-4, rtol=1e-4)
+
+
+def test_transformed_map_moves_its_mapping_cameras_with_it():
+    m = _map()
+    m.views = views_of(np.stack([_pose(0.0, (0, 0, 0)), _pose(12.0, (0.3, -0.1, 0.2))]),
+                       [K, K], [(W, H), (W, H)])
+    sim = Sim3.parse(TEXT)
+    new = transform_map(m, sim)
+    for T_old, T_new in zip(m.views['T_cw'].numpy(), new.views['T_cw'].numpy()):
+        np.testing.assert_allclose(T_new, sim.transform_pose(T_old), atol=1e-12)
+    assert torch.equal(new.views['K'], m.views['K']) and torch.equal(new.views['size'],
+                                                                     m.views['size'])
+    assert transform_map(_map(), sim).views == {}
 
 
 def test_transformed_map_metadata_and_unchanged_parts():

@@ -247,8 +247,11 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
                          phase_s=times),
     }
     meta.update(extra_meta or {})
+    train_frames = ds.split('train')
+    views = mapfile.views_of([f.T_cw for f in train_frames], [f.camera.K for f in train_frames],
+                             [f.camera.size for f in train_frames])
     m = mapfile.LiteLocMap(field=field, landmark_ids=landmarks.load(lm_path).long(),
-                           detector_state=train_detector.load(det_path), meta=meta)
+                           detector_state=train_detector.load(det_path), meta=meta, views=views)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(out_path.name + '.tmp')
     mapfile.save_map(tmp, m, half_features=conf.half_features)

@@ -211,7 +211,23 @@ def transform_map(m: mapfile.LiteLocMap, sim: Sim3, source: str = '') -> mapfile
         entry['source'] = source
     meta['transforms'] = list(meta.get('transforms', [])) + [entry]
     return mapfile.LiteLocMap(field=field, landmark_ids=m.landmark_ids.clone(),
-                              detector_state=dict(m.detector_state), meta=meta)
+                              detector_state=dict(m.detector_state), meta=meta,
+                              views=transform_views(m.views, sim))
+
+
+def transform_views(views: Dict[str, torch.Tensor], sim: Sim3) -> Dict[str, torch.Tensor]:
+    """
+    Return a map's mapping cameras in the new frame: centres moved by ``sim``, axes turned.
+
+    :param views: the map's ``views`` (may be empty).
+    :param sim: ``new_from_old``.
+    :return: new ``views``; intrinsics and sizes are kept.
+    """
+    if not views:
+        return {}
+    out = np.stack([sim.transform_pose(T) for T in views['T_cw'].double().numpy()])
+    return {'T_cw': torch.as_tensor(out), 'K': views['K'].clone(),
+            'size': views['size'].clone()}
 
 
 def main(sim: Union[Sim3, str, Sequence[float]], map_path: PathLike, out_path: PathLike,
