@@ -21,6 +21,7 @@ how a query camera differs from them.
 """
 
 from dataclasses import dataclass, field
+import functools
 import math
 from typing import Any, Dict, Iterable, Mapping, Optional, Tuple
 
@@ -151,10 +152,24 @@ class Camera:
         """Remove lens distortion, keeping ``K`` (returns the input if there is none)."""
         if not self.has_distortion:
             return image
-        # OpenCV's remap puts pixel centres at integers: shift the principal point by -0.5.
-        K_cv = self.K.copy()
-        K_cv[:2, 2] -= 0.5
-        return cv2.undistort(image, K_cv, self.dist)
+        map_x, map_y = _undistort_maps(self.width, self.height, self.K.tobytes(),
+                                       self.dist.tobytes())
+        return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR)
+
+
+@functools.lru_cache(maxsize=4)
+def _undistort_maps(width: int, height: int, K_bytes: bytes, dist_bytes: bytes
+                    ) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Remap tables of :meth:`Camera.undistort_image`, computed once per camera (a video's frames).
+
+    ``cv2.undistort`` builds the same tables on every call; they depend on the camera only.
+    """
+    K_cv = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3).copy()
+    # OpenCV's remap puts pixel centres at integers: shift the principal point by -0.5.
+    K_cv[:2, 2] -= 0.5
+    dist = np.frombuffer(dist_bytes, dtype=np.float64)
+    return cv2.initUndistortRectifyMap(K_cv, dist, None, K_cv, (width, height), cv2.CV_16SC2)
 
 
 #: Quantities compared by :func:`camera_mismatch`: record key -> words for a message.

@@ -14,7 +14,8 @@
 
 """Tests of liteloc_ros.camera: projection, unprojection, scaling, undistortion, equality."""
 
-from liteloc_ros.camera import Camera, camera_mismatch, camera_record
+import cv2
+from liteloc_ros.camera import _undistort_maps, Camera, camera_mismatch, camera_record
 import numpy as np
 import pytest
 
@@ -94,6 +95,22 @@ def test_undistort_image_matches_point_undistortion():
     np.testing.assert_allclose(centre, spot, atol=0.5)
     assert np.linalg.norm(centre - expected) < 1.5
     assert cam.undistorted().undistort_image(img) is img
+
+
+def test_undistort_image_is_opencvs_undistort_with_the_tables_kept():
+    """The remap tables are computed once per camera; the image is cv2.undistort's."""
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    cam = Camera(320, 240, K, [-0.25, 0.05, 0.001, -0.002, 0.01])
+    img = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    K_cv = K.copy()
+    K_cv[:2, 2] -= 0.5
+    expected = cv2.undistort(img, K_cv, cam.dist)
+    first = cam.undistort_image(img)
+    assert np.abs(first.astype(int) - expected.astype(int)).max() <= 1
+    hits = _undistort_maps.cache_info().hits
+    again = Camera(320, 240, K.copy(), cam.dist.copy()).undistort_image(img)   # an equal camera
+    assert _undistort_maps.cache_info().hits == hits + 1
+    np.testing.assert_array_equal(again, first)
 
 
 def test_invalid_cameras_rejected():

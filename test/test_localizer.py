@@ -30,6 +30,7 @@ from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, L
 from liteloc_ros.localization.localizer import (_Trial, lifting_depth, QueryFeatures,
                                                 TIME_KEYS, validate_pose)
 from liteloc_ros.localization.pnp import PnPResult
+from liteloc_ros.localization.tracking import warm_up as warm_up_tracker
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.networks.detector import SceneDetector
 from liteloc_ros.networks.features import DescriptorExtractor
@@ -361,6 +362,24 @@ def test_warm_up_runs_every_stage_and_changes_no_result(random_localizer):
     after = random_localizer.localize(image, cam)
     assert (before.success, before.reason, before.source) == \
         (after.success, after.reason, after.source)
+
+
+@pytest.mark.slow
+def test_synthetic_query_shows_the_map_so_a_warm_up_runs_the_success_paths(synthetic_map):
+    """The field's own view localizes: condensing, the covariance, tracking all run on it."""
+    path, _ = synthetic_map
+    loc = Localizer(path, LocalizerConfig())
+    like = loc.describe(np.zeros((480, 640, 3), np.uint8), CAM)
+    query, T_cw = loc.synthetic_query(like)
+    assert query.desc.shape == like.desc.shape and query.camera == like.camera
+    res = loc.localize_features(query)
+    assert res.success, res.reason
+    assert res.dense_matches > 0 and res.covariance.shape == (6, 6)
+    assert pose_error(res.T_cw, T_cw)[0] < 5.0
+    tracker = Tracker(loc)
+    assert warm_up_tracker(tracker) > 0 and not tracker.tracking     # reset afterwards
+    tracker.step_features(query, 0.0)
+    assert tracker.step_features(query, 0.1).mode == 'tracking'
 
 
 @pytest.mark.slow

@@ -246,3 +246,26 @@ def test_dense_view_warped_matches_a_render_at_the_new_pose():
     # pixels whose source is outside the old render get no opacity and no depth
     outside = warped.alpha == 0
     assert outside.any() and torch.all(warped.depth[outside] == 0)
+
+
+def test_a_prior_bridges_a_gap_the_motion_model_does_not():
+    """Odometry (a prior) keeps the track over a long gap; the motion model alone does not."""
+    loc = FakeLocalizer()
+    tr = Tracker(loc)
+    tr.step(IMAGE, CAM, 0.0)
+    prior = _pose(t=(0.05, 0.0, 0.0))
+    res = tr.step(IMAGE, CAM, 0.0 + 3 * tr.conf.max_gap_s, prior_T_cw=prior)
+    assert res.mode == 'tracking' and res.fallback_reason == ''
+    assert loc.calls[-1][0] == 'refine' and np.allclose(loc.calls[-1][1], prior)
+    res = tr.step(IMAGE, CAM, 0.0 + 6 * tr.conf.max_gap_s)
+    assert res.mode == 'single_shot' and 'tracking.max_gap_s' in res.fallback_reason
+
+
+def test_step_features_is_step_on_described_features():
+    loc = FakeLocalizer()
+    tr = Tracker(loc)
+    query = loc.describe(IMAGE, CAM)
+    first = tr.step_features(query, 0.0)
+    assert first.mode == 'single_shot' and tr.tracking
+    second = tr.step_features(query, 0.1, start_time=0.0)
+    assert second.mode == 'tracking' and second.times['total'] > 1.0    # counted from 0.0

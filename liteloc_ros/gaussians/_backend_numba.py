@@ -24,7 +24,7 @@ write the same memory; the rows are then summed per Gaussian with ``index_add_``
 autograd every step runs compiled: projection, binning, and a splat kernel that composites the
 field's normalised features (cached per feature tensor) and normalises its result.
 Kernels are cached on disk (``cache=True``), so numba compiles them once per machine (per float
-type).
+type), and release the GIL (``nogil``), so other Python threads run while they do.
 """
 
 import numba
@@ -75,7 +75,7 @@ def _row_span(u, dy, ca, cb, det, pmax, j0, j1):  # pragma: no cover - compiled
             min(int(np.floor(u - 0.5 + (-cb * dy + root) / ca)), j1))
 
 
-@numba.njit(parallel=True, cache=True, fastmath={'contract'})
+@numba.njit(parallel=True, nogil=True, cache=True, fastmath={'contract'})
 def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
                     order, out, t_final, last):  # pragma: no cover - compiled
     """
@@ -148,7 +148,7 @@ def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, he
             last[i, j] = end[p]
 
 
-@numba.njit(parallel=True, cache=True, fastmath={'contract'})
+@numba.njit(parallel=True, nogil=True, cache=True, fastmath={'contract'})
 def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids, offsets,
                           width, height, ts, order, normalise, out, zsum, wsum, zmed
                           ):  # pragma: no cover - compiled
@@ -263,7 +263,7 @@ def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids
                 zsum[i, j] = zs[p]
 
 
-@numba.njit(parallel=True, cache=True, fastmath={'contract', 'reassoc'})
+@numba.njit(parallel=True, nogil=True, cache=True, fastmath={'contract', 'reassoc'})
 def _backward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, height, ts,
                      t_final, last, grad_out, order, base,
                      d_means, d_conics, d_opac, d_colors):  # pragma: no cover - compiled
@@ -358,7 +358,7 @@ def _project_axis(R, j00, j02, j11, j12, r0, r1, r2, sc):  # pragma: no cover - 
     return j00 * w0 + j02 * w2, j11 * w1 + j12 * w2
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def _project_kernel(means, quats, log_scales, logits, R, t, intr, width, height, near, far,
                     eps2d, m2d, con, op, depth, ext, keep):  # pragma: no cover - compiled
     fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
@@ -462,7 +462,7 @@ def _depth_order(ids: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return key & 0xFFFFFFFF
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _bin_kernel(m2d, ext, width, height, ts):  # pragma: no cover - compiled
     tiles_x = (width + ts - 1) // ts
     n_tiles = tiles_x * ((height + ts - 1) // ts)

@@ -19,7 +19,8 @@ Each kernel computes exactly what the torch reference in :mod:`.matching` comput
 candidates, same tie-breaking: the first maximum wins), in float64 where the reference
 uses float32, so the matches agree except at near-ties. They work on the maps in place: no
 gathered copies of windows or shifted grids, which dominated the torch versions' time.
-Kernels are cached on disk (``cache=True``). The dot products use ``reassoc`` / ``contract``
+Kernels are cached on disk (``cache=True``) and release the GIL (``nogil``), so another
+Python thread (a node's executor) runs beside them. The dot products use ``reassoc`` / ``contract``
 fast-math only, so infinities and NaNs keep their IEEE meaning.
 """
 
@@ -30,7 +31,7 @@ _FAST = {'reassoc', 'contract', 'nsz', 'arcp'}
 _NINF = -np.inf
 
 
-@numba.njit(parallel=True, cache=True, fastmath=_FAST)
+@numba.njit(parallel=True, nogil=True, cache=True, fastmath=_FAST)
 def local_scores(q, r, valid, h, w, radius, temperature, s):  # pragma: no cover - compiled
     """
     ``s[k, i] = <q_i, r_(i + off_k)> / T`` for every offset k of the window, -inf outside.
@@ -60,7 +61,7 @@ def local_scores(q, r, valid, h, w, radius, temperature, s):  # pragma: no cover
                 s[k, qi] = acc / temperature
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def _local_lse(e, h, w, radius, sh_r, sh_c, lr, lc):  # pragma: no cover - compiled
     """Row and column log-sum-exps from exponentials ``e = exp(s - shift)`` ``[K, h w]``."""
     n = 2 * radius + 1
@@ -83,7 +84,7 @@ def _local_lse(e, h, w, radius, sh_r, sh_c, lr, lc):  # pragma: no cover - compi
                 lc[qi] = sh_c[qi] + np.log(zc[b])
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def _local_lse_exact(s, h, w, radius, lr, lc):  # pragma: no cover - compiled
     """Row and column log-sum-exps of scores ``[K, h w]``, each shifted by its own maximum."""
     n = 2 * radius + 1
@@ -124,7 +125,7 @@ def _local_lse_exact(s, h, w, radius, lr, lc):  # pragma: no cover - compiled
                 lc[qi] = sh_c[qi] + np.log(zc[b])
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def local_mnn(s, h, w, radius, min_conf, out_r, out_conf, out_keep):  # pragma: no cover
     """
     Dual-softmax MNN over the local scores of :func:`local_scores`.
@@ -198,7 +199,7 @@ def local_mnn(s, h, w, radius, min_conf, out_r, out_conf, out_keep):  # pragma: 
             out_keep[qi] = best_kc[out_r[qi]] == bk and out_conf[qi] >= min_conf
 
 
-@numba.njit(parallel=True, cache=True, fastmath=_FAST)
+@numba.njit(parallel=True, nogil=True, cache=True, fastmath=_FAST)
 def fine_windows(qf, rf, rvalid, q_cells, r_cells, w, s, border, inv_t, min_conf,
                  subpixel, out_keep, out_r, out_conf, out_off):  # pragma: no cover - compiled
     """
@@ -298,7 +299,7 @@ def fine_windows(qf, rf, rvalid, q_cells, r_cells, w, s, border, inv_t, min_conf
                         out_off[m, a, axis] = min(max(off, -0.5), 0.5)
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def _grid_nearest(x, c, cell, x0, y0, gw, gh, start, order, out):  # pragma: no cover
     """Exact nearest centroid (4D) of every point, searching centroid grid rings outwards."""
     n = x.shape[0]
@@ -335,7 +336,7 @@ def _grid_nearest(x, c, cell, x0, y0, gw, gh, start, order, out):  # pragma: no 
         out[p] = arg
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def kmeans_grid(x, c, iters, assign):  # pragma: no cover - compiled
     """
     Lloyd's K-means in 4D whose nearest-centroid search uses a grid on the first two axes.

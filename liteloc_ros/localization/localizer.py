@@ -63,7 +63,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import matching
+from . import matching, profiling
 from .condense import condense
 from .config import LocalizerConfig, REFERENCE_LONG_SIDE
 from .covariance import covariance_bounds, pose_covariance
@@ -80,6 +80,10 @@ logger = logging.getLogger(__name__)
 
 SOURCES = ('sparse', 'dense', 'prior', 'none')
 MODES = ('single_shot', 'tracking')
+#: Mapping cameras :meth:`Localizer.synthetic_query` chooses its view among.
+SYNTHETIC_CANDIDATES = 8
+#: Camera of :meth:`Localizer.warm_up` when none is given (a 640x480 VGA camera).
+WARM_UP_CAMERA = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
 TIME_KEYS = ('descriptors', 'detection', 'sparse_matching', 'sparse_pnp', 'render',
              'coarse_match', 'fine_match', 'clustering', 'dense_pnp', 'total')
 
@@ -172,16 +176,19 @@ class LocalizationResult:
 
 
 class _Timer:
-    """Adds the wall time of a ``with`` block to ``times[key]``."""
+    """Adds the wall time of a ``with`` block to ``times[key]`` (and to a profiled frame)."""
 
     def __init__(self, times: Dict[str, float], key: str):
         self.times, self.key = times, key
+        self._stage = profiling.stage(key)
 
     def __enter__(self) -> None:
+        self._stage.__enter__()
         self.t0 = time.perf_counter()
 
     def __exit__(self, *exc) -> None:
         self.times[self.key] += time.perf_counter() - self.t0
+        self._stage.__exit__(*exc)
 
 
 #: glibc ``mallopt`` parameters (malloc.h) and the values :func:`reuse_freed_memory` sets.
@@ -580,29 +587,77 @@ class Localizer:
 
     def warm_up(self, camera: Optional[Camera] = None) -> float:
         """
-        Run every stage once on a noise image, so the compiled (numba) kernels are ready.
+        Run every stage once on a synthetic view of the map, so no real frame runs one first.
 
         numba compiles the kernels on first use and caches them on disk; in the first process
-        after an install that takes tens of seconds on two cores, so a server calls this
-        before it takes frames (the ROS node does at configure). The result is discarded.
+        after an install that takes tens of seconds on two cores. The thread pools of torch
+        and numba (OpenMP) belong to the thread that calls them, so a server calls this on
+        the thread that will localize, before it takes frames. The descriptors of the view
+        are the field's own render (:meth:`synthetic_query`), so the stages that run only
+        once a pose is found (condensing, the later dense iterations, the covariance) run
+        too. The results are discarded.
 
-        :param camera: camera of the images to come (default: 640x480, f = 525)
+        :param camera: camera of the images to come (default: :data:`WARM_UP_CAMERA`)
         :return: seconds it took
         """
         t0 = time.perf_counter()
-        cam = camera or Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
+        cam = camera or WARM_UP_CAMERA
         image = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3),
                                                   dtype=np.uint8)
-        # a camera 2 m in front of the landmarks' median, looking at them (+z)
-        centre = np.median(self.landmark_xyz, axis=0)
-        T_cw = make_pose(np.eye(3), -(centre - np.array([0.0, 0.0, 2.0])))
         with torch.inference_mode():
-            query = self.describe(image, cam)
+            noise = self.describe(image, cam)
+            self.localize_features(noise)
+            query, T_cw = self.synthetic_query(noise)
             self.localize_features(query)
             self.refine(query, T_cw, first_radius=0, max_iters=1)
             self.refine(query, T_cw, first_radius=self.config.dense.coarse.radius or 2,
                         max_iters=1)
         return time.perf_counter() - t0
+
+    def synthetic_query(self, like: 'QueryFeatures') -> Tuple['QueryFeatures', np.ndarray]:
+        """
+        Features of a view of the map made from the field itself, for warm-ups and checks.
+
+        The pose is the one, of up to :data:`SYNTHETIC_CANDIDATES` of the map's mapping cameras,
+        whose render is most covered; a map without its mapping cameras looks from the centre
+        of the Gaussians along an axis (or from 2 m in front of the landmarks' median). The
+        descriptor map is the field's render on the descriptor grid, L2-normalised.
+
+        :param like: features of a real image (:meth:`describe`): the working camera and the
+            descriptor type to use
+        :return: ``(query, T_cw)``: the features and the world-to-camera pose they show
+        """
+        cam_w = like.camera
+        grid = _DenseGrid.of(cam_w, self.stride, 1, False)
+        cam = cam_w.scaled(grid.w, grid.h)
+        best = None
+        for T_cw in self._candidate_views():
+            out = render(self.field, cam.K, T_cw, cam.width, cam.height,
+                         backend=self.config.render_backend)
+            cover = float(out.alpha.mean())
+            if best is None or cover > best[0]:
+                best = (cover, T_cw, out.features)
+        _, T_cw, feats = best
+        desc = F.normalize(feats.float().permute(2, 0, 1), dim=0).contiguous()
+        return QueryFeatures(cam_w, desc.to(like.desc.dtype), 0.0), T_cw
+
+    def _candidate_views(self) -> Iterator[np.ndarray]:
+        """World-to-camera poses that may see the map (see :meth:`synthetic_query`)."""
+        views = getattr(self.map, 'views', None)
+        if views:
+            T = views['T_cw'].numpy()
+            for i in np.linspace(0, len(T) - 1, min(len(T), SYNTHETIC_CANDIDATES)).astype(int):
+                yield T[i]
+            return
+        centre = np.median(self.landmark_xyz, axis=0)
+        yield make_pose(np.eye(3), -(centre - np.array([0.0, 0.0, 2.0])))
+        inside = self.field.means.detach().double().cpu().numpy().mean(axis=0)
+        for forward in np.vstack([np.eye(3), -np.eye(3)]):
+            up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.9 else np.array([0, 1.0, 0])
+            right = np.cross(forward, up)
+            right /= np.linalg.norm(right)
+            R_wc = np.stack([right, np.cross(forward, right), forward], axis=1)
+            yield make_pose(R_wc.T, -R_wc.T @ inside)
 
     def describe(self, image_rgb: np.ndarray, camera: Camera) -> QueryFeatures:
         """
@@ -615,7 +670,7 @@ class Localizer:
         """
         t0 = time.perf_counter()
         self._check_inputs(image_rgb, camera)
-        with torch.inference_mode():
+        with torch.inference_mode(), profiling.stage('descriptors'):
             image_w, cam_w = self._working_view(image_rgb, camera)
             desc, _ = self.extractor.describe(image_w)          # [D, h, w]
         return QueryFeatures(cam_w, desc, time.perf_counter() - t0)

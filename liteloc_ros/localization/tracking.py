@@ -57,7 +57,8 @@ import cv2
 import numpy as np
 
 from .config import REFERENCE_LONG_SIDE, TrackingConf
-from .localizer import DenseView, LocalizationResult, Localizer, validate_pose
+from .localizer import (DenseView, LocalizationResult, Localizer, QueryFeatures,
+                        validate_pose, WARM_UP_CAMERA)
 from ..camera import Camera
 from ..geometry import rotation_angle_deg, so3_exp
 
@@ -179,7 +180,23 @@ class Tracker:
         if prior_T_cw is not None:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
         query = self.localizer.describe(image_rgb, camera)
-        reason, tracked = self._why_not_track(stamp_s), None
+        return self.step_features(query, stamp_s, prior_T_cw, start_time=t0)
+
+    def step_features(self, query: QueryFeatures, stamp_s: float,
+                      prior_T_cw: Optional[np.ndarray] = None,
+                      start_time: Optional[float] = None) -> LocalizationResult:
+        """
+        :meth:`step` on features already described (:meth:`Localizer.describe`).
+
+        :param query: the frame's features
+        :param stamp_s: capture time of the frame (seconds, increasing)
+        :param prior_T_cw: as for :meth:`step` (validated by the caller)
+        :param start_time: ``time.perf_counter()`` at which the frame's work began (default
+            now): ``times['total']`` counts from there
+        :return: the result, with ``mode`` and ``fallback_reason`` set
+        """
+        t0 = time.perf_counter() if start_time is None else start_time
+        reason, tracked = self._why_not_track(stamp_s, prior_T_cw is not None), None
         if not reason:
             T_pred, radius = self._predict(stamp_s, prior_T_cw, query.camera)
             tracked = self.localizer.refine(
@@ -213,12 +230,17 @@ class Tracker:
 
     # ------------------------------------------------------------------ internals
 
-    def _why_not_track(self, stamp_s: float) -> str:
-        """Return why this frame cannot be tracked ('' when it can)."""
+    def _why_not_track(self, stamp_s: float, has_prior: bool) -> str:
+        """
+        Return why this frame cannot be tracked ('' when it can).
+
+        A prior (odometry) bridges any gap; the motion model alone is trusted for
+        ``max_gap_s``.
+        """
         if not self._history:
             return 'no pose to track (first frame, reset or lost)'
         gap = stamp_s - self._history[-1][0]
-        if gap > self.conf.max_gap_s:
+        if not has_prior and gap > self.conf.max_gap_s:
             return f'{gap:.2f} s since the last pose, more than tracking.max_gap_s'
         return ''
 
@@ -276,3 +298,27 @@ class Tracker:
             self._depth_m = res.scene_depth_m
         self._view = res.view
         res.view = None                 # the tracker keeps it; results stay light
+
+
+def warm_up(tracker: Tracker, camera: Optional[Camera] = None) -> float:
+    """
+    Warm a tracker up on this thread: its localizer, then two tracked steps on a synthetic view.
+
+    So the first real frame does nothing for the first time: its kernels compiled, this
+    thread's pools started, the tracked path's renders, windows and warps run once.
+
+    :param tracker: the tracker (its track is reset afterwards)
+    :param camera: camera of the images to come (default: ``WARM_UP_CAMERA``)
+    :return: seconds it took
+    """
+    t0 = time.perf_counter()
+    loc = tracker.localizer
+    loc.warm_up(camera)
+    cam = camera or WARM_UP_CAMERA
+    image = np.zeros((cam.height, cam.width, 3), dtype=np.uint8)
+    query, T_cw = loc.synthetic_query(loc.describe(image, cam))
+    tracker.reset()
+    for k in range(3):          # single shot, tracked, tracked with a velocity
+        tracker.step_features(query, 0.1 * k, T_cw if k == 0 else None)
+    tracker.reset()
+    return time.perf_counter() - t0
