@@ -45,3 +45,15 @@ float32 time_total
 float32 latency           # image stamp to publication, seconds
 
 uint32 frames_dropped     # frames replaced by a newer one before processing, since start
+
+# where the worker's time went on this frame, so that a slow frame says what it was
+float32 queue_wait        # receipt of the image to the worker taking it, seconds
+float32 cpu_time          # CPU seconds of the worker thread on this frame
+float32 process_cpu_time  # CPU seconds of the whole process meanwhile (cores busy x time)
+uint32 voluntary_switches    # the worker gave up the CPU (waited: a lock, the GIL, I/O)
+uint32 involuntary_switches  # the worker was preempted by another runnable thread or process
+uint32 page_faults        # minor and major page faults of the worker thread
+uint32 gc_collections     # garbage collections meanwhile (any thread; every thread stops)
+float32 gc_time           # their time, seconds
+string slowest_stage      # what the slowest stage did; starts with 'stall: ' when a stage took
+                          # more than 3x its running median

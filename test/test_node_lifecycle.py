@@ -101,7 +101,7 @@ def test_lifecycle_through_services(scripted):
     time.sleep(0.5)
     assert len(factory.made[-1].calls) == calls
     assert _transition(harness, 'cleanup') and _state(harness) == 'unconfigured'
-    assert node._localizer is None                              # the map is freed
+    assert node.localizer is None                              # the map is freed
     assert node.set_parameters([Parameter('map', value='/maps/other.liteloc')])[0].successful
     assert _transition(harness, 'configure') and _transition(harness, 'activate')
     assert factory.made[-1].name == '/maps/other.liteloc'
@@ -221,4 +221,4 @@ def test_load_map_waits_for_the_frame_in_progress(scripted):
     status = harness.status_for(stamp, 10.0)
     assert status.status == LocalizationStatus.OK           # finished on the old map
     assert done.wait(10.0) and response[0].success
-    assert node._localizer is factory.made[-1]
+    assert node.localizer is factory.made[-1]

@@ -136,9 +136,13 @@ def test_map_to_odom_prefers_tf_and_reports_missing_odometry(scripted):
     status = harness.status_for(stamp, 10.0)
     assert status.status == LocalizationStatus.OK
     assert 'no map -> odom update' in status.reason and 'tolerance 0.100 s' in status.reason
-    diag = harness.diagnostic(lambda s, v: v.get('map_to_odom') == 'published'
-                              and v.get('odom_source') == 'tf', 10.0)
-    assert 'map_to_odom_note' in {kv.key for kv in diag.values}
+    # the first diagnostics after that frame (those sent between the frames have no note):
+    # still the last correction from /tf, and why there is no new one
+    after = len(harness.diagnostics)
+    harness.wait_for(lambda: len(harness.diagnostics) > after, 10.0, 'diagnostics')
+    values = {kv.key: kv.value for kv in harness.diagnostics[after].status[0].values}
+    assert values['map_to_odom'] == 'published' and values['odom_source'] == 'tf'
+    assert 'tolerance 0.100 s' in values['map_to_odom_note']
 
 
 @pytest.mark.parametrize('kind, why', [('nan', 'NaN'), ('child', "child_frame_id 'wheel'"),

@@ -62,6 +62,7 @@ from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterEr
 from rosbags.typesys import get_typestore, Stores
 import yaml
 
+from . import live
 from .convert import (camera_to_info, COMPRESSED_CODECS, make_header, pose_from_msg,
                       pose_stamped, rgb_to_compressed, rgb_to_image, stamp_to_ns, TIME_FIELDS)
 from .environment import ros_environment, use_shm_profile
@@ -202,6 +203,11 @@ class FrameRecord:
     :param T_cw_gt: the ground-truth pose of the same frame, as a nested list.
     :param error6: 6-D error (``covariance.pose_error_vector``), ``None`` without a pose.
     :param covariance: the published 6x6 covariance, ``None`` without a pose.
+    :param use: where the node's time went on the frame (``LocalizationStatus``' profile
+        fields: ``queue_wait``, ``cpu_time``, ``process_cpu_time``, ``voluntary_switches``,
+        ``involuntary_switches``, ``page_faults``, ``gc_collections``, ``gc_time``), empty
+        without a status.
+    :param slowest_stage: the status' ``slowest_stage`` (``stall: ...`` for a stall).
     """
 
     name: str
@@ -223,6 +229,13 @@ class FrameRecord:
     T_cw_gt: Optional[List[List[float]]] = None
     error6: Optional[List[float]] = None
     covariance: Optional[List[List[float]]] = None
+    use: Dict[str, float] = field(default_factory=dict)
+    slowest_stage: str = ''
+
+
+#: ``LocalizationStatus`` fields saying where a frame's time went (:class:`FrameRecord`.use).
+PROFILE_FIELDS = ('queue_wait', 'cpu_time', 'process_cpu_time', 'voluntary_switches',
+                  'involuntary_switches', 'page_faults', 'gc_collections', 'gc_time')
 
 
 @dataclass
@@ -357,6 +370,8 @@ def _score(sent: List[FrameRecord], gt: Dict[int, np.ndarray],
             rec.times = {key: float(getattr(msg, f)) for key, f in TIME_FIELDS.items()}
             rec.dense_iterations = int(msg.dense_iterations)
             rec.mode = MODE_NAMES.get(msg.mode)
+            rec.use = {f: float(getattr(msg, f)) for f in PROFILE_FIELDS}
+            rec.slowest_stage = msg.slowest_stage
         T_gt = gt.get(orig_stamp[rec.stamp_ns])
         if T_gt is not None and T_base_cam is not None:      # ground truth of the base
             T_gt = invert_pose(base_pose(invert_pose(T_gt), T_base_cam))
@@ -380,10 +395,21 @@ def summarize(records: List[FrameRecord]) -> Dict[str, Any]:
 
     :param records: one per image sent.
     :return: :func:`liteloc_ros.localization.evaluate.summarize` of the records, plus frame counts
-        (sent, dropped, failed, per status) and latency median / p95 (image stamp to receipt).
+        (sent, dropped, failed, per status), latency median / p95 (image stamp to receipt)
+        and ``stalls``: the frames whose stage took over 3x its running median, with what it
+        did, and the node's collections and queue waits over the frames.
     """
     out = eval_summarize([asdict(r) for r in records])
     lat = np.array([r.latency_s for r in records if math.isfinite(r.latency_s)])
+    used = [r for r in records if r.use]
+    out['stalls'] = {
+        'count': sum(r.slowest_stage.startswith('stall:') for r in records),
+        'frames': [{'name': r.name, 'what': r.slowest_stage} for r in records
+                   if r.slowest_stage.startswith('stall:')],
+        'gc_collections': int(sum(r.use['gc_collections'] for r in used)),
+        'gc_s': float(sum(r.use['gc_time'] for r in used)),
+        'queue_wait_p95_s': float(np.percentile([r.use['queue_wait'] for r in used], 95))
+        if used else None}
     out.update(
         frames_sent=len(records),
         frames_dropped=sum(r.status == 'DROPPED' for r in records),
@@ -619,6 +645,31 @@ def build_parser() -> argparse.ArgumentParser:
                     help='extra node parameter (repeatable)')
     re.add_argument('--startup-timeout', type=float, default=300.0,
                     help='seconds to wait for the node to subscribe')
+    le = sub.add_parser('live-eval', help='stream a dataset live to the localizer (as a robot '
+                        'does) and score it as Nav2 composes the robot pose')
+    le.add_argument('dataset', type=Path)
+    le.add_argument('--map', type=Path, default=None, help='map for the started node')
+    le.add_argument('--config', choices=sorted(live.CONFIGS), default='nav2',
+                    help='nav2: base_link, map -> odom, mount and odometry on TF; plain: the '
+                    'camera pose only (default nav2)')
+    le.add_argument('--rate', type=float, default=10.0, help='images per second (default 10)')
+    le.add_argument('--stride', type=int, default=1, help='play every N-th frame')
+    le.add_argument('--split', choices=('train', 'test'), default='test')
+    le.add_argument('--limit', type=int, default=None, help='play at most N frames')
+    le.add_argument('--duration', type=float, default=None,
+                    help='stream S seconds, the frames forward and back (default: once)')
+    le.add_argument('--odom-rate', type=float, default=50.0, help='odometry Hz (default 50)')
+    le.add_argument('--drift', type=float, nargs=4, default=list(live.DEFAULT_DRIFT),
+                    metavar=('VX', 'VY', 'VZ', 'YAW'),
+                    help='odometry drift: m/s along the map axes and deg/s about map z '
+                    f'(default {" ".join(map(str, live.DEFAULT_DRIFT))})')
+    le.add_argument('--jpeg-quality', type=int, default=90, help='JPEG quality (default 90)')
+    le.add_argument('--out', type=Path, default=None, help='results JSON')
+    le.add_argument('--attach', action='store_true', help='use a running localizer node')
+    le.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                    help='extra node parameter (repeatable)')
+    le.add_argument('--startup-timeout', type=float, default=300.0,
+                    help='seconds to wait for the node to subscribe')
     return parser
 
 
@@ -637,12 +688,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                          args.format, limit=args.limit, compressed=args.compressed,
                          jpeg_quality=args.jpeg_quality)
             return 0
-        summary = replay_eval(args.bag, args.map, args.rate, args.out, args.plots, args.attach,
-                              args.loop, args.timeout, args.param, args.startup_timeout)
+        if args.command == 'live-eval':
+            summary = live.live_eval(
+                args.dataset, args.map, config=args.config, rate=args.rate,
+                stride=args.stride, split=args.split, limit=args.limit,
+                duration=args.duration, odom_rate=args.odom_rate, drift=tuple(args.drift),
+                jpeg_quality=args.jpeg_quality, node_params=args.param, attach=args.attach,
+                out=args.out, startup_timeout=args.startup_timeout)
+            text = live.format_live_summary(summary)
+        else:
+            summary = replay_eval(args.bag, args.map, args.rate, args.out, args.plots,
+                                  args.attach, args.loop, args.timeout, args.param,
+                                  args.startup_timeout)
+            text = format_summary(summary)
     except (OSError, ValueError, RuntimeError, ReaderError, WriterError) as e:
         logger.error('%s', e)
         return 1
-    print(format_summary(summary))
+    print(text)
     return 0 if summary['node_exit_status'] in (0, None) else 1
 
 

@@ -43,6 +43,7 @@ from ..msg_decode import image_to_rgb  # noqa: F401
 
 if TYPE_CHECKING:  # pragma: no cover - typing only, avoids importing torch here
     from ..localization.localizer import LocalizationResult
+    from ..localization.profiling import FrameUse
 
 #: ``LocalizationResult.source`` -> ``LocalizationStatus.pose_source``.
 SOURCES = {
@@ -248,6 +249,31 @@ def result_to_status(result: 'LocalizationResult', header: Header, latency: floa
         frames_dropped=_clamp_count(frames_dropped))
     for key, field in TIME_FIELDS.items():
         setattr(msg, field, float(result.times.get(key, 0.0)))
+    return msg
+
+
+def fill_profile(msg: LocalizationStatus, use: 'FrameUse', queue_wait: float,
+                 stall: str = '') -> LocalizationStatus:
+    """
+    Add where a frame's time went to its status (the ``queue_wait`` ... ``slowest_stage`` fields).
+
+    :param msg: the frame's status.
+    :param use: the frame's profile (:func:`liteloc_ros.localization.profiling.profile_frame`).
+    :param queue_wait: receipt to the worker taking the frame, seconds.
+    :param stall: the stall report of the frame ('' when it did not stall).
+    :return: ``msg``.
+    """
+    total = use.total
+    msg.queue_wait = float(queue_wait)
+    msg.cpu_time = float(total.cpu_s)
+    msg.process_cpu_time = float(total.process_cpu_s)
+    msg.voluntary_switches = _clamp_count(total.voluntary_switches)
+    msg.involuntary_switches = _clamp_count(total.involuntary_switches)
+    msg.page_faults = _clamp_count(total.page_faults)
+    msg.gc_collections = _clamp_count(total.gc_count)
+    msg.gc_time = float(total.gc_s)
+    name, stage = use.slowest()
+    msg.slowest_stage = stall or ('' if stage is None else stage.describe(name))
     return msg
 
 

@@ -58,6 +58,8 @@ class DemoConf:
     :param lr_features: feature learning rate (``None``: the preset's); a short schedule
         needs a larger one for the features to move as far.
     :param detector_steps: detector training steps (``None``: the preset's).
+    :param test_span: fraction of the loop the test views cover (less than 1: a video the
+        node tracks, ``generate_scene``'s ``test_span``).
     """
 
     n_train: int = 48
@@ -71,12 +73,14 @@ class DemoConf:
     long_side: Optional[int] = None
     lr_features: Optional[float] = None
     detector_steps: Optional[int] = None
+    test_span: float = 1.0
 
 
 #: Named demo sizes: ``demo`` is the README's, ``tiny`` is for tests.
 CONFS = {
-    'demo': DemoConf(n_train=24, n_test=8, map_steps=500, rate=0.5, lr_features=3e-3,
-                     detector_steps=50),
+    # a 6 s video over a quarter of the loop, at a rate the node tracks on two cores
+    'demo': DemoConf(n_train=24, n_test=30, map_steps=500, rate=5.0, lr_features=3e-3,
+                     detector_steps=50, test_span=0.25),
     'tiny': DemoConf(n_train=24, n_test=6, width=320, height=240, map_preset='fast',
                      rate=0.5, map_steps=120),
 }
@@ -130,7 +134,7 @@ def prepare_map(work_dir: Path, conf: DemoConf = CONFS['demo'], force: bool = Fa
     if force or not (paths.scene / 'TestSplit.txt').is_file():
         t0 = time.monotonic()
         generate_scene(paths.scene, seed=conf.seed, n_train=conf.n_train, n_test=conf.n_test,
-                       width=conf.width, height=conf.height)
+                       width=conf.width, height=conf.height, test_span=conf.test_span)
         logger.info('scene: %d train / %d test views of %dx%d in %.1f s', conf.n_train,
                     conf.n_test, conf.width, conf.height, time.monotonic() - t0)
     if force or not paths.map_file.is_file():
