@@ -266,7 +266,8 @@ pose.txt: camera-to-world 4x4, OpenCV camera axes, world z up, metres. seed = {s
 
 def generate_scene(out_dir: Union[str, Path], seed: int = 0, n_train: int = 60,
                    n_test: int = 12, width: int = 640, height: int = 480,
-                   T_color_depth: Optional[np.ndarray] = None) -> Path:
+                   T_color_depth: Optional[np.ndarray] = None,
+                   test_span: float = 1.0) -> Path:
     """
     Write a synthetic 7-Scenes-layout scene with exact ground truth.
 
@@ -280,10 +281,14 @@ def generate_scene(out_dir: Union[str, Path], seed: int = 0, n_train: int = 60,
     :param height: image height in pixels.
     :param T_color_depth: depth camera to colour camera (4x4): render the depth from a camera
         there, unregistered (None: registered to colour).
+    :param test_span: fraction of the loop the test views cover: 1 spreads them between the
+        training views all around; less makes them a video, evenly spaced over that arc (a
+        stream a tracker can follow).
     :return: ``out_dir`` as a :class:`~pathlib.Path`.
     """
-    if n_train < 1 or n_test < 0 or width < 8 or height < 8:
-        raise ValueError('need n_train >= 1, n_test >= 0 and images of at least 8x8 pixels')
+    if n_train < 1 or n_test < 0 or width < 8 or height < 8 or not 0 < test_span <= 1:
+        raise ValueError('need n_train >= 1, n_test >= 0, images of at least 8x8 pixels and '
+                         '0 < test_span <= 1')
     root = Path(out_dir)
     rng = np.random.default_rng(seed)
     faces = _scene_faces(rng)
@@ -293,8 +298,11 @@ def generate_scene(out_dir: Union[str, Path], seed: int = 0, n_train: int = 60,
     K = np.array([[f, 0, width / 2.0], [0, f, height / 2.0], [0, 0, 1.0]])
 
     train_theta = phase + 2 * np.pi * np.arange(n_train) / n_train
-    slots = np.floor(np.arange(n_test) * n_train / max(n_test, 1)).astype(int)
-    test_theta = phase + 2 * np.pi * (slots + 0.5) / n_train
+    if test_span < 1:
+        test_theta = phase + 2 * np.pi * test_span * (np.arange(n_test) + 0.5) / n_test
+    else:
+        slots = np.floor(np.arange(n_test) * n_train / max(n_test, 1)).astype(int)
+        test_theta = phase + 2 * np.pi * (slots + 0.5) / n_train
     sequences = {'seq-01': _trajectory(train_theta, psi, 0.0),
                  'seq-02': _trajectory(test_theta, psi, 0.05)}
 
