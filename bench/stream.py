@@ -44,7 +44,9 @@ import platform
 import time
 from typing import Any, Dict, List
 
+from liteloc_ros.localization import evaluate
 from liteloc_ros.ros.live import CONFIGS, live_eval
+import numpy as np
 
 logger = logging.getLogger('stream')
 
@@ -61,6 +63,39 @@ def machine() -> Dict[str, Any]:
             'loadavg': list(os.getloadavg()), 'python': platform.python_version()}
 
 
+def offline_step(args: argparse.Namespace, out: Path) -> Dict[str, Any]:
+    """
+    The offline tracking step on the split's frames (``liteloc-eval --tracking``, this process).
+
+    Every frame of the split at ``--rate`` (``--stride`` is not applied: use it with 1).
+
+    :return: ``{'median_s': median time of the tracked frames, 'tracked': count, 'wall_s'}``.
+    """
+    t0 = time.monotonic()
+    evaluate.main(args.map, args.dataset, out=out, split=args.split, progress=False,
+                  tracking=True, fps=args.rate, limit=args.limit)
+    queries = json.loads(out.read_text())['queries']
+    steps = [q['times']['total'] for q in queries if q.get('mode') == 'tracking']
+    return {'median_s': float(np.median(steps)) if steps else None, 'tracked': len(steps),
+            'wall_s': time.monotonic() - t0}
+
+
+def delivery(report: Dict[str, Any], rate: float) -> Dict[str, Any]:
+    """
+    Poses per second of each configuration over what the localizer can deliver offline.
+
+    What it can: ``min(rate, 1 / offline step)``, the step being the mean of the offline runs
+    before and after the streams (this machine's speed drifts within minutes).
+    """
+    steps = [o['median_s'] for o in report['offline'] if o['median_s']]
+    if not steps:
+        return {}
+    can = min(rate, 1.0 / float(np.mean(steps)))
+    return {'offline_step_s': float(np.mean(steps)), 'possible_poses_per_s': can,
+            'fraction': {name: run['poses_per_s'] / can for name, run in report['runs'].items()
+                         if run.get('poses_per_s') is not None}}
+
+
 def stream(args: argparse.Namespace, configs: List[str]) -> Dict[str, Any]:
     """
     Run :func:`live_eval` for each configuration and collect the report.
@@ -74,7 +109,10 @@ def stream(args: argparse.Namespace, configs: List[str]) -> Dict[str, Any]:
                  'stride': args.stride, 'limit': args.limit, 'duration': args.duration,
                  'split': args.split, 'node_params': args.param, 'configs': configs,
                  'node_cwd': os.getcwd()},
-        'machine': machine(), 'runs': {}, 'frames': {}}
+        'machine': machine(), 'runs': {}, 'frames': {}, 'offline': []}
+    scratch = Path(args.out or 'stream').with_suffix('.offline.json')
+    if args.offline:
+        report['offline'].append(offline_step(args, scratch))
     for name in configs:
         load_before = list(os.getloadavg())
         t0 = time.monotonic()
@@ -88,6 +126,9 @@ def stream(args: argparse.Namespace, configs: List[str]) -> Dict[str, Any]:
         report['runs'][name] = summary
         logger.info('%s: %s poses of %s images, Nav2 pose %s', name, summary['poses'],
                     summary['frames_sent'], summary.get('nav2_pose'))
+    if args.offline:
+        report['offline'].append(offline_step(args, scratch))
+        report['delivery'] = delivery(report, args.rate)
     report['side_by_side'] = {key: {name: run.get(key) for name, run in report['runs'].items()}
                               for key in HEADLINE}
     return report
@@ -110,6 +151,9 @@ def main() -> None:
                         help='extra node parameter for every configuration (repeatable)')
     parser.add_argument('--startup-timeout', type=float, default=300.0)
     parser.add_argument('--out', type=Path, default=None, help='report JSON, per-image too')
+    parser.add_argument('--offline', action='store_true',
+                        help='also time the offline tracking step on the same frames, before and '
+                        'after the streams, and report the delivered fraction of it')
     args = parser.parse_args()
     configs = [c.strip() for c in args.configs.split(',') if c.strip()]
     unknown = [c for c in configs if c not in CONFIGS]

@@ -56,10 +56,13 @@
     # [configure] Warn when CameraInfo's field of view / aspect ratio differs from the map's
     # training cameras by more than this fraction.
     camera_mismatch_tolerance: 0.1
-    # [runtime] Frame-to-frame tracking: the last pose seeds the next frame's dense stage; the
-    # sparse stage runs only when tracking is lost or on ~/relocalize (false: single-shot).
+    # [runtime] Frame-to-frame tracking: the last pose, moved by odometry (base_frame set and
+    # odom -> base on /tf or odom_topic) or else by the motion model, seeds the next frame's
+    # dense stage; the sparse stage runs only when tracking is lost or on ~/relocalize
+    # (false: single-shot).
     tracking: true
-    # [runtime] Tracking relocalizes when the last good pose is older than this (s).
+    # [runtime] Without odometry, tracking relocalizes when the last good pose is older than
+    # this (s); odometry bridges any gap.
     tracking_max_gap_s: 1.0
     # [runtime] Dense refinement iterations (0: sparse stage only).
     dense_iterations: 4
@@ -74,7 +77,8 @@
     # [configure] QoS of the image and CameraInfo subscriptions: sensor_data (best effort) |
     # reliable.
     image_qos: sensor_data
-    # [configure] Torch CPU threads (0: torch's default).
+    # [configure] Threads of each compute pool: torch, numba, faiss (0: the cores of the
+    # process's CPU affinity).
     num_threads: 0
     # [configure] ~/map_cloud (PointCloud2, transient local) holds at most this many Gaussian
     # centres, intensity = opacity (0: not published).

@@ -380,15 +380,17 @@ class TrackingConf:
     ``margin_px``, in coarse cells, clamped to ``[min_radius, max_radius]``. Without a known
     velocity (the frame after a relocalization) the radius is ``initial_radius``. A frame
     relocalizes with the full single-shot pipeline when there is no pose to track, the last
-    one is older than ``max_gap_s``, the dense stage is rejected, its inliers are fewer than
-    ``min_inliers``, or the tracked pose is more than ``max_jump_m`` / ``max_jump_deg`` from
-    the prediction.
+    one is older than ``max_gap_s`` with no prior to bridge the gap, the dense stage is
+    rejected, its inliers are fewer than ``min_inliers``, or the tracked pose is more than
+    ``max_jump_m`` / ``max_jump_deg`` from the prediction.
 
     :param motion_model: 'constant_velocity' (extrapolate the last inter-frame motion over the
         time step) or 'static' (the last pose)
-    :param max_gap_s: relocalize when the last good pose is older than this (seconds)
+    :param max_gap_s: relocalize when the last good pose is older than this (seconds) and no
+        prior (odometry) bridges the gap
     :param dense_iters: most dense iterations while tracking (0: ``dense.iters``); the
-        prediction starts closer than a sparse pose does, so fewer are needed
+        prediction starts closer than a sparse pose does, so fewer are needed (a third one
+        moves the pose by a fraction of a render pixel: same recalls, a third more time)
     :param motion_gain: radius per pixel of predicted image motion
     :param margin_px: radius added to the predicted motion (pixels at 640 px)
     :param min_radius: smallest search radius (coarse cells)
@@ -418,7 +420,7 @@ class TrackingConf:
 
     motion_model: str = 'constant_velocity'
     max_gap_s: float = 1.0
-    dense_iters: int = 3
+    dense_iters: int = 2
     motion_gain: float = 1.0
     margin_px: float = 16.0
     min_radius: int = 2

@@ -17,13 +17,13 @@ The ``localizer`` node: a managed (lifecycle) node, camera images in, poses in t
 
 Lifecycle (``rclpy.lifecycle``): ``configure`` validates the parameters, loads and validates
 the map and creates the (lifecycle) publishers and the services; ``activate`` creates the
-subscriptions and starts the worker, which warms the localizer up on its own thread before it
-takes frames; ``deactivate`` destroys the subscriptions and stops localizing; ``cleanup``
-frees the map. A configure that fails (missing or invalid map, an invalid parameter) returns
-FAILURE with the reason logged and on ``/diagnostics``; the node stays unconfigured and its
-configure-time parameters (``map`` among them) stay writable, so another configure can try
-again. With ``autostart`` (default) the constructor configures and activates, raising
-:class:`StartupError` when that fails (``main`` exits with status 1).
+subscriptions once the worker has warmed the localizer up on its own thread; ``deactivate``
+destroys the subscriptions and stops localizing; ``cleanup`` frees the map. A configure that
+fails (missing or invalid map, an invalid parameter) returns FAILURE with the reason logged
+and on ``/diagnostics``; the node stays unconfigured and its configure-time parameters
+(``map`` among them) stay writable, so another configure can try again. With ``autostart``
+(default) the constructor configures and activates, raising :class:`StartupError` when that
+fails (``main`` exits with status 1).
 
 Topics (names are parameters, :data:`~liteloc_ros.ros.params.PARAMETERS`, relative to the
 node's namespace; ``/tf``, ``/tf_static`` and ``/diagnostics`` are absolute): images
@@ -123,6 +123,9 @@ __all__ = ['CONFIG_PARAMETERS', 'LatestSlot', 'load_localizer', 'localizer_confi
            'LocalizerNode', 'main', 'PARAMETERS', 'StartupError']
 
 NODE_NAME = 'localizer'
+#: Activation waits at most this long for the worker's warm-up (numba compiles for tens of
+#: seconds in the first process after an install) before it subscribes.
+WARM_UP_TIMEOUT_S = 300.0
 #: A bad-input status about odometry or /tf is sent at most this often per distinct reason.
 BAD_ODOM_REPORT_S = 1.0
 
@@ -277,7 +280,16 @@ class LocalizerNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Create the subscriptions (and the /tf timer), start the worker."""
+        """
+        Start the worker and wait for its warm-up, then create the subscriptions.
+
+        Subscribing only once warm, the node is ready when a publisher sees it: no first
+        frame waits for the compiled kernels or the thread pools.
+        """
+        self._worker.start(self._camera or _record_camera(self._map_record))
+        if not self._worker.wait_ready(WARM_UP_TIMEOUT_S):
+            self.get_logger().warning(f'the warm-up took more than {WARM_UP_TIMEOUT_S:.0f} s; '
+                                      'subscribing anyway')
         s = self._settings
         image_qos = (qos_profile_sensor_data if s['image_qos'] == 'sensor_data'
                      else QoSProfile(depth=10))
@@ -309,7 +321,6 @@ class LocalizerNode(LifecycleNode):
             self._entities['tf_timer'] = self.create_timer(1.0 / s['tf_rate'],
                                                            self._publish_tf)
         self._subscriptions_made = subs
-        self._worker.start(self._camera or _record_camera(self._map_record))
         self.get_logger().info(
             f"localizing images from '{self.resolve_topic_name(topic)}' ({s['image_qos']} QoS) "
             f"into '{self.resolve_topic_name(s['pose_topic'])}'"

@@ -162,12 +162,14 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
               "Warn when the camera's field of view or aspect ratio differs from the map's "
               'training cameras by more than this fraction.', value_range=(0.0, 10.0)),
     ParamSpec('tracking', True,
-              'Frame-to-frame tracking: the last good pose (moved by the motion model) starts '
-              'the dense stage of the next frame; the sparse stage runs only when tracking is '
+              'Frame-to-frame tracking: the last good pose, moved by odometry (base_frame set, '
+              'odom -> base on /tf or odom_topic) or else by the motion model, starts the '
+              'dense stage of the next frame; the sparse stage runs only when tracking is '
               'lost or on ~/relocalize; the status says why a frame fell back. false: every '
               'frame single-shot.', when='runtime'),
     ParamSpec('tracking_max_gap_s', 1.0,
-              'Tracking relocalizes when the last good pose is older than this (seconds).',
+              'Without odometry, tracking relocalizes when the last good pose is older than '
+              'this (seconds); odometry bridges any gap.',
               when='runtime', value_range=(1e-3, 1e6)),
     ParamSpec('dense_iterations', 4, 'Dense refinement iterations (0: sparse stage only).',
               when='runtime', value_range=(0, 50)),
@@ -185,7 +187,9 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
     ParamSpec('image_qos', 'sensor_data',
               'QoS of the image and CameraInfo subscriptions: sensor_data (best effort) or '
               'reliable.', choices=IMAGE_QOS),
-    ParamSpec('num_threads', 0, 'Torch CPU threads (0: keep the torch default).',
+    ParamSpec('num_threads', 0,
+              'Threads of each compute pool (torch, numba, faiss; 0: the cores of the '
+              "process's CPU affinity).",
               value_range=(0, 1024)),
     ParamSpec('map_cloud_points', 50000,
               '~/map_cloud (PointCloud2 of the Gaussian centres, intensity = opacity) holds at '

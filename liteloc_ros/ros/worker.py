@@ -269,6 +269,7 @@ class FrameWorker:
         self._tracker: Optional[Tracker] = None
         self._track: Optional[_Track] = None
         self._warmed: Optional[Tuple[int, int]] = None     # image size warmed up for
+        self._ready = threading.Event()                      # the first warm-up is done
 
     @property
     def running(self) -> bool:
@@ -283,6 +284,7 @@ class FrameWorker:
     def start(self, camera: Optional[Camera]) -> None:
         """Start the thread; it warms up for ``camera`` (None: a default) before any frame."""
         self._stop.clear()
+        self._ready.clear()
         self.slot.clear()
         self._thread = threading.Thread(target=self._work, args=(camera,),
                                         name='liteloc-worker', daemon=True)
@@ -311,8 +313,15 @@ class FrameWorker:
         """Forget the track and the frame's prior: the next frame runs the sparse stage."""
         self._relocalize.set()
 
+    def wait_ready(self, timeout: float) -> bool:
+        """Wait for the first warm-up (a subscriber may start sending then); False on timeout."""
+        return self._ready.wait(timeout)
+
     def _work(self, camera: Optional[Camera]) -> None:
-        self._warm_up(camera)
+        try:
+            self._warm_up(camera)
+        finally:
+            self._ready.set()
         while not self._stop.is_set():
             job = self.slot.get(timeout=0.1)
             if job is not None:
