@@ -65,7 +65,7 @@ def machine() -> Dict[str, Any]:
 
 def offline_step(args: argparse.Namespace, out: Path) -> Dict[str, Any]:
     """
-    The offline tracking step on the split's frames (``liteloc-eval --tracking``, this process).
+    Time the offline tracking step on the split's frames (``liteloc-eval --tracking``, here).
 
     Every frame of the split at ``--rate`` (``--stride`` is not applied: use it with 1).
 
