@@ -41,7 +41,7 @@ import os
 from pathlib import Path
 import struct
 import tempfile
-from typing import Any, Dict, List, Union
+from typing import Any, Dict, List, Tuple, Union
 
 import numpy as np
 from safetensors import safe_open
@@ -240,6 +240,28 @@ def _read_header(path: Path) -> Dict[str, Any]:
     return header
 
 
+def _check_field(tensors: Dict[str, Tensor], path: Path) -> Tuple[int, int]:
+    """Check the field's tensors (present, one N, features N x D, dtypes); return N, D."""
+    missing = [f'field.{k}' for k in _FIELD_SHAPES if f'field.{k}' not in tensors]
+    if 'landmark_ids' not in tensors:
+        missing.append('landmark_ids')
+    if missing:
+        raise MapFormatError(f'{path}: missing tensors {missing}')
+    n = tensors['field.means'].shape[0] if tensors['field.means'].dim() else -1
+    dim = tensors['field.features'].shape[-1] if tensors['field.features'].dim() == 2 else -1
+    for k, last in _FIELD_SHAPES.items():
+        t = tensors[f'field.{k}']
+        want = (n,) if last is None else (n, dim if last == 'D' else last)
+        if tuple(t.shape) != want or n < 0 or dim < 1:
+            raise MapFormatError(f'{path}: field.{k} has shape {tuple(t.shape)}, expected '
+                                 f'{want}')
+        ok = (torch.float32, torch.float16) if k == 'features' else (torch.float32,)
+        if t.dtype not in ok:
+            raise MapFormatError(f'{path}: field.{k} has dtype {t.dtype}, expected '
+                                 f'{" or ".join(str(d) for d in ok)}')
+    return n, dim
+
+
 def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -> LiteLocMap:
     """
     Read and validate a map (never unpickles anything).
@@ -283,23 +305,7 @@ def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -
             tensors = {k: fh.get_tensor(k) for k in fh.keys()}
     except Exception as e:  # noqa: B902 - safetensors raises several unrelated types
         raise MapFormatError(f'{path}: cannot read tensors: {e}') from e
-    missing = [f'field.{k}' for k in _FIELD_SHAPES if f'field.{k}' not in tensors]
-    if 'landmark_ids' not in tensors:
-        missing.append('landmark_ids')
-    if missing:
-        raise MapFormatError(f'{path}: missing tensors {missing}')
-    n = tensors['field.means'].shape[0] if tensors['field.means'].dim() else -1
-    dim = tensors['field.features'].shape[-1] if tensors['field.features'].dim() == 2 else -1
-    for k, last in _FIELD_SHAPES.items():
-        t = tensors[f'field.{k}']
-        want = (n,) if last is None else (n, dim if last == 'D' else last)
-        if tuple(t.shape) != want or n < 0 or dim < 1:
-            raise MapFormatError(f'{path}: field.{k} has shape {tuple(t.shape)}, expected '
-                                 f'{want}')
-        ok = (torch.float32, torch.float16) if k == 'features' else (torch.float32,)
-        if t.dtype not in ok:
-            raise MapFormatError(f'{path}: field.{k} has dtype {t.dtype}, expected '
-                                 f'{" or ".join(str(d) for d in ok)}')
+    n, dim = _check_field(tensors, path)
     _check_backbone(meta, dim, str(path))
     for k, t in tensors.items():
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):

@@ -192,7 +192,7 @@ def test_initialpose_seeds_the_next_frame_with_a_widened_gate(scripted):
     init_pub.publish(_initialpose(make_pose(np.eye(3), [5.0, 5.0, 0.0]), frame='odom'))
     T_init = make_pose(so3_exp([0.0, 0.0, 0.8]), [2.0, 1.0, 0.0])
     init_pub.publish(_initialpose(T_init))
-    harness.wait_for(lambda: node._initial is not None, 5.0, 'the initial pose')
+    harness.wait_for(lambda: node._priors.initial is not None, 5.0, 'the initial pose')
     stamp = next_stamp()
     harness.send(RGB, CAM, stamp)
     harness.status_for(stamp, 10.0)
@@ -218,7 +218,7 @@ def test_initialpose_needs_base_frame_and_prior_frame_base(scripted):
     _wait_subscribed(harness, '/initialpose')
     init_pub.publish(_initialpose(make_pose(np.eye(3), [1.0, 0.0, 0.0])))
     time.sleep(0.5)
-    assert node._initial is None
+    assert node._priors.initial is None
     # prior_frame: base: the prior topic carries the base, the mount gives the camera
     harness2, loc2, node2 = scripted(base_frame='base_link', prior_frame='base',
                                      base_from_camera=[0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0])

@@ -73,7 +73,6 @@ the log, in ``/diagnostics``, and in the status reason of every frame it affects
 """
 
 import argparse
-from dataclasses import dataclass
 from pathlib import Path
 import sys
 import textwrap
@@ -104,13 +103,14 @@ from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 
 from .convert import (camera_from_info, compressed_to_rgb, error_status, fill_profile,
-                      image_to_rgb, pose_from_msg, result_to_status, stamp_to_ns)
+                      image_to_rgb, result_to_status, stamp_to_ns)
 from .frames import Frames
 from .logs import LogRoute
 from .outputs import diagnostic_array, Outputs
 from .params import (check_choices, CONFIG_PARAMETERS, localizer_config, PARAMETERS, Settings,
                      settings_from, SPECS, StartupError)
-from .transforms import base_pose, fill_unknown, gate_widening, pose_variances, strip_frame
+from .priors import Priors
+from .transforms import base_pose, strip_frame
 from .worker import apply_thread_budget, FrameWorker, Job, LatestSlot
 from ..camera import Camera, camera_mismatch
 from ..geometry import camera_center, invert_pose
@@ -128,15 +128,6 @@ NODE_NAME = 'localizer'
 WARM_UP_TIMEOUT_S = 300.0
 #: A bad-input status about odometry or /tf is sent at most this often per distinct reason.
 BAD_ODOM_REPORT_S = 1.0
-
-
-@dataclass
-class _Prior:
-    stamp_ns: int
-    T_map: np.ndarray                 # pose in the map of the camera, or of the base
-    of_base: bool
-    widen: Optional[Tuple[float, float]] = None   # gate widening (m, deg), initialpose only
-    initial: bool = False             # initialpose: seeds the next frame, restarts tracking
 
 
 def load_localizer(path: str, config: LocalizerConfig) -> Localizer:
@@ -211,8 +202,7 @@ class LocalizerNode(LifecycleNode):
         self._camera_error = ''
         self._mismatch = ''
         self._mismatch_logged: set = set()
-        self._prior: Optional[_Prior] = None
-        self._initial: Optional[_Prior] = None
+        self._priors = Priors()
         self._last_published: Optional[np.ndarray] = None   # T_map_<published frame>
         self._mounts_logged: Dict[str, str] = {}
         self._prior_timeout_ns = int(self._params['prior_timeout_s'] * 1e9)
@@ -364,8 +354,9 @@ class LocalizerNode(LifecycleNode):
                 self.destroy_service(srv)
         self._worker.swap(None)
         self._settings, self._map_record, self._configured = None, None, False
-        self._camera, self._camera_msg_key, self._prior, self._mismatch = None, None, None, ''
-        self._initial, self._last_published, self._frames = None, None, None
+        self._camera, self._camera_msg_key, self._mismatch = None, None, ''
+        self._last_published, self._frames = None, None
+        self._priors.clear()
         self._mounts_logged.clear()
 
     def destroy_node(self) -> None:
@@ -441,7 +432,7 @@ class LocalizerNode(LifecycleNode):
     def _on_relocalize(self, request: Trigger.Request,
                        response: Trigger.Response) -> Trigger.Response:
         """Forget the prior and the tracking state: the next frame runs the sparse stage."""
-        self._prior, self._initial = None, None
+        self._priors.clear()
         self._worker.relocalize()
         response.success = True
         response.message = 'tracking state cleared; the next frame runs the sparse stage'
@@ -506,52 +497,26 @@ class LocalizerNode(LifecycleNode):
                 self._publish_diagnostics()
 
     def _on_prior(self, msg: PoseWithCovarianceStamped) -> None:
-        frame = strip_frame(msg.header.frame_id)
-        of_base = self._settings['prior_frame'] == 'base'
         try:
-            if frame and frame != self._settings['map_frame']:
-                raise ValueError(f"frame_id '{frame}' is not the map frame "
-                                 f"'{self._settings['map_frame']}'")
-            T_map = invert_pose(pose_from_msg(msg))
+            self._priors.set_prior(msg, self._settings)
         except ValueError as e:
-            self._prior = None
             self.get_logger().warning(f'prior pose rejected: {e}')
             self._publish_error(msg.header, LocalizationStatus.BAD_INPUT,
                                 f'prior pose rejected: {e}')
-            return
-        self._prior = _Prior(stamp_to_ns(msg.header.stamp), T_map, of_base)
-
-    def _initialpose_refusal(self, frame: str) -> str:
-        s = self._settings
-        if not s['base_frame']:
-            return ('base_frame is not set (an initial pose is the pose of the robot base; '
-                    'set base_frame and the camera mount)')
-        if frame != s['map_frame']:
-            return (f"its frame_id '{frame}' is not map_frame '{s['map_frame']}' (only poses "
-                    'in the map frame are accepted, as AMCL does)')
-        if self._params['prior_mode'] == 'never':
-            return "prior_mode is 'never'"
-        return ''
 
     def _on_initialpose(self, msg: PoseWithCovarianceStamped) -> None:
         """Take RViz's "2D Pose Estimate" (the robot in map_frame) as AMCL does."""
-        frame = strip_frame(msg.header.frame_id)
         try:
-            why = self._initialpose_refusal(frame)
-            if why:
-                raise ValueError(why)
-            variances = pose_variances(msg.pose.covariance)
-            T_map_base = fill_unknown(invert_pose(pose_from_msg(msg)), variances,
-                                      self._last_published)
+            initial = self._priors.set_initial(msg, self._settings, self._params['prior_mode'],
+                                               self._last_published)
         except ValueError as e:
             self.get_logger().warning(f'initial pose ignored: {e}')
             return
-        self._initial = _Prior(stamp_to_ns(msg.header.stamp), T_map_base, True,
-                               gate_widening(variances), initial=True)
-        x, y, _ = T_map_base[:3, 3]
+        x, y, _ = initial.T_map[:3, 3]
         self.get_logger().info(
-            f'initial pose x={x:.2f} y={y:.2f} in {frame}: the next frame starts from it and '
-            'tracking restarts; prior gate +{:.2f} m / +{:.1f} deg'.format(*self._initial.widen))
+            f"initial pose x={x:.2f} y={y:.2f} in {self._settings['map_frame']}: the next frame "
+            'starts from it and tracking restarts; prior gate +{:.2f} m / +{:.1f} deg'.format(
+                *initial.widen))
 
     def _on_odometry(self, msg: Odometry) -> None:
         try:
@@ -603,7 +568,7 @@ class LocalizerNode(LifecycleNode):
         if why:
             self._reject(header, LocalizationStatus.WAITING_FOR_TRANSFORM, _join(why, note))
             return
-        prior = self._prior_for(stamp_ns)
+        prior = self._priors.take(stamp_ns, self._params['prior_mode'], self._prior_timeout_ns)
         prior_T_cw = None
         if prior is not None:
             T_map_cam = prior.T_map @ T_base_cam if prior.of_base else prior.T_map
@@ -623,18 +588,6 @@ class LocalizerNode(LifecycleNode):
                                    f'optical centre at [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] '
                                    f"in {self._settings['base_frame']}")
         return T, why
-
-    def _prior_for(self, stamp_ns: int) -> Optional[_Prior]:
-        """Pick a frame's prior: a pending initial pose (taken once), else a recent prior."""
-        if self._params['prior_mode'] == 'never':
-            return None
-        initial, self._initial = self._initial, None
-        if initial is not None:
-            return initial
-        prior = self._prior
-        if prior is None or abs(stamp_ns - prior.stamp_ns) > self._prior_timeout_ns:
-            return None
-        return prior
 
     def _reject(self, header: Header, status: int, reason: str) -> None:
         with self._stats_lock:
