@@ -192,3 +192,18 @@ def test_plots_linear_axes_from_zero_with_threshold_lines(monkeypatch, tmp_path)
     labels = [ax.get_ylabel() for ax in fig.axes]
     assert 'translation error (cm)' in labels          # the colour bar and the error panel
     plots._pyplot().close('all')
+
+
+@pytest.mark.parametrize('case', ['truncated map', 'missing map', 'missing dataset'])
+def test_bad_input_is_one_line_and_status_2(tmp_path, capsys, case):
+    """A corrupt or missing map, or no dataset: one line on stderr and status 2, no traceback."""
+    scene = generate_scene(tmp_path / 'scene', n_train=2, n_test=1, width=32, height=24)
+    bad = tmp_path / 'bad.liteloc'
+    bad.write_bytes(b'\x10\x00\x00\x00\x00\x00\x00\x00{"__metad')
+    args = {'truncated map': [bad, scene], 'missing map': [tmp_path / 'none.liteloc', scene],
+            'missing dataset': [bad, tmp_path / 'no_scene']}[case]
+    rc = evaluate.cli(['--map', str(args[0]), '--dataset', str(args[1])])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    errors = [line for line in err.splitlines() if line.startswith('liteloc-eval: error: ')]
+    assert len(errors) == 1 and 'Traceback' not in err, err

@@ -58,8 +58,9 @@ from .covariance import consistency, pose_error_vector
 from .localizer import Localizer, TIME_KEYS
 from .plots import error_cdf, trajectory_top_view
 from .tracking import Tracker
-from ..datasets import FORMATS, load_dataset, read_image
+from ..datasets import DatasetError, FORMATS, load_dataset, read_image
 from ..geometry import camera_center, pose_error, recall
+from ..mapfile import MapFormatError
 from ..overrides import parse_overrides
 
 logger = logging.getLogger(__name__)
@@ -399,12 +400,15 @@ def cli(argv: Optional[Sequence[str]] = None) -> int:
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    summary = main(args.map, args.dataset, out=args.out, dataset_format=args.format,
-                   split=args.split, dense_iters=args.dense_iters, condense=not args.no_condense,
-                   plots=args.plots, limit=args.limit,
-                   config=config,
-                   tracking=args.tracking,
-                   fps=args.fps)
+    try:
+        summary = main(args.map, args.dataset, out=args.out, dataset_format=args.format,
+                       split=args.split, dense_iters=args.dense_iters,
+                       condense=not args.no_condense, plots=args.plots, limit=args.limit,
+                       config=config, tracking=args.tracking, fps=args.fps)
+    except (DatasetError, MapFormatError, FileNotFoundError) as e:
+        # one line, as liteloc-map and the node say it: a bad input is not a crash
+        print(f'liteloc-eval: error: {e}', file=sys.stderr)
+        return 2
     print(json.dumps(summary, indent=1))
     return 0
 
