@@ -18,7 +18,6 @@ import gc
 import threading
 import time
 
-from liteloc_ros.localization import profiling
 from liteloc_ros.localization.profiling import FrameUse, profile_frame, stage, StageUse
 from liteloc_ros.ros.worker import (apply_thread_budget, available_cores, freeze_heap,
                                     LatestSlot, STALL_FACTOR, StallWatch)
@@ -86,14 +85,23 @@ def test_stall_watch_names_the_stage_that_took_three_times_its_median():
     assert fresh.observe(slow) == ''
 
 
-def test_latest_slot_collects_while_idle_and_keeps_the_newest():
+def test_latest_slot_collects_once_when_idle_and_keeps_the_newest():
+    def full():
+        return gc.get_stats()[2]['collections']           # full collections so far
+
     slot = LatestSlot()
-    count = profiling.gc_totals()[0]
-    assert slot.get(timeout=0.1) is None
-    assert profiling.gc_totals()[0] > count                  # an idle wait collected
+    count = full()
+    assert slot.get(timeout=0.05) is None
+    assert full() == count                                   # not asked to: no collection
+    slot.collect_when_idle = True
+    assert slot.get(timeout=0.05) is None
+    assert full() == count + 1                               # idle: one full collection
+    assert slot.get(timeout=0.05) is None
+    assert full() == count + 1                               # not again until an item came
     slot.put(1)
     assert slot.put(2) and slot.dropped == 1
     assert slot.get(timeout=0.1) == 2
+    assert slot.get(timeout=0.05) is None and full() == count + 2
 
 
 def test_freeze_heap_and_thread_budget():

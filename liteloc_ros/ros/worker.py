@@ -26,7 +26,8 @@ arrives:
   this process may run on (its CPU affinity), not to every core of the machine;
 - :func:`freeze_heap`: after the warm-up, every object alive (torch, numba, OpenCV, rclpy and
   the map) is moved out of the collector's reach, so a full collection scans only what frames
-  allocate; :meth:`LatestSlot.get` collects the young generations while the worker is idle;
+  allocate (a full collection took 150-270 ms before, 14 us after, here); then
+  :meth:`LatestSlot.get` runs one whenever the worker goes idle;
 - :class:`StallWatch`: a frame whose stage takes more than :data:`STALL_FACTOR` times that
   stage's running median is a stall, reported with what the stage did
   (:mod:`liteloc_ros.localization.profiling`).
@@ -69,7 +70,7 @@ STALL_FACTOR = 3.0
 STALL_WINDOW = 50
 #: Frames a stage must have run before it can stall (its median means something).
 STALL_MIN_FRAMES = 5
-#: Young collections (generations 0 and 1) run only while the worker waits this long idle.
+#: The idle collection runs once the worker has waited this long without a frame.
 IDLE_COLLECT_S = 0.02
 
 
@@ -117,13 +118,17 @@ class LatestSlot:
     A thread-safe mailbox of length 1: :meth:`put` replaces what has not been taken yet.
 
     The consumer always gets the newest item; replaced items are counted in :attr:`dropped`.
-    While it waits with nothing to do, :meth:`get` runs the collector's young generations.
+    With :attr:`collect_when_idle` (set once the heap is frozen, when a full collection costs
+    milliseconds), the first :meth:`get` that finds nothing for :data:`IDLE_COLLECT_S` after an
+    item runs a full collection, outside the lock, so that none has to run during a frame.
     """
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
         self._item: Optional[Any] = None
         self._closed = False
+        self._collected = False           # the consumer's: collected since its last item
+        self.collect_when_idle = False
         self.dropped = 0
 
     def put(self, item: Any) -> bool:
@@ -143,15 +148,19 @@ class LatestSlot:
         """
         Take the waiting item, waiting up to ``timeout`` seconds.
 
-        :return: the item, or ``None`` on timeout or when closed.
+        :return: the item, or ``None`` on timeout, when closed, or after an idle collection.
         """
+        collect = self.collect_when_idle and not self._collected
         with self._cond:
             if self._item is None and not self._closed:
-                if not self._cond.wait(min(timeout, IDLE_COLLECT_S)):
-                    gc.collect(1)         # idle: the collection costs no frame anything
-                    self._cond.wait(max(timeout - IDLE_COLLECT_S, 0.0))
+                self._cond.wait(min(timeout, IDLE_COLLECT_S) if collect else timeout)
             item, self._item = self._item, None
-            return item
+        if item is not None:
+            self._collected = False
+        elif collect:
+            self._collected = True
+            gc.collect()              # idle and unlocked: no frame and no put() waits for it
+        return item
 
     def clear(self) -> None:
         """Drop the waiting item (not counted as dropped) and reopen the slot."""
@@ -347,6 +356,7 @@ class FrameWorker:
                 self._log('warning', f'warm-up failed: {type(e).__name__}: {e}')
             self._warmed = camera.size
         frozen, _ = freeze_heap()
+        self.slot.collect_when_idle = True
         w, h = camera.size
         self._log('info', f'warm-up on the worker thread ({w}x{h}) in '
                           f'{time.monotonic() - t0:.2f} s; {frozen} objects frozen out of the '
