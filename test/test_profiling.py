@@ -105,8 +105,8 @@ def test_latest_slot_collects_once_when_idle_and_keeps_the_newest():
 
 
 def test_freeze_heap_and_thread_budget():
-    frozen, seconds = freeze_heap()
-    assert frozen == gc.get_freeze_count() > 0 and seconds >= 0
+    frozen = freeze_heap()
+    assert frozen == gc.get_freeze_count() > 0
     gc.unfreeze()
     assert apply_thread_budget(1) == 1 and torch.get_num_threads() == 1
     assert apply_thread_budget(0) == available_cores() == torch.get_num_threads()

@@ -601,6 +601,24 @@ class Localizer:
         :return: seconds it took
         """
         t0 = time.perf_counter()
+        query, T_cw = self.warm_up_view(camera)
+        with torch.inference_mode():
+            self.refine(query, T_cw, first_radius=0, max_iters=1)
+            self.refine(query, T_cw, first_radius=self.config.dense.coarse.radius or 2,
+                        max_iters=1)
+        return time.perf_counter() - t0
+
+    def warm_up_view(self, camera: Optional[Camera] = None
+                     ) -> Tuple['QueryFeatures', np.ndarray]:
+        """
+        Run the single-shot stages once on a noise image and once on a synthetic view.
+
+        The first half of :meth:`warm_up`, for callers that go on with tracked steps on the
+        same view (``tracking.warm_up``) instead of :meth:`warm_up`'s two refinements.
+
+        :param camera: camera of the images to come (default: :data:`WARM_UP_CAMERA`)
+        :return: ``(query, T_cw)`` of :meth:`synthetic_query`
+        """
         cam = camera or WARM_UP_CAMERA
         image = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3),
                                                   dtype=np.uint8)
@@ -609,10 +627,7 @@ class Localizer:
             self.localize_features(noise)
             query, T_cw = self.synthetic_query(noise)
             self.localize_features(query)
-            self.refine(query, T_cw, first_radius=0, max_iters=1)
-            self.refine(query, T_cw, first_radius=self.config.dense.coarse.radius or 2,
-                        max_iters=1)
-        return time.perf_counter() - t0
+        return query, T_cw
 
     def synthetic_query(self, like: 'QueryFeatures') -> Tuple['QueryFeatures', np.ndarray]:
         """

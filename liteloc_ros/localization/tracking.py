@@ -57,8 +57,7 @@ import cv2
 import numpy as np
 
 from .config import REFERENCE_LONG_SIDE, TrackingConf
-from .localizer import (DenseView, LocalizationResult, Localizer, QueryFeatures,
-                        validate_pose, WARM_UP_CAMERA)
+from .localizer import DenseView, LocalizationResult, Localizer, QueryFeatures, validate_pose
 from ..camera import Camera
 from ..geometry import rotation_angle_deg, so3_exp
 
@@ -302,21 +301,17 @@ class Tracker:
 
 def warm_up(tracker: Tracker, camera: Optional[Camera] = None) -> float:
     """
-    Warm a tracker up on this thread: its localizer, then two tracked steps on a synthetic view.
+    Warm a tracker up on this thread: single shot, then two tracked steps on a synthetic view.
 
     So the first real frame does nothing for the first time: its kernels compiled, this
     thread's pools started, the tracked path's renders, windows and warps run once.
 
     :param tracker: the tracker (its track is reset afterwards)
-    :param camera: camera of the images to come (default: ``WARM_UP_CAMERA``)
+    :param camera: camera of the images to come (default: the localizer's ``WARM_UP_CAMERA``)
     :return: seconds it took
     """
     t0 = time.perf_counter()
-    loc = tracker.localizer
-    loc.warm_up(camera)
-    cam = camera or WARM_UP_CAMERA
-    image = np.zeros((cam.height, cam.width, 3), dtype=np.uint8)
-    query, T_cw = loc.synthetic_query(loc.describe(image, cam))
+    query, T_cw = tracker.localizer.warm_up_view(camera)
     tracker.reset()
     for k in range(3):          # single shot, tracked, tracked with a velocity
         tracker.step_features(query, 0.1 * k, T_cw if k == 0 else None)

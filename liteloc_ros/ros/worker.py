@@ -98,19 +98,18 @@ def apply_thread_budget(threads: int = 0) -> int:
     return budget
 
 
-def freeze_heap() -> Tuple[int, float]:
+def freeze_heap() -> int:
     """
     Collect once, then freeze every object alive now out of the collector's reach.
 
     Called after the warm-up: later full collections scan only what frames allocate, so no
     collection stops the worker for the size of torch's and numba's module state.
 
-    :return: ``(objects frozen, seconds the collection took)``.
+    :return: the number of objects frozen.
     """
-    t0 = time.perf_counter()
     gc.collect()
     gc.freeze()
-    return gc.get_freeze_count(), time.perf_counter() - t0
+    return gc.get_freeze_count()
 
 
 class LatestSlot:
@@ -355,7 +354,7 @@ class FrameWorker:
             except Exception as e:  # noqa: B902 - a failed warm-up must not stop the worker
                 self._log('warning', f'warm-up failed: {type(e).__name__}: {e}')
             self._warmed = camera.size
-        frozen, _ = freeze_heap()
+        frozen = freeze_heap()
         self.slot.collect_when_idle = True
         w, h = camera.size
         self._log('info', f'warm-up on the worker thread ({w}x{h}) in '
