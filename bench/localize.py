@@ -35,6 +35,10 @@ shared machine whose load drifts: compare ratios. Rows (:data:`VARIANTS`):
   JSON, e.g. ``mutual:sparse.mutual=true``), single-shot unless NAME starts with
   ``tracking``, for one-change-at-a-time ablations.
 
+With ``--changes``, every row runs on changed copies of the queries as well
+(``bench/query_changes.py``: turned cameras ``roll:DEG``, appearance changes), each change a
+report of its own under ``changes``, the same localizers serving all of them.
+
 Per variant: accuracy (median errors, recalls at 5 cm / 5 deg and 2 cm / 2 deg), covariance
 coverage (``covariance``: the 95 % ellipsoid, as ``liteloc-eval``), median and
 mean seconds per query (wall) and CPU seconds per query, per-stage median times, mean dense
@@ -58,6 +62,7 @@ import sys
 import time
 
 import baseline_tree
+import query_changes
 from liteloc_ros import localization
 from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
@@ -66,7 +71,7 @@ from liteloc_ros.localization import get_conf, with_overrides
 from liteloc_ros.localization.covariance import covariance_bounds, pose_error_vector
 from liteloc_ros.localization.evaluate import (attempt_records, covariance_report,
                                                frame_stamps, refusal_report)
-from liteloc_ros.localization.localizer import TIME_KEYS
+from liteloc_ros.localization.results import TIME_KEYS
 from liteloc_ros.mapfile import load_map
 import numpy as np
 import torch
@@ -260,6 +265,9 @@ def main() -> None:
     p.add_argument('--no-sift', action='store_true', help='skip the SIFT peer')
     p.add_argument('--sift-map-every', type=int, default=1,
                    help='build the SIFT map from every n-th training frame')
+    p.add_argument('--changes', nargs='+', default=['none'], type=query_changes.check,
+                   metavar='CHANGE', help='query copies to run: none, roll:DEG, dark, bright, '
+                   'gamma, blur, noise, jpeg, occluder (one report each)')
     p.add_argument('--out', type=Path, default=None, help='also write the report here')
     args = p.parse_args()
     if args.threads is not None:
@@ -306,10 +314,27 @@ def main() -> None:
         r.localize(warm, frames[0], 0.0)
         if r.reset is not None:
             r.reset()
-    for fr, (_, stamp) in zip(frames, stamps):
-        image = read_image(fr.image_path)
+    changes = {}
+    for change in args.changes:
         for r in runners:
-            r.run(fr, image, stamp)
+            r.records = []
+            if r.reset is not None:
+                r.reset()
+        for i, (fr, (_, stamp)) in enumerate(zip(frames, stamps)):
+            image, qfr = query_changes.apply(change, read_image(fr.image_path), fr, i)
+            for r in runners:
+                r.run(qfr, image, stamp)
+        changes[change] = _rows(runners, sift)
+    report = _report(args, frames, changes)
+    text = json.dumps(report, indent=1)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    print(text)
+
+
+def _rows(runners, sift) -> dict:
+    """Every row's summary, time ratios and the condensing ablation of one query set."""
     rows = {r.name: r.summary() for r in runners}
     if sift is not None:
         rows['sift'].update(sift)
@@ -331,19 +356,22 @@ def main() -> None:
                 'median_t_change_cm': (None if None in (rows[c]['median_t_cm'],
                                                         rows[u]['median_t_cm'])
                                        else rows[c]['median_t_cm'] - rows[u]['median_t_cm'])}
+    return {'median_s_ratios': ratios, 'condensing': cond, 'rows': rows}
+
+
+def _report(args, frames, changes: dict) -> dict:
+    """The report: the unchanged queries' rows at the top level, every change's below."""
     report = {
         'date': time.strftime('%Y-%m-%d %H:%M'), 'map': str(args.map),
         'dataset': str(args.dataset), 'queries': len(frames),
         'machine': {'platform': platform.platform(), 'torch_threads': torch.get_num_threads(),
                     'cpus': len(os.sched_getaffinity(0)), 'load_avg_end': os.getloadavg()},
-        'interleaved': True, 'median_s_ratios': ratios, 'condensing': cond, 'rows': rows,
+        'interleaved': True, **changes.get('none', {}),
         'liteloc_map_bytes': args.map.stat().st_size,
     }
-    text = json.dumps(report, indent=1)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
-    print(text)
+    if set(changes) != {'none'}:
+        report['changes'] = {k: v for k, v in changes.items() if k != 'none'}
+    return report
 
 
 if __name__ == '__main__':

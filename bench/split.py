@@ -34,6 +34,11 @@ near-sequence frames outside every hole are the *near* queries (``seq-03``), on 
 ``split.json`` records each query's distance and optical-axis angle to its nearest mapping
 camera by centre distance, and the smallest angle among the cameras within ``--cover-cm``.
 
+With ``--min-angle-deg A`` as well (an *angle split*), every remaining mapping frame within
+``--angle-radius-cm`` of a hole centre whose optical axis is within ``A`` of the axis of any
+frame inside that hole is dropped too, so that the mapping cameras still near a far query look
+at least ``A`` away from it.
+
 Linking, not copying, keeps research data out of any tree this writes to.
 
 Example::
@@ -126,6 +131,26 @@ def _write_scene(root: Path, out: Path, groups) -> None:
     (out / 'TrainSplit.txt').write_text('sequence1\n')
 
 
+def _turned_towards(frames, holed, in_hole, centres, radius_m, max_deg) -> np.ndarray:
+    """
+    Mark the ``frames`` that look into a hole from near it.
+
+    A frame is marked when it lies within ``radius_m`` of a hole centre and looks within
+    ``max_deg`` of a frame of ``holed`` inside that same hole (``in_hole`` marks those).
+    """
+    c, z = _centres_axes([f.T_cw for f in frames])
+    ch, zh = _centres_axes([f.T_cw for f in holed])
+    drop = np.zeros(len(frames), dtype=bool)
+    for centre in centres:
+        members = in_hole & (np.linalg.norm(ch - centre, axis=1) < radius_m)
+        if not members.any():
+            continue
+        close = np.linalg.norm(c - centre, axis=1) < radius_m
+        cos = np.clip(z @ zh[members].T, -1.0, 1.0).max(1)
+        drop |= close & (np.degrees(np.arccos(cos)) < max_deg)
+    return drop
+
+
 def holes_main(args) -> dict:
     """Punch holes in the mapping sequence; far queries inside them, near ones outside."""
     root = Path(args.dataset)
@@ -141,7 +166,11 @@ def holes_main(args) -> dict:
         return (np.linalg.norm(c[:, None] - centres[None], axis=-1) < radius).any(1)
 
     in_seq, in_other = inside(seq), inside(other)
-    mapping = [f for f, h in zip(seq, in_seq) if not h]
+    dropped = in_seq.copy()
+    if args.min_angle_deg > 0:
+        dropped |= _turned_towards(seq, seq + other, np.concatenate([in_seq, in_other]),
+                                   centres, args.angle_radius_cm / 100, args.min_angle_deg)
+    mapping = [f for f, h in zip(seq, dropped) if not h]
     near = [f for f, h in zip(other, in_other) if not h]
     map_T = [f.T_cw for f in mapping]
     far = [f for f, h in zip(seq + other, np.concatenate([in_seq, in_other])) if h]
@@ -152,9 +181,11 @@ def holes_main(args) -> dict:
     (Path(args.out) / 'TestSplit.txt').write_text(
         'sequence2\n' if args.queries == 'far' else 'sequence3\n')
     record = {'source': str(root), 'mapping_sequence': args.sequence,
-              'mapping_frames': len(mapping), 'dropped_frames': int(in_seq.sum()),
+              'mapping_frames': len(mapping), 'dropped_frames': int(dropped.sum()),
               'hole_centres': [[round(float(x), 4) for x in c] for c in centres],
               'criteria': {'holes': args.holes, 'hole_radius_cm': args.hole_radius_cm,
+                           'min_angle_deg': args.min_angle_deg,
+                           'angle_radius_cm': args.angle_radius_cm,
                            'hole_spacing_m': args.hole_spacing_m, 'every': args.every,
                            'cover_cm': args.cover_cm, 'far_min_cm': args.far_min_cm},
               'queries': args.queries}
@@ -226,6 +257,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--hole-spacing-m', type=float, default=1.0)
     p.add_argument('--far-min-cm', type=float, default=10.0,
                    help='with --holes: a far query is at least this far from every camera')
+    p.add_argument('--min-angle-deg', type=float, default=0.0,
+                   help='with --holes: also drop mapping frames near a hole that look within '
+                        'this angle of a frame inside it (0: off)')
+    p.add_argument('--angle-radius-cm', type=float, default=100.0,
+                   help='with --min-angle-deg: how far from a hole centre frames are dropped')
     p.add_argument('--near-sequence', default='seq-03',
                    help='with --holes: the other sequence (far frames in holes, near outside)')
     return p

@@ -70,6 +70,14 @@
     condense_k: 1024
     # [runtime] auto (prior used when the sparse stage fails) | always | never.
     prior_mode: auto
+    # [runtime] When no sparse start is confirmed, start the dense stage from the mapping
+    # views that look most like the image (maps made before they stored global descriptors
+    # cannot; the log says so at configure).
+    retrieval: true
+    # [runtime] When an image fails, try it again turned by 90, -90 and 180 degrees about the
+    # optical axis (a camera mounted or held on its side); with a prior or a tracked pose the
+    # image is turned upright by its roll in any case.
+    roll_search: true
     # [runtime] A prior is used only if its stamp is within this many seconds of the image's.
     prior_timeout_s: 1.0
     # [configure] Torch device: cpu | cuda.

@@ -24,7 +24,11 @@ pickle). Tensors:
 - ``detector.<name>``: the state dict of the scene-specific detector;
 - optional, the mapping cameras (maps written before they were stored have none):
   ``views.T_cw`` [V, 4, 4] float64 world-to-camera poses, ``views.K`` [V, 3, 3] float64
-  intrinsics (pixel centres at +0.5), ``views.size`` [V, 2] int64 image sizes (w, h).
+  intrinsics (pixel centres at +0.5), ``views.size`` [V, 2] int64 image sizes (w, h);
+- optional, with the views, their global descriptors for retrieval (maps written before they
+  were stored have none, and the localizer says it cannot retrieve): ``retrieval.centres``
+  [k, D] float32, the VLAD codebook, and ``retrieval.global`` [V, k * D] float16, one unit
+  vector per view (:mod:`liteloc_ros.retrieval`).
 
 The safetensors metadata header (string to string) holds ``format`` = ``'liteloc-map'``,
 ``version`` (an integer, :data:`FORMAT_VERSION`) and ``meta``, a JSON object with at least
@@ -65,6 +69,7 @@ _FIELD_SHAPES = {'means': 3, 'quats': 4, 'log_scales': 3, 'opacity_logits': None
                  'features': 'D'}
 _MAX_HEADER = 100 * 1024 * 1024
 VIEWS_PREFIX = 'views.'
+RETRIEVAL_PREFIX = 'retrieval.'
 #: The mapping cameras' tensors: name -> (shape after V, dtype).
 VIEW_SHAPES = {'T_cw': ((4, 4), torch.float64), 'K': ((3, 3), torch.float64),
                'size': ((2,), torch.int64)}
@@ -86,6 +91,8 @@ class LiteLocMap:
         is required, ``bounds``, ``conventions``, ``training`` and others are optional
     :param views: the mapping cameras, ``{'T_cw': [V, 4, 4], 'K': [V, 3, 3], 'size': [V, 2]}``
         (see :data:`VIEW_SHAPES`); empty when the map has none
+    :param retrieval: the views' global descriptors, ``{'centres': [k, D] float32,
+        'global': [V, k * D] float16}``; empty when the map has none
     """
 
     field: GaussianField
@@ -93,6 +100,7 @@ class LiteLocMap:
     detector_state: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
     meta: Dict[str, Any] = dataclasses.field(default_factory=dict)
     views: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
+    retrieval: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
 
 
 def bounds_record(means: np.ndarray) -> Dict[str, List[float]]:
@@ -137,6 +145,26 @@ def _check_views(views: Dict[str, Tensor], where: str) -> None:
         if tuple(t.shape) != (n,) + shape or t.dtype != dtype:
             raise MapFormatError(f'{where}: views.{k} is {t.dtype} {tuple(t.shape)}, expected '
                                  f'{dtype} {(n,) + shape}')
+
+
+def _check_retrieval(retrieval: Dict[str, Tensor], views: Dict[str, Tensor], dim: int,
+                     where: str) -> None:
+    """Validate a map's ``retrieval``: both tensors or none, with views, k x D and V x k*D."""
+    if not retrieval:
+        return
+    if set(retrieval) != {'centres', 'global'}:
+        raise MapFormatError(f'{where}: retrieval must hold centres and global, got '
+                             f'{sorted(retrieval)}')
+    if not views:
+        raise MapFormatError(f'{where}: retrieval descriptors without the views they describe')
+    c, g = retrieval['centres'], retrieval['global']
+    v = views['T_cw'].shape[0]
+    if c.dtype != torch.float32 or c.dim() != 2 or c.shape[1] != dim or c.shape[0] < 1:
+        raise MapFormatError(f'{where}: retrieval.centres is {c.dtype} {tuple(c.shape)}, '
+                             f'expected float32 [k, {dim}]')
+    if g.dtype != torch.float16 or tuple(g.shape) != (v, c.shape[0] * dim):
+        raise MapFormatError(f'{where}: retrieval.global is {g.dtype} {tuple(g.shape)}, '
+                             f'expected float16 {(v, c.shape[0] * dim)}')
 
 
 def _check_backbone(meta: Dict[str, Any], dim: int, where: str) -> None:
@@ -190,6 +218,9 @@ def save_map(path: Union[str, Path], m: LiteLocMap, half_features: bool = False)
     _check_views(m.views, where)
     for k, v in m.views.items():
         tensors[VIEWS_PREFIX + k] = v.detach().cpu().contiguous()
+    _check_retrieval(m.retrieval, m.views, f.dim, where)
+    for k, v in m.retrieval.items():
+        tensors[RETRIEVAL_PREFIX + k] = v.detach().cpu().contiguous()
     metadata = {'format': FORMAT_NAME, 'version': str(FORMAT_VERSION), 'meta': meta_json}
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
@@ -318,7 +349,8 @@ def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -
         raise MapFormatError(f'{path}: landmark ids outside [0, {n}) (min {int(ids.min())}, '
                              f'max {int(ids.max())})')
     unknown = [k for k in tensors if k not in {f'field.{f}' for f in _FIELD_SHAPES}
-               and k != 'landmark_ids' and not k.startswith((DETECTOR_PREFIX, VIEWS_PREFIX))]
+               and k != 'landmark_ids'
+               and not k.startswith((DETECTOR_PREFIX, VIEWS_PREFIX, RETRIEVAL_PREFIX))]
     if unknown:
         logger.warning('%s: ignoring unknown tensors %s', path, unknown)
     field = GaussianField(**{k: tensors[f'field.{k}'].float() for k in _FIELD_SHAPES})
@@ -329,4 +361,7 @@ def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -
                              f'tensors hold {n}')
     views = {k[len(VIEWS_PREFIX):]: v for k, v in tensors.items() if k.startswith(VIEWS_PREFIX)}
     _check_views(views, str(path))
-    return LiteLocMap(field.to(device=device), ids.to(device), det, meta, views)
+    retrieval = {k[len(RETRIEVAL_PREFIX):]: v for k, v in tensors.items()
+                 if k.startswith(RETRIEVAL_PREFIX)}
+    _check_retrieval(retrieval, views, dim, str(path))
+    return LiteLocMap(field.to(device=device), ids.to(device), det, meta, views, retrieval)

@@ -22,7 +22,7 @@ import threading
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import invert_pose, quat_to_rotmat
-from liteloc_ros.localization.localizer import LocalizationResult
+from liteloc_ros.localization.results import LocalizationResult
 from liteloc_ros.ros import bag as bagtool
 from liteloc_ros.ros.convert import compressed_to_rgb
 from liteloc_ros.ros.node import LocalizerNode

@@ -22,8 +22,8 @@ from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import make_pose
 from liteloc_ros.localization import evaluate, plots
-from liteloc_ros.localization.localizer import (DenseAttempt, LocalizationResult,
-                                                TIME_KEYS)
+from liteloc_ros.localization.results import (DenseAttempt, LocalizationResult,
+                                              TIME_KEYS)
 import numpy as np
 import pytest
 

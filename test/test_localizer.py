@@ -27,10 +27,12 @@ from liteloc_ros.gaussians.render_types import RenderOutput
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
 from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, Localizer,
                                       LocalizerConfig, PriorConf, Tracker, with_overrides)
-from liteloc_ros.localization.localizer import (_Trial, lifting_depth, QueryFeatures,
-                                                TIME_KEYS, validate_pose)
+from liteloc_ros.localization.dense import Trial
+from liteloc_ros.localization.dense_view import lifting_depth
 from liteloc_ros.localization.pnp import PnPResult
+from liteloc_ros.localization.results import QueryFeatures, TIME_KEYS, validate_pose
 from liteloc_ros.localization.tracking import warm_up as warm_up_tracker
+from liteloc_ros.localization.upright import rz, turn_image
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.networks.detector import SceneDetector
 from liteloc_ros.networks.features import DescriptorExtractor
@@ -163,8 +165,8 @@ def test_prior_always_without_agreement_fails(random_map, first_radius):
     assert res.dense_iterations == 1
     # unless asked to: the same render once more, all-vs-all (no second render)
     if first_radius:
-        renders, render_view = [], loc._render_view
-        loc._render_view = lambda T, grid: renders.append(T) or render_view(T, grid)
+        renders, render_view = [], loc.dense.render_view
+        loc.dense.render_view = lambda T, grid: renders.append(T) or render_view(T, grid)
         res = loc.refine(q, np.eye(4), first_radius=first_radius, retry_all=True)
         assert not res.success and res.dense_iterations == 2 and len(renders) == 1
     with pytest.raises(ValueError):
@@ -185,7 +187,7 @@ def _scripted_refine(random_map, monkeypatch):
     rng = np.random.default_rng(3)
     X = rng.uniform([-1, -1, 2], [1, 1, 4], (200, 3))
     renders, matched, steps = [], [], iter([0.05, 1e-4, 1e-4, 1e-4])
-    render_view = loc._render_view
+    render_view = loc.dense.render_view
 
     def counting_render(T_cw, grid):
         renders.append(T_cw)
@@ -197,10 +199,10 @@ def _scripted_refine(random_map, monkeypatch):
         T = view.T_cw @ make_pose(np.eye(3), [-next(steps), 0.0, 0.0])
         q_uv, _ = cam_w.project(X @ T[:3, :3].T + T[:3, 3])
         res = PnPResult(True, T, np.ones(len(X), bool), len(X))
-        return _Trial('', res, q_uv, X, np.arange(len(X)), None)
+        return Trial('', res, q_uv, X, np.arange(len(X)), None)
 
-    monkeypatch.setattr(loc, '_render_view', counting_render)
-    monkeypatch.setattr(loc, '_match_and_solve', scripted)
+    monkeypatch.setattr(loc.dense, 'render_view', counting_render)
+    monkeypatch.setattr(loc.dense, 'match_and_solve', scripted)
     return loc, QueryFeatures(CAM, torch.zeros(64, 60, 80), 0.0), renders, matched
 
 
@@ -389,8 +391,10 @@ def test_unconfirmed_sparse_pose_stands_only_when_supported(synthetic_map):
     image = read_image(fr.image_path)
 
     def run(**kw):
-        cfg = with_overrides(LocalizerConfig(), {k.replace('__', '.'): v for k, v in kw.items()})
-        return Localizer(path, cfg).localize(image, fr.camera)
+        over = {'retrieval.enabled': False, 'roll.hypotheses': ()}
+        over.update({k.replace('__', '.'): v for k, v in kw.items()})
+        loc = Localizer(path, with_overrides(LocalizerConfig(), over))
+        return loc.localize(image, fr.camera)
     # no dense stage: the sparse pose stands when its covariance pins it down
     res = run(dense__iters=0)
     assert res.success and res.source == 'sparse', res.reason
@@ -411,32 +415,88 @@ def test_unconfirmed_sparse_pose_stands_only_when_supported(synthetic_map):
 
 
 @pytest.mark.slow
+def test_retrieved_view_start_localizes_when_every_sparse_start_fails(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    image = read_image(fr.image_path)
+    # a dense step gate no sparse start passes; a view start has its own first-step gate
+    cfg = with_overrides(LocalizerConfig(), {'dense.max_step_m': 1e-9, 'dense.require': True,
+                                             'roll.hypotheses': ()})
+    loc = Localizer(path, cfg)
+    assert loc.views.can_retrieve
+    res = loc.localize(image, fr.camera)
+    assert res.success, res.reason
+    kinds = [a.source for a in res.attempts]
+    assert kinds[-1] == 'view' and res.attempts[-1].kept
+    assert not any(a.kept for a in res.attempts[:-1]) and 'sparse' in kinds
+    assert res.times['retrieval'] > 0
+    assert pose_error(res.T_cw, fr.T_cw)[0] < 5 * MAX_T_CM
+    # without retrieval the same query fails, and says which starts it tried
+    loc.config = with_overrides(cfg, {'retrieval.enabled': False})
+    res = loc.localize(image, fr.camera)
+    assert not res.success and 'did not confirm' in res.reason
+
+
+def _median_residual_px(res):
+    """Median reprojection residual of a result's inliers at its pose (working pixels)."""
+    X = res.inliers_xyz @ res.T_cw[:3, :3].T + res.T_cw[:3, 3]
+    uv = X @ res.working_camera.K.T
+    return float(np.median(np.linalg.norm(uv[:, :2] / uv[:, 2:] - res.inliers_uv, axis=1)))
+
+
+@pytest.mark.slow
+def test_rolled_camera_localizes_by_its_prior_s_roll_or_a_roll_hypothesis(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    image = read_image(fr.image_path)
+    loc = Localizer(path)
+    upright = loc.localize(image, fr.camera)
+    assert upright.success, upright.reason
+    for roll in (90.0, 180.0):
+        # the image a camera rolled about its optical axis takes, and that camera's pose
+        rolled = turn_image(image, fr.camera, roll)
+        T_true = make_pose(rz(roll), np.zeros(3)) @ fr.T_cw
+        res = loc.localize(rolled, fr.camera)
+        assert res.success, (roll, res.reason)
+        dt, dr = pose_error(res.T_cw, T_true)
+        assert dt < 5 * MAX_T_CM and dr < 5 * MAX_R_DEG, (roll, dt, dr)
+        # a prior near the rolled pose uprights the image at once: no hypotheses needed
+        loc.config = with_overrides(LocalizerConfig(), {'roll.hypotheses': ()})
+        res = loc.localize(rolled, fr.camera, prior_T_cw=T_true)
+        assert res.success and pose_error(res.T_cw, T_true)[0] < 5 * MAX_T_CM, res.reason
+        # the inliers are pixels of the image given (residuals of a few px, as upright),
+        # not of the turned one (tens of px off at the image's rim)
+        assert _median_residual_px(res) < 2 * _median_residual_px(upright) + 1.0
+        loc.config = LocalizerConfig()
+
+
+@pytest.mark.slow
 def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
     path, scene = synthetic_map
     fr = load_dataset(scene).split('test')[0]
     cfg = with_overrides(LocalizerConfig(), {
         'sparse.hypotheses': 3, 'sparse.candidates': 3, 'sparse.min_inliers': 6,
-        'sparse.min_inlier_ratio': 0.0})
+        'sparse.min_inlier_ratio': 0.0, 'retrieval.enabled': False})
     loc = Localizer(path, cfg)
     query = loc.describe(read_image(fr.image_path), fr.camera)
     px = max(query.camera.width, query.camera.height) / 640.0
-    hyps = list(loc._sparse(query.desc, query.camera, px, {k: 0.0 for k in TIME_KEYS})[0])
+    hyps = list(loc.sparse.run(query.desc, query.camera, px, {k: 0.0 for k in TIME_KEYS})[0])
     assert 2 <= len(hyps) <= 3
     seen = [set(map(tuple, np.hstack([h.estimate.inliers_2d, h.estimate.inliers_3d]).tolist()))
             for h in hyps]
     # each PnP ran on the matches its predecessors did not explain
     assert all(not (a & b) for i, a in enumerate(seen) for b in seen[i + 1:])
     # the next hypothesis is only computed when the dense stage rejects one
-    calls, pnp = [], loc._sparse_pnp
-    loc._sparse_pnp = lambda *a: calls.append(1) or pnp(*a)
+    calls, pnp = [], loc.sparse.hypothesis
+    loc.sparse.hypothesis = lambda *a: calls.append(1) or pnp(*a)
     assert loc.localize_features(query).source == 'dense' and len(calls) == 1
-    starts, real = [], loc._dense
+    starts, real = [], loc.dense.run
 
     def first_fails(desc, cam, T_start, *a, **kw):
         starts.append(T_start)
         out = real(desc, cam, T_start, *a, **kw)
         return out._replace(best=None, reason='forced') if len(starts) == 1 else out
-    loc._dense = first_fails
+    loc.dense.run = first_fails
     res = loc.localize_features(query)
     assert len(starts) >= 2 and not np.allclose(starts[0], starts[1])
     assert (res.success and res.source == 'dense') or 'did not confirm' in res.reason
@@ -448,8 +508,8 @@ def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
     assert np.allclose(first.covariance, hyps[0].covariance)
     assert first.sparse_inliers == hyps[0].estimate.num_inliers
     assert res.attempts[-1].kept == res.success
-    loc._dense = lambda desc, cam, T_start, *a, **kw: real(desc, cam, T_start, *a, **kw)._replace(
-        best=None, reason='forced')
+    loc.dense.run = lambda desc, cam, T_start, *a, **kw: real(
+        desc, cam, T_start, *a, **kw)._replace(best=None, reason='forced')
     loc.config = with_overrides(cfg, {'dense.require': True})
     res = loc.localize_features(query)
     assert not res.success and f'did not confirm {len(hyps)} sparse poses (forced)' in res.reason
@@ -469,8 +529,8 @@ def test_final_iteration_renders_finer_and_runs_once_more(synthetic_map, monkeyp
     base = Localizer(path, LocalizerConfig()).localize(image, fr.camera)
     loc = Localizer(path, get_conf('fine'))
     assert loc.config.dense.final_downsample == 2 and base.dense_iterations >= 1
-    sizes, real = [], loc._render_view
-    monkeypatch.setattr(loc, '_render_view', lambda T, grid: sizes.append(
+    sizes, real = [], loc.dense.render_view
+    monkeypatch.setattr(loc.dense, 'render_view', lambda T, grid: sizes.append(
         grid.cam_render.size) or real(T, grid))
     res = loc.localize(image, fr.camera)
     assert res.success and res.dense_iterations == base.dense_iterations + 1

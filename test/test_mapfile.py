@@ -90,6 +90,32 @@ def test_mapping_cameras_round_trip_and_old_maps_have_none(tmp_path):
         load_map(tmp_path / 'odd.liteloc')
 
 
+def test_retrieval_descriptors_round_trip_and_old_maps_have_none(tmp_path):
+    m = make_map()
+    T = np.stack([np.eye(4), np.eye(4)])
+    m.views = views_of(T, [K, K], [(40, 30), (40, 30)])
+    assert load_map(save_map(tmp_path / 'old.liteloc', m)).retrieval == {}
+    g = torch.Generator().manual_seed(3)
+    m.retrieval = {'centres': torch.randn(4, 16, generator=g),
+                   'global': torch.randn(2, 64, generator=g).half()}
+    r = load_map(save_map(tmp_path / 'new.liteloc', m))
+    for k in ('centres', 'global'):
+        assert torch.equal(r.retrieval[k], m.retrieval[k])
+    # the descriptors must match the views and the field's dimension
+    for bad, match in (({'centres': m.retrieval['centres']}, 'centres and global'),
+                       ({'centres': torch.randn(4, 8), 'global': m.retrieval['global']},
+                        'retrieval.centres'),
+                       ({'centres': m.retrieval['centres'],
+                         'global': torch.randn(3, 64).half()}, 'retrieval.global')):
+        m.retrieval = bad
+        with pytest.raises(MapFormatError, match=match):
+            save_map(tmp_path / 'bad.liteloc', m)
+    m.views, m.retrieval = {}, {'centres': torch.randn(4, 16),
+                                'global': torch.randn(2, 64).half()}
+    with pytest.raises(MapFormatError, match='without the views'):
+        save_map(tmp_path / 'bad.liteloc', m)
+
+
 def test_saved_map_gets_umask_permissions(tmp_path):
     umask = os.umask(0o022)
     try:

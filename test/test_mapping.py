@@ -58,7 +58,8 @@ def test_map_file_loads_with_meta(mapped):
     assert m.meta['backbone'] == {'name': 'xfeat', 'dim': 64, 'stride': 8, 'long_side': 160}
     tr = m.meta['training']
     assert tr['steps'] == conf.train.steps and tr['num_gaussians'] == m.field.num
-    assert set(tr['phase_s']) == {'descriptors', 'init', 'train', 'landmarks', 'detector'}
+    assert set(tr['phase_s']) == {'descriptors', 'init', 'train', 'landmarks', 'detector',
+                                  'global_descriptors'}
     assert np.isfinite(tr['final_loss'])
     assert m.meta['detector']['stride'] == 4.0
     # the mapping cameras travel with the map, in the dataset's order

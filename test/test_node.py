@@ -87,7 +87,8 @@ def test_config_table_maps_node_parameters_onto_the_config():
     """Every row of the table names a node parameter and a config field; defaults agree."""
     defaults = {spec.name: spec.default for spec in PARAMETERS}
     assert {row.param for row in CONFIG_PARAMETERS} == \
-        {'dense_iterations', 'condense_k', 'prior_mode', 'device', 'tracking_max_gap_s'}
+        {'dense_iterations', 'condense_k', 'prior_mode', 'device', 'tracking_max_gap_s',
+         'retrieval', 'roll_search'}
     for row in CONFIG_PARAMETERS:
         assert row.param in defaults
         get_field(LocalizerConfig(), row.path)        # raises on an unknown path
@@ -100,6 +101,11 @@ def test_config_table_maps_node_parameters_onto_the_config():
     assert off.dense.condense.enabled is False and off.dense.condense.k == 64
     with pytest.raises(ValueError, match='dense.condense.k'):
         localizer_config(dict(defaults, condense_k=2))
+    # the fallbacks of far and turned views can be switched off, and on again
+    bare = localizer_config(dict(defaults, retrieval=False, roll_search=False))
+    assert not bare.retrieval.enabled and bare.roll.hypotheses == ()
+    again = localizer_config(defaults, base=bare)
+    assert again == LocalizerConfig()
 
 
 def test_config_table_is_documented():

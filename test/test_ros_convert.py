@@ -19,7 +19,7 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
-from liteloc_ros.localization.localizer import LocalizationResult
+from liteloc_ros.localization.results import LocalizationResult
 from liteloc_ros.ros.convert import (camera_from_info, camera_to_info, compressed_to_rgb,
                                      error_status, image_to_rgb, make_header, ns_to_stamp,
                                      point_cloud, pose_from_msg, pose_stamped, pose_to_msg,

@@ -74,7 +74,7 @@ class FakeLocalizer(Localizer):
     """A Localizer without a map: refine and single-shot return scripted results."""
 
     def __init__(self, config=None):           # noqa: D107 - no map, no networks
-        self.config = config or LocalizerConfig()
+        self._config = config or LocalizerConfig()   # no stages to hand it to
         self.stride = 8
         self.calls = []
         self.truth = _pose()
@@ -82,8 +82,11 @@ class FakeLocalizer(Localizer):
         self.refine_ok = True
         self.single_ok = True
 
-    def describe(self, image_rgb, camera):
-        return QueryFeatures(camera, torch.zeros(1), 0.01)
+    def describe(self, image_rgb, camera, turn_deg=0.0):
+        return QueryFeatures(camera, torch.zeros(1), 0.01, turn_deg)
+
+    def upright_turn(self, T_cw):
+        return 0.0                              # no mapping views: no up
 
     def _result(self, T, source):
         return LocalizationResult(True, '', T, np.eye(6), source, dense_inliers=500,

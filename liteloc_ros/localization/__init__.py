@@ -23,13 +23,14 @@ stages (sparse matching, dense matching, condensing, PnP, covariance) are module
 """
 
 from .config import (CoarseConf, CondenseConf, confs, DenseConf, FineConf, get_conf,
-                     LocalizerConfig, PnPConf, PriorConf, SparseConf, TrackingConf,
-                     with_overrides)
-from .localizer import (DenseAttempt, DenseView, LocalizationResult, Localizer,
-                        QueryFeatures)
+                     LocalizerConfig, PnPConf, PriorConf, RetrievalConf, RollConf, SparseConf,
+                     TrackingConf, with_overrides)
+from .dense_view import DenseView
+from .localizer import Localizer
+from .results import DenseAttempt, LocalizationResult, QueryFeatures
 from .tracking import Tracker
 
 __all__ = ['CoarseConf', 'CondenseConf', 'confs', 'DenseAttempt', 'DenseConf', 'DenseView',
            'FineConf', 'get_conf', 'LocalizationResult', 'Localizer', 'LocalizerConfig',
-           'PnPConf', 'PriorConf', 'QueryFeatures', 'SparseConf', 'Tracker', 'TrackingConf',
-           'with_overrides']
+           'PnPConf', 'PriorConf', 'QueryFeatures', 'RetrievalConf', 'RollConf', 'SparseConf',
+           'Tracker', 'TrackingConf', 'with_overrides']

@@ -447,6 +447,80 @@ class TrackingConf:
 
 
 @dataclass(frozen=True)
+class RetrievalConf:
+    """
+    Starts from the mapping views, when the sparse stage's hypotheses (or the prior) fail.
+
+    The map's mapping views nearest the query by global descriptor
+    (:mod:`liteloc_ros.retrieval`) give two more kinds of start: a sparse stage on only the
+    landmarks inside their frusta (far fewer wrong matches than against the whole map), then
+    the dense stage from each view's own pose, all-vs-all, which matches globally in the
+    image and so can turn from a view 20-50 deg away. A map without global descriptors
+    skips both.
+
+    :param enabled: try them at all
+    :param top_k: mapping views retrieved
+    :param covisible: the sparse stage on the landmarks those views see
+    :param view_starts: the dense stage from each retrieved view's pose
+    :param first_step_m: largest camera-centre move of the first dense iteration from a view
+        start (metres; the later ones keep ``dense.max_step_m``)
+    :param first_step_deg: largest rotation of that first iteration (degrees; the later ones
+        keep ``dense.max_step_deg``)
+    :param max_depth_m: a landmark farther than this from a view's camera is not counted as
+        seen by it
+    """
+
+    _PATH: ClassVar[str] = 'retrieval'
+
+    enabled: bool = True
+    top_k: int = 3
+    covisible: bool = True
+    view_starts: bool = True
+    first_step_m: float = 1.0
+    first_step_deg: float = 60.0
+    max_depth_m: float = 10.0
+
+    def __post_init__(self) -> None:
+        _check_ints(self, {'top_k': 1})
+        _check_positive(self, ('first_step_m', 'first_step_deg', 'max_depth_m'))
+
+
+@dataclass(frozen=True)
+class RollConf:
+    """
+    Turned cameras: the query rectified upright before it is described.
+
+    The descriptors (and the field distilled from them) are not invariant to a rotation about
+    the optical axis. Upright is the mapping views' mean up. With a prior pose (or a tracked
+    one) the query is turned by that pose's roll against it; without one, or when that
+    fails, the roll hypotheses are tried in turn until one localizes. A map without its
+    mapping views has no up: only the hypotheses are tried.
+
+    :param use_prior: turn the query by its prior's roll when it exceeds ``min_deg``
+    :param min_deg: a smaller roll is left alone (the descriptors tolerate it)
+    :param hypotheses: image rotations (degrees, counter-clockwise) tried, in order, after an
+        upright query fails; empty: none
+    """
+
+    _PATH: ClassVar[str] = 'roll'
+
+    use_prior: bool = True
+    min_deg: float = 10.0
+    hypotheses: tuple = (90.0, -90.0, 180.0)
+
+    def __post_init__(self) -> None:
+        _check_non_negative(self, ('min_deg',))
+        try:
+            angles = tuple(float(a) for a in self.hypotheses)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f'{self._PATH}.hypotheses must be a list of degrees, got '
+                             f'{self.hypotheses!r}') from e
+        if not all(np.isfinite(angles)):
+            raise ValueError(f'{self._PATH}.hypotheses must be finite, got {angles}')
+        object.__setattr__(self, 'hypotheses', angles)
+
+
+@dataclass(frozen=True)
 class LocalizerConfig:
     """
     Options of :class:`liteloc_ros.localization.localizer.Localizer`; validated on construction.
@@ -455,11 +529,13 @@ class LocalizerConfig:
     :param descriptor_weights: weights file of the descriptor network (needed for SuperPoint)
     :param render_backend: renderer backend (:func:`liteloc_ros.gaussians.rendering.render`)
     :param precision: of the descriptor network and of the sparse matching product:
-        ``'auto'`` (bfloat16 where the CPU has it in hardware, :func:`liteloc_ros.cpu.use_bf16`,
-        else float32), ``'fp32'`` or ``'bf16'``
+        ``'fp32'`` (the default: bfloat16 loses far views), ``'auto'`` (bfloat16 where the
+        CPU has it in hardware, :func:`liteloc_ros.cpu.use_bf16`, else float32) or ``'bf16'``
     :param sparse: sparse stage
     :param dense: dense refinement
     :param prior: use of a prior pose
+    :param retrieval: starts from the mapping views nearest the query
+    :param roll: turned cameras
     :param pnp: PnP-RANSAC of both stages
     :param tracking: frame-to-frame tracking (used by
         :class:`liteloc_ros.localization.tracking.Tracker`, not by :meth:`Localizer.localize`)
@@ -474,10 +550,12 @@ class LocalizerConfig:
     device: str = 'cpu'
     descriptor_weights: Optional[str] = None
     render_backend: str = 'auto'
-    precision: str = 'auto'
+    precision: str = 'fp32'
     sparse: SparseConf = field(default_factory=SparseConf)
     dense: DenseConf = field(default_factory=DenseConf)
     prior: PriorConf = field(default_factory=PriorConf)
+    retrieval: RetrievalConf = field(default_factory=RetrievalConf)
+    roll: RollConf = field(default_factory=RollConf)
     pnp: PnPConf = field(default_factory=PnPConf)
     tracking: TrackingConf = field(default_factory=TrackingConf)
     pose_min_sigma_px: float = 0.3
@@ -485,7 +563,8 @@ class LocalizerConfig:
 
     def __post_init__(self) -> None:
         _check_types(self, {'sparse': SparseConf, 'dense': DenseConf, 'prior': PriorConf,
-                            'pnp': PnPConf, 'tracking': TrackingConf})
+                            'retrieval': RetrievalConf, 'roll': RollConf, 'pnp': PnPConf,
+                            'tracking': TrackingConf})
         _check_positive(self, ('pose_min_sigma_px',))
         if self.precision not in PRECISIONS:
             raise ValueError(f'precision must be one of {PRECISIONS}, got {self.precision!r}')

@@ -55,8 +55,9 @@ from tqdm import tqdm
 
 from .config import confs, get_conf, LocalizerConfig, with_overrides
 from .covariance import consistency, pose_error_vector
-from .localizer import Localizer, TIME_KEYS
+from .localizer import Localizer
 from .plots import error_cdf, trajectory_top_view
+from .results import TIME_KEYS
 from .tracking import Tracker
 from ..datasets import DatasetError, FORMATS, load_dataset, read_image
 from ..geometry import camera_center, pose_error, recall

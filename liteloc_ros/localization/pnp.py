@@ -207,3 +207,25 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera, *,
     inliers = np.zeros(n, dtype=bool)
     inliers[idx[inl_sub]] = True
     return PnPResult(True, T_cw, inliers, count, '')
+
+
+def estimate_pose_ratio(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
+                        threshold_px: float, min_inliers: int, min_ratio: float,
+                        max_iters: int = 10000, min_iters: int = 50,
+                        backend: str = 'auto') -> PnPResult:
+    """
+    :func:`estimate_pose` that also fails below ``min_ratio`` inliers per correspondence.
+
+    Both localization stages gate their PnP this way: a pose that explains only a small share
+    of its matches is more often wrong than imprecise.
+
+    :return: the result; ``success`` false with a ``reason`` below the ratio
+    """
+    res = estimate_pose(points2d, points3d, camera, threshold_px=threshold_px,
+                        max_iters=max_iters, min_iters=min_iters, min_inliers=min_inliers,
+                        backend=backend)
+    if res.success and res.num_inliers < min_ratio * len(points2d):
+        res.success = False
+        res.reason = (f'{res.num_inliers} inliers of {len(points2d)} matches, below the ratio '
+                      f'{min_ratio}')
+    return res

@@ -181,3 +181,19 @@ def stage(name: str) -> Iterator[None]:
     finally:
         use = _use_between(start, _snapshot())
         frame.stages.setdefault(name, StageUse()).add(use)
+
+
+class Timer:
+    """Add the wall time of a ``with`` block to ``times[key]`` (and count it as that stage)."""
+
+    def __init__(self, times: Dict[str, float], key: str):
+        self.times, self.key = times, key
+        self._stage = stage(key)
+
+    def __enter__(self) -> None:
+        self._stage.__enter__()
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc) -> None:
+        self.times[self.key] += time.perf_counter() - self.t0
+        self._stage.__exit__(*exc)

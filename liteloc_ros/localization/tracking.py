@@ -57,7 +57,9 @@ import cv2
 import numpy as np
 
 from .config import REFERENCE_LONG_SIDE, TrackingConf
-from .localizer import DenseView, LocalizationResult, Localizer, QueryFeatures, validate_pose
+from .dense_view import DenseView
+from .localizer import Localizer
+from .results import LocalizationResult, QueryFeatures, validate_pose
 from ..camera import Camera
 from ..geometry import rotation_angle_deg, so3_exp
 
@@ -142,6 +144,7 @@ class Tracker:
         self._history: List[Tuple[float, np.ndarray]] = []      # (stamp, T_cw), oldest first
         self._depth_m = 0.0
         self._view: Optional[DenseView] = None
+        self._turn = 0.0                # turn (degrees) of the frames the track describes
 
     @property
     def tracking(self) -> bool:
@@ -178,7 +181,9 @@ class Tracker:
             raise ValueError(f'stamp_s must be finite, got {stamp_s!r}')
         if prior_T_cw is not None:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
-        query = self.localizer.describe(image_rgb, camera)
+        last = prior_T_cw if prior_T_cw is not None else \
+            (self._history[-1][1] if self._history else None)
+        query = self.localizer.describe(image_rgb, camera, self._next_turn(last))
         return self.step_features(query, stamp_s, prior_T_cw, start_time=t0)
 
     def step_features(self, query: QueryFeatures, stamp_s: float,
@@ -200,7 +205,8 @@ class Tracker:
             T_pred, radius = self._predict(stamp_s, prior_T_cw, query.camera)
             tracked = self.localizer.refine(
                 query, T_pred, first_radius=radius, max_iters=self.conf.dense_iters or None,
-                first_view=self._view if self.conf.reuse_render else None,
+                first_view=self._view if self.conf.reuse_render and
+                query.turn_deg == self._turn else None,
                 max_offset=(self.conf.max_jump_m, self.conf.max_jump_deg),
                 stop_shift_px=self.conf.stop_shift_px, warp_px=self.conf.warp_px,
                 retry_all=self.conf.retry_all)
@@ -209,7 +215,7 @@ class Tracker:
                 tracked.mode = 'tracking'
                 tracked.times['descriptors'] = query.seconds
                 tracked.times['total'] = time.perf_counter() - t0
-                self._remember(stamp_s, tracked)
+                self._remember(stamp_s, tracked, query.turn_deg)
                 return tracked
             logger.debug('tracking lost at %.3f s: %s', stamp_s, reason)
         result = self.localizer.localize_features(query, prior_T_cw, start_time=t0,
@@ -222,7 +228,7 @@ class Tracker:
         result.mode = 'single_shot'
         result.fallback_reason = reason
         if result.success:
-            self._remember(stamp_s, result)
+            self._remember(stamp_s, result, query.turn_deg)
         else:
             self.reset()
         return result
@@ -287,12 +293,25 @@ class Tracker:
                     f'prediction, beyond tracking.max_jump_m / max_jump_deg')
         return ''
 
-    def _remember(self, stamp_s: float, res: LocalizationResult) -> None:
+    def _next_turn(self, last: Optional[np.ndarray]) -> float:
+        """
+        Return the turn (degrees) to describe the next frame with.
+
+        The upright turn of ``last``, but the track's turn while within ``roll.min_deg`` of it,
+        so that a render the track reuses stays comparable.
+        """
+        turn = self.localizer.upright_turn(last)
+        gap = abs((turn - self._turn + 180.0) % 360.0 - 180.0)
+        return self._turn if self._history and gap < self.localizer.config.roll.min_deg \
+            else turn
+
+    def _remember(self, stamp_s: float, res: LocalizationResult, turn_deg: float) -> None:
         """Keep a good pose (the last two: the velocity of the motion model)."""
         if self._history and stamp_s <= self._history[-1][0]:
             self._history.clear()               # time went backwards: start a new track
         self._history.append((float(stamp_s), np.array(res.T_cw, dtype=np.float64)))
         del self._history[:-2]
+        self._turn = turn_deg
         if res.scene_depth_m > 0:
             self._depth_m = res.scene_depth_m
         self._view = res.view

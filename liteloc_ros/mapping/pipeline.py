@@ -60,8 +60,10 @@ from typing import Any, Dict, List, Mapping, Optional, Union
 
 import torch
 
-from . import descriptors, init_points, landmarks, sfm, train, train_detector, transform
+from . import (descriptors, global_descriptors, init_points, landmarks, sfm, train,
+               train_detector, transform)
 from .descriptors import DescriptorConf
+from .global_descriptors import GlobalDescriptorConf
 from .init_points import InitConf
 from .landmarks import LandmarkConf
 from .train import TrainConf
@@ -95,6 +97,7 @@ class MapConf:
     :param train: stage 3.
     :param landmarks: stage 4.
     :param detector: stage 5.
+    :param global_descriptors: stage 6 (the mapping views' retrieval vectors).
     :param half_features: store the features as float16 in the map file.
     """
 
@@ -104,6 +107,8 @@ class MapConf:
     train: TrainConf = dataclasses.field(default_factory=TrainConf)
     landmarks: LandmarkConf = dataclasses.field(default_factory=LandmarkConf)
     detector: DetectorConf = dataclasses.field(default_factory=DetectorConf)
+    global_descriptors: GlobalDescriptorConf = dataclasses.field(
+        default_factory=GlobalDescriptorConf)
     half_features: bool = True
 
 
@@ -226,6 +231,9 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
     det_path = train_detector.main(conf.detector, ds, desc_dir, field_path, lm_path, work,
                                    overwrite)
     times['detector'] = time.perf_counter() - t
+    t = time.perf_counter()
+    gd_path = global_descriptors.main(conf.global_descriptors, ds, desc_dir, work, overwrite)
+    times['global_descriptors'] = time.perf_counter() - t
 
     field = load_field(field_path)
     cache = descriptors.DescriptorCache(desc_dir)
@@ -251,7 +259,8 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
     views = mapfile.views_of([f.T_cw for f in train_frames], [f.camera.K for f in train_frames],
                              [f.camera.size for f in train_frames])
     m = mapfile.LiteLocMap(field=field, landmark_ids=landmarks.load(lm_path).long(),
-                           detector_state=train_detector.load(det_path), meta=meta, views=views)
+                           detector_state=train_detector.load(det_path), meta=meta, views=views,
+                           retrieval=global_descriptors.load(gd_path))
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(out_path.name + '.tmp')
     mapfile.save_map(tmp, m, half_features=conf.half_features)

@@ -212,7 +212,8 @@ def transform_map(m: mapfile.LiteLocMap, sim: Sim3, source: str = '') -> mapfile
     meta['transforms'] = list(meta.get('transforms', [])) + [entry]
     return mapfile.LiteLocMap(field=field, landmark_ids=m.landmark_ids.clone(),
                               detector_state=dict(m.detector_state), meta=meta,
-                              views=transform_views(m.views, sim))
+                              views=transform_views(m.views, sim),
+                              retrieval=dict(m.retrieval))  # image content: frame-free
 
 
 def transform_views(views: Dict[str, torch.Tensor], sim: Sim3) -> Dict[str, torch.Tensor]:

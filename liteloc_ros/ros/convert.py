@@ -42,7 +42,7 @@ from ..msg_decode import camera_from_info, COMPRESSED_CODECS, compressed_to_rgb 
 from ..msg_decode import image_to_rgb  # noqa: F401
 
 if TYPE_CHECKING:  # pragma: no cover - typing only, avoids importing torch here
-    from ..localization.localizer import LocalizationResult
+    from ..localization.results import LocalizationResult
     from ..localization.profiling import FrameUse
 
 #: ``LocalizationResult.source`` -> ``LocalizationStatus.pose_source``.

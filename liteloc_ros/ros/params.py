@@ -37,6 +37,8 @@ condense_k          dense.condense.k        condense_k if > 0, else the base val
 prior_mode          prior.mode              str
 device              device                  str
 tracking_max_gap_s  tracking.max_gap_s      float
+retrieval           retrieval.enabled       bool
+roll_search         roll.hypotheses         (90, -90, 180) if true, else none
 ==================  ======================  =========================================
 """
 
@@ -48,7 +50,7 @@ import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from ..geometry import make_pose, quat_to_rotmat
-from ..localization.config import LocalizerConfig, PRIOR_MODES, with_overrides
+from ..localization.config import LocalizerConfig, PRIOR_MODES, RollConf, with_overrides
 
 IMAGE_QOS = ('sensor_data', 'reliable')
 IMAGE_TRANSPORTS = ('raw', 'compressed')
@@ -180,6 +182,15 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
               'Use of the prior pose: auto (dense start when the sparse pose fails or is far '
               'from the prior), always (skip the sparse stage when a prior is present), '
               'never.', when='runtime', choices=PRIOR_MODES),
+    ParamSpec('retrieval', True,
+              'When no sparse start is confirmed, start the dense stage from the mapping '
+              'views that look most like the image (maps made before they stored global '
+              'descriptors cannot; the log says so at configure).', when='runtime'),
+    ParamSpec('roll_search', True,
+              'When an image fails, try it again turned by 90, -90 and 180 degrees about the '
+              'optical axis (a camera mounted or held on its side); with a prior or a '
+              'tracked pose the image is turned upright by its roll in any case.',
+              when='runtime'),
     ParamSpec('prior_timeout_s', 1.0,
               'A prior is used only if its stamp is within this many seconds of the image.',
               when='runtime', value_range=(0.0, 1e6)),
@@ -238,6 +249,10 @@ def _condense_k(k: Any) -> Any:
     return int(k) if int(k) > 0 else KEEP
 
 
+def _roll_hypotheses(search: Any) -> Any:
+    return RollConf().hypotheses if search else ()
+
+
 #: Node parameter -> localizer configuration field, one row per field (``localizer_config``).
 CONFIG_PARAMETERS: Tuple[ConfigParam, ...] = (
     ConfigParam('dense_iterations', 'dense.iters', int, 'int'),
@@ -247,6 +262,9 @@ CONFIG_PARAMETERS: Tuple[ConfigParam, ...] = (
     ConfigParam('prior_mode', 'prior.mode', str, 'str'),
     ConfigParam('device', 'device', str, 'str'),
     ConfigParam('tracking_max_gap_s', 'tracking.max_gap_s', float, 'float'),
+    ConfigParam('retrieval', 'retrieval.enabled', bool, 'bool'),
+    ConfigParam('roll_search', 'roll.hypotheses', _roll_hypotheses,
+                '(90, -90, 180) if true, else none'),
 )
 
 

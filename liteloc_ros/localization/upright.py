@@ -1,0 +1,103 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Turned cameras: a query image turned about its optical axis, and its pose turned back.
+
+The descriptors are not invariant to roll, so a query is described upright: its image is
+warped by the homography ``K Rz K^-1`` of a rotation ``Rz`` about the optical axis (exact for
+any pinhole ``K``, unlike a rotation of the pixels), which makes it the image of a camera
+``c'`` with ``R_c'c = Rz`` at the same centre. A pose found for ``c'`` is turned back by
+``Rz^T``; the world-frame covariance is the same for both cameras.
+"""
+
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from .results import LocalizationResult
+from ..camera import Camera
+from ..geometry import make_pose
+
+
+def rz(angle_deg: float) -> np.ndarray:
+    """Rotation about the optical axis (z) by ``angle_deg``: the image turns by it (x to y)."""
+    a = np.deg2rad(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def roll_deg(T_cw: np.ndarray, up: np.ndarray) -> float:
+    """
+    Roll of a camera against the map's up: the turn :func:`turn_image` must apply to upright it.
+
+    :param T_cw: world-to-camera pose
+    :param up: the map's unit up vector (world)
+    :return: degrees in (-180, 180]; 0 when the up vector projects onto the image's -v axis
+    """
+    u = T_cw[:3, :3] @ up                  # up in camera axes (x right, y down)
+    return float(np.degrees(np.arctan2(-u[0], -u[1])))
+
+
+def turn_image(image: np.ndarray, camera: Camera, angle_deg: float) -> np.ndarray:
+    """
+    Warp an image into the one camera ``R_c'c = rz(angle_deg)`` takes from the same centre.
+
+    :param image: ``[H, W, 3]`` image of the pinhole ``camera`` (undistorted)
+    :param camera: its intrinsics; the turned image has the same ones
+    :param angle_deg: the turn
+    :return: the warped image, black where the turned view leaves the original one
+    """
+    K = camera.K
+    H = K @ rz(angle_deg) @ np.linalg.inv(K)
+    # K's pixel centres are at +0.5; OpenCV's at integers: shift in and out
+    S = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
+    Hc = np.linalg.inv(S) @ H @ S
+    return cv2.warpPerspective(image, Hc, (camera.width, camera.height), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def turn_back(T_c2w: np.ndarray, angle_deg: float) -> np.ndarray:
+    """World-to-camera pose of the original camera from that of the turned one."""
+    return make_pose(rz(angle_deg).T, np.zeros(3)) @ T_c2w
+
+
+def turn_pixels(uv: Optional[np.ndarray], camera: Camera, angle_deg: float
+                ) -> Optional[np.ndarray]:
+    """Pixels of the turned image mapped back to the original image (None stays None)."""
+    if uv is None or not len(uv):
+        return uv
+    K = camera.K
+    H = K @ rz(angle_deg).T @ np.linalg.inv(K)
+    p = np.hstack([uv, np.ones((len(uv), 1))]) @ H.T
+    return p[:, :2] / p[:, 2:]
+
+
+def turn_pose(T_cw: Optional[np.ndarray], angle_deg: float) -> Optional[np.ndarray]:
+    """Return the pose of the turned camera (``R_c'c = rz(angle_deg)``) at the same centre."""
+    if T_cw is None or not angle_deg:
+        return T_cw
+    return make_pose(rz(angle_deg), np.zeros(3)) @ T_cw
+
+
+def turn_result_back(result: LocalizationResult, camera: Camera, angle_deg: float) -> None:
+    """Express a result found in the turned ``camera`` for the camera of the image (in place)."""
+    if not angle_deg:
+        return
+    if result.T_cw is not None:
+        result.T_cw = turn_back(result.T_cw, angle_deg)
+    result.inliers_uv = turn_pixels(result.inliers_uv, camera, angle_deg)
+    for att in result.attempts:
+        att.T_start = turn_back(att.T_start, angle_deg)
