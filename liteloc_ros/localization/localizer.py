@@ -196,17 +196,33 @@ class Localizer:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
         turn = self.upright_turn(prior_T_cw)
         result = self.localize_features(self.describe(image_rgb, camera, turn), prior_T_cw, t0)
-        for angle in self.config.roll.hypotheses:
-            if result.success:
-                break
-            if abs((angle - turn + 180.0) % 360.0 - 180.0) < 1.0:
-                continue
-            turned = self.localize_features(self.describe(image_rgb, camera, angle),
-                                            prior_T_cw, t0)
-            if turned.success:
-                result = turned
+        if not result.success:
+            result = self._try_turns(image_rgb, camera, prior_T_cw, turn, t0) or result
         result.times['total'] = time.perf_counter() - t0
         return result
+
+    def _try_turns(self, image_rgb: np.ndarray, camera: Camera, prior: Optional[np.ndarray],
+                   tried: float, t0: float) -> Optional[LocalizationResult]:
+        """
+        Localize the image turned by each ``roll.hypotheses`` angle but ``tried``.
+
+        The turns are tried in the order of their sparse stage's inliers (a cheap ranking
+        that puts the upright one first), until one localizes; None when none does.
+        """
+        angles = [a for a in self.config.roll.hypotheses
+                  if abs((a - tried + 180.0) % 360.0 - 180.0) >= 1.0]
+        queries = [self.describe(image_rgb, camera, a) for a in angles]
+        scores = []
+        for q in queries:
+            px = max(q.camera.width, q.camera.height) / REFERENCE_LONG_SIDE
+            with torch.inference_mode():
+                scores.append(self.sparse.run(q.desc, q.camera, px,
+                                              {k: 0.0 for k in TIME_KEYS})[2])
+        for i in np.argsort(scores, kind='stable')[::-1]:
+            result = self.localize_features(queries[i], prior, t0)
+            if result.success:
+                return result
+        return None
 
     def upright_turn(self, T_cw: Optional[np.ndarray]) -> float:
         """
