@@ -62,7 +62,6 @@ import sys
 import time
 
 import baseline_tree
-import query_changes
 from liteloc_ros import localization
 from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
@@ -74,6 +73,7 @@ from liteloc_ros.localization.evaluate import (attempt_records, covariance_repor
 from liteloc_ros.localization.results import TIME_KEYS
 from liteloc_ros.mapfile import load_map
 import numpy as np
+import query_changes
 import torch
 
 #: Variant name -> (preset, overrides of it, tracking).
@@ -360,7 +360,7 @@ def _rows(runners, sift) -> dict:
 
 
 def _report(args, frames, changes: dict) -> dict:
-    """The report: the unchanged queries' rows at the top level, every change's below."""
+    """Assemble the report: the unchanged queries' rows at the top level, each change below."""
     report = {
         'date': time.strftime('%Y-%m-%d %H:%M'), 'map': str(args.map),
         'dataset': str(args.dataset), 'queries': len(frames),

@@ -81,12 +81,15 @@ class FakeLocalizer(Localizer):
         self.refine_offset = _pose()
         self.refine_ok = True
         self.single_ok = True
+        self.turned_ok = False
+        self.turns = []
 
     def describe(self, image_rgb, camera, turn_deg=0.0):
+        self.turns.append(turn_deg)
         return QueryFeatures(camera, torch.zeros(1), 0.01, turn_deg)
 
     def upright_turn(self, T_cw):
-        return 0.0                              # no mapping views: no up
+        return None                             # no mapping views: no up
 
     def _result(self, T, source):
         return LocalizationResult(True, '', T, np.eye(6), source, dense_inliers=500,
@@ -106,10 +109,18 @@ class FakeLocalizer(Localizer):
         return self._result(self.refine_offset @ self.truth, 'prior')
 
     def localize_features(self, query, prior_T_cw=None, start_time=None, keep_view=False):
-        self.calls.append(('single', prior_T_cw))
+        self.calls.append(('single', prior_T_cw, query.turn_deg))
         if not self.single_ok:
             return LocalizationResult(False, 'no pose', None, None, 'none')
         return self._result(self.truth, 'dense')
+
+    def localize_turned(self, image_rgb, camera, prior, tried, start_time=None):
+        self.calls.append(('turned', tried))
+        if not self.turned_ok:
+            return None
+        res = self._result(self.truth, 'dense')
+        res.turn_deg = 90.0
+        return res
 
 
 def test_tracker_falls_back_with_reasons():
@@ -166,6 +177,28 @@ def test_tracker_falls_back_with_reasons():
     tr.reset()
     res = tr.step(IMAGE, CAM, 5.4)
     assert res.mode == 'single_shot' and loc.calls[-1][0] == 'single'
+
+
+def test_tracker_tries_the_turns_when_relocalizing_fails_and_tracks_on_turned():
+    loc = FakeLocalizer(with_overrides(LocalizerConfig(), {'tracking.reuse_render': True}))
+    tr = Tracker(loc)
+    loc.single_ok = False
+    res = tr.step(IMAGE, CAM, 0.0)
+    assert not res.success and [c[0] for c in loc.calls] == ['single', 'turned']
+    assert loc.calls[-1][1] == 0.0                   # the upright turn was the one tried
+    # a turned image localizes: its pose is tracked, its turn kept for the next frames
+    loc.turned_ok = True
+    res = tr.step(IMAGE, CAM, 0.1)
+    assert res.success and res.turn_deg == 90.0 and res.mode == 'single_shot'
+    assert 'no pose to track' in res.fallback_reason and tr.tracking
+    loc.single_ok = True
+    res = tr.step(IMAGE, CAM, 0.2)
+    assert res.mode == 'tracking' and loc.turns[-1] == 90.0
+    # without roll hypotheses a failure stands as it is
+    loc = FakeLocalizer(with_overrides(LocalizerConfig(), {'roll.hypotheses': []}))
+    loc.single_ok = False
+    assert not Tracker(loc).step(IMAGE, CAM, 0.0).success
+    assert [c[0] for c in loc.calls] == ['single']
 
 
 def test_tracker_prior_and_few_inliers():

@@ -493,23 +493,28 @@ class RollConf:
     The descriptors (and the field distilled from them) are not invariant to a rotation about
     the optical axis. Upright is the mapping views' mean up. With a prior pose (or a tracked
     one) the query is turned by that pose's roll against it; without one, or when that
-    fails, the roll hypotheses are tried in turn until one localizes. A map without its
-    mapping views has no up: only the hypotheses are tried.
+    fails, the query is described turned by each roll hypothesis, and the ``max_tries`` whose
+    sparse stage finds the most inliers are localized in that order until one succeeds. A
+    map without its mapping views has no up: only the hypotheses are tried.
 
     :param use_prior: turn the query by its prior's roll when it exceeds ``min_deg``
     :param min_deg: a smaller roll is left alone (the descriptors tolerate it)
-    :param hypotheses: image rotations (degrees, counter-clockwise) tried, in order, after an
-        upright query fails; empty: none
+    :param hypotheses: image rotations (degrees) tried after an upright query fails; every
+        45 degrees, since a roll 45 degrees from the nearest one already loses views; empty:
+        none
+    :param max_tries: most hypotheses localized (after the ranking; each failed try costs
+        a whole localization)
     """
 
     _PATH: ClassVar[str] = 'roll'
 
     use_prior: bool = True
     min_deg: float = 10.0
-    hypotheses: tuple = (90.0, -90.0, 180.0)
+    hypotheses: tuple = (90.0, -90.0, 180.0, 45.0, -45.0, 135.0, -135.0)
+    max_tries: int = 2
 
     def __post_init__(self) -> None:
-        _check_non_negative(self, ('min_deg',))
+        _check_non_negative(self, ('min_deg', 'max_tries'))
         try:
             angles = tuple(float(a) for a in self.hypotheses)
         except (TypeError, ValueError) as e:

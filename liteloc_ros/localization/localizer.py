@@ -194,21 +194,29 @@ class Localizer:
         t0 = time.perf_counter()
         if prior_T_cw is not None:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
-        turn = self.upright_turn(prior_T_cw)
+        turn = self.upright_turn(prior_T_cw) or 0.0
         result = self.localize_features(self.describe(image_rgb, camera, turn), prior_T_cw, t0)
         if not result.success:
-            result = self._try_turns(image_rgb, camera, prior_T_cw, turn, t0) or result
+            result = self.localize_turned(image_rgb, camera, prior_T_cw, turn, t0) or result
         result.times['total'] = time.perf_counter() - t0
         return result
 
-    def _try_turns(self, image_rgb: np.ndarray, camera: Camera, prior: Optional[np.ndarray],
-                   tried: float, t0: float) -> Optional[LocalizationResult]:
+    def localize_turned(self, image_rgb: np.ndarray, camera: Camera,
+                        prior: Optional[np.ndarray], tried: float,
+                        start_time: Optional[float] = None) -> Optional[LocalizationResult]:
         """
         Localize the image turned by each ``roll.hypotheses`` angle but ``tried``.
 
-        The turns are tried in the order of their sparse stage's inliers (a cheap ranking
-        that puts the upright one first), until one localizes; None when none does.
+        The ``roll.max_tries`` turns whose sparse stage finds the most inliers (a cheap
+        ranking that puts the upright one first) are tried in that order until one
+        localizes (:meth:`localize` after an upright failure; a tracker when relocalizing).
+
+        :param prior: validated world-to-camera prior, or None
+        :param tried: the turn (degrees) already tried
+        :param start_time: ``time.perf_counter()`` the query started at (default: now)
+        :return: the first successful result (its ``turn_deg`` says which), None when none
         """
+        t0 = time.perf_counter() if start_time is None else start_time
         angles = [a for a in self.config.roll.hypotheses
                   if abs((a - tried + 180.0) % 360.0 - 180.0) >= 1.0]
         queries = [self.describe(image_rgb, camera, a) for a in angles]
@@ -218,22 +226,22 @@ class Localizer:
             with torch.inference_mode():
                 scores.append(self.sparse.run(q.desc, q.camera, px,
                                               {k: 0.0 for k in TIME_KEYS})[2])
-        for i in np.argsort(scores, kind='stable')[::-1]:
+        for i in np.argsort(-np.asarray(scores), kind='stable')[:self.config.roll.max_tries]:
             result = self.localize_features(queries[i], prior, t0)
             if result.success:
                 return result
         return None
 
-    def upright_turn(self, T_cw: Optional[np.ndarray]) -> float:
+    def upright_turn(self, T_cw: Optional[np.ndarray]) -> Optional[float]:
         """
         Turn (degrees) that makes a camera at ``T_cw`` upright against the map's up.
 
-        0 without a pose, without the map's mapping views (no up), with ``roll.use_prior``
-        off, or below ``roll.min_deg``.
+        None when it cannot be told: without a pose, without the map's mapping views (no up)
+        or with ``roll.use_prior`` off; 0 below ``roll.min_deg``.
         """
         rc = self.config.roll
         if T_cw is None or self.views.up is None or not rc.use_prior:
-            return 0.0
+            return None
         turn = roll_deg(T_cw, self.views.up)
         return turn if abs(turn) >= rc.min_deg else 0.0
 

@@ -104,6 +104,8 @@ class LocalizationResult:
     :param working_camera: the undistorted, scaled camera those pixels are in
     :param attempts: the start poses the dense stage tried, in order (single-shot; empty while
         tracking or with ``dense.iters=0``)
+    :param turn_deg: the turn about the optical axis the image was described with
+        (``config.roll``; the pose and the pixels are those of the image given)
     """
 
     success: bool
@@ -125,6 +127,7 @@ class LocalizationResult:
     inliers_xyz: Optional[np.ndarray] = field(default=None, repr=False)
     working_camera: Optional[Camera] = field(default=None, repr=False)
     attempts: List[DenseAttempt] = field(default_factory=list, repr=False)
+    turn_deg: float = 0.0
 
 
 def validate_pose(T: np.ndarray, name: str = 'pose', tol: float = 1e-4) -> np.ndarray:

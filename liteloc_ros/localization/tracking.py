@@ -175,6 +175,9 @@ class Tracker:
             single-shot prior (``config.prior.mode``)
         :return: the result, with ``mode`` and ``fallback_reason`` set
         :raises ValueError: on an invalid image, camera, stamp or prior
+
+        A frame that fails single-shot is tried turned about its optical axis
+        (``roll.hypotheses``, :meth:`Localizer.localize_turned`) before the failure stands.
         """
         t0 = time.perf_counter()
         if not math.isfinite(stamp_s):
@@ -184,7 +187,15 @@ class Tracker:
         last = prior_T_cw if prior_T_cw is not None else \
             (self._history[-1][1] if self._history else None)
         query = self.localizer.describe(image_rgb, camera, self._next_turn(last))
-        return self.step_features(query, stamp_s, prior_T_cw, start_time=t0)
+        result = self.step_features(query, stamp_s, prior_T_cw, start_time=t0)
+        if not result.success and self.localizer.config.roll.hypotheses:
+            turned = self.localizer.localize_turned(image_rgb, camera, prior_T_cw,
+                                                    query.turn_deg, t0)
+            if turned is not None:
+                turned.mode, turned.fallback_reason = result.mode, result.fallback_reason
+                self._remember(stamp_s, turned, turned.turn_deg)
+                return turned
+        return result
 
     def step_features(self, query: QueryFeatures, stamp_s: float,
                       prior_T_cw: Optional[np.ndarray] = None,
@@ -298,9 +309,11 @@ class Tracker:
         Return the turn (degrees) to describe the next frame with.
 
         The upright turn of ``last``, but the track's turn while within ``roll.min_deg`` of it,
-        so that a render the track reuses stays comparable.
+        so that a render the track reuses stays comparable, or when the map has no up.
         """
         turn = self.localizer.upright_turn(last)
+        if turn is None:                    # no up to tell it by: the track's turn stands
+            return self._turn if self._history else 0.0
         gap = abs((turn - self._turn + 180.0) % 360.0 - 180.0)
         return self._turn if self._history and gap < self.localizer.config.roll.min_deg \
             else turn

@@ -94,6 +94,7 @@ def turn_pose(T_cw: Optional[np.ndarray], angle_deg: float) -> Optional[np.ndarr
 
 def turn_result_back(result: LocalizationResult, camera: Camera, angle_deg: float) -> None:
     """Express a result found in the turned ``camera`` for the camera of the image (in place)."""
+    result.turn_deg = float(angle_deg)
     if not angle_deg:
         return
     if result.T_cw is not None:
