@@ -108,8 +108,9 @@ class FakeLocalizer(Localizer):
                                       'none')
         return self._result(self.refine_offset @ self.truth, 'prior')
 
-    def localize_features(self, query, prior_T_cw=None, start_time=None, keep_view=False):
-        self.calls.append(('single', prior_T_cw, query.turn_deg))
+    def localize_features(self, query, prior_T_cw=None, start_time=None, keep_view=False,
+                          retrieve=True):
+        self.calls.append(('single', prior_T_cw, query.turn_deg, retrieve))
         if not self.single_ok:
             return LocalizationResult(False, 'no pose', None, None, 'none')
         return self._result(self.truth, 'dense')
@@ -186,13 +187,18 @@ def test_tracker_tries_the_turns_when_relocalizing_fails_and_tracks_on_turned():
     res = tr.step(IMAGE, CAM, 0.0)
     assert not res.success and [c[0] for c in loc.calls] == ['single', 'turned']
     assert loc.calls[-1][1] == 0.0                   # the upright turn was the one tried
+    assert loc.calls[0][3]                            # with the retrieval starts
+    # the next failures within tracking.fallback_retry_s try neither again
+    res = tr.step(IMAGE, CAM, 0.1)
+    assert not res.success and [c[0] for c in loc.calls[-2:]] == ['turned', 'single']
+    assert not loc.calls[-1][3]
     # a turned image localizes: its pose is tracked, its turn kept for the next frames
     loc.turned_ok = True
-    res = tr.step(IMAGE, CAM, 0.1)
+    res = tr.step(IMAGE, CAM, 0.1 + tr.conf.fallback_retry_s)
     assert res.success and res.turn_deg == 90.0 and res.mode == 'single_shot'
     assert 'no pose to track' in res.fallback_reason and tr.tracking
     loc.single_ok = True
-    res = tr.step(IMAGE, CAM, 0.2)
+    res = tr.step(IMAGE, CAM, 0.2 + tr.conf.fallback_retry_s)
     assert res.mode == 'tracking' and loc.turns[-1] == 90.0
     # without roll hypotheses a failure stands as it is
     loc = FakeLocalizer(with_overrides(LocalizerConfig(), {'roll.hypotheses': []}))

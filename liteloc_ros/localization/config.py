@@ -414,6 +414,10 @@ class TrackingConf:
     :param retry_all: when the local first iteration is not kept (the prediction was off,
         e.g. after dropped frames), match the same render all-vs-all before relocalizing:
         one coarse pass instead of a whole single shot
+    :param fallback_retry_s: while relocalizing fails, the costly fallbacks of a single
+        shot (the retrieval starts, ``retrieval``; the turned tries, ``roll.hypotheses``:
+        several localizations' time) run at most once per this many seconds of stream
+        time, so that a camera seeing nothing mapped keeps answering its frames
     """
 
     _PATH: ClassVar[str] = 'tracking'
@@ -433,6 +437,7 @@ class TrackingConf:
     stop_shift_px: float = 0.0
     warp_px: float = 0.0
     retry_all: bool = True
+    fallback_retry_s: float = 5.0
 
     def __post_init__(self) -> None:
         _check_choice(self, 'motion_model', MOTION_MODELS)
@@ -440,7 +445,7 @@ class TrackingConf:
                            'initial_radius': 0, 'min_inliers': 4})
         _check_positive(self, ('max_gap_s', 'max_jump_m', 'max_jump_deg'))
         _check_non_negative(self, ('motion_gain', 'margin_px', 'stop_shift_px',
-                                   'warp_px'))
+                                   'warp_px', 'fallback_retry_s'))
         if self.max_radius < self.min_radius:
             raise ValueError(f'{self._PATH}.max_radius ({self.max_radius}) is below '
                              f'{self._PATH}.min_radius ({self.min_radius})')

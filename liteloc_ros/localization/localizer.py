@@ -357,7 +357,7 @@ class Localizer:
 
     def localize_features(self, query: QueryFeatures, prior_T_cw: Optional[np.ndarray] = None,
                           start_time: Optional[float] = None,
-                          keep_view: bool = False) -> LocalizationResult:
+                          keep_view: bool = False, retrieve: bool = True) -> LocalizationResult:
         """
         Single-shot localization of described features (:meth:`localize` after :meth:`describe`).
 
@@ -366,6 +366,8 @@ class Localizer:
         :param start_time: ``time.perf_counter()`` at which the query started (for
             ``times['total']``; default: now minus the description time)
         :param keep_view: return the last dense render in ``result.view`` (for a tracker)
+        :param retrieve: try the retrieval starts (``config.retrieval``) when every other
+            start fails; a tracker skips them while it has just tried them in vain
         :return: the result, ``mode='single_shot'``
         :raises ValueError: on an invalid prior
         """
@@ -375,7 +377,8 @@ class Localizer:
         times = {k: 0.0 for k in TIME_KEYS}
         times['descriptors'] = query.seconds
         with torch.inference_mode():
-            result = self._localize(query, turn_pose(prior_T_cw, query.turn_deg), times)
+            result = self._localize(query, turn_pose(prior_T_cw, query.turn_deg), times,
+                                    retrieve)
         turn_result_back(result, query.camera, query.turn_deg)
         if not keep_view:
             result.view = None
@@ -484,7 +487,7 @@ class Localizer:
         return LocalizationResult(False, reason, None, None, 'none', sparse_inliers=sparse_inliers)
 
     def _localize(self, query: QueryFeatures, prior: Optional[np.ndarray],
-                  times: Dict[str, float]) -> LocalizationResult:
+                  times: Dict[str, float], retrieve: bool = True) -> LocalizationResult:
         """
         Run steps 2-4 of the pipeline on one described query (in its turned camera).
 
@@ -511,7 +514,7 @@ class Localizer:
             result = self._finish(first.estimate, cam_w, 'sparse', sparse_inl,
                                   first.covariance)
         else:
-            if best is None:
+            if best is None and retrieve:
                 best = self._first_kept(query, self._retrieved_starts(query, px, times),
                                         px, times, log)
             if best is not None:

@@ -145,6 +145,7 @@ class Tracker:
         self._depth_m = 0.0
         self._view: Optional[DenseView] = None
         self._turn = 0.0                # turn (degrees) of the frames the track describes
+        self._fallbacks_s = -math.inf    # stamp of the last costly fallbacks
 
     @property
     def tracking(self) -> bool:
@@ -177,7 +178,9 @@ class Tracker:
         :raises ValueError: on an invalid image, camera, stamp or prior
 
         A frame that fails single-shot is tried turned about its optical axis
-        (``roll.hypotheses``, :meth:`Localizer.localize_turned`) before the failure stands.
+        (``roll.hypotheses``, :meth:`Localizer.localize_turned`) before the failure stands;
+        while relocalizing fails, that and the retrieval starts run at most once per
+        ``tracking.fallback_retry_s``.
         """
         t0 = time.perf_counter()
         if not math.isfinite(stamp_s):
@@ -187,8 +190,12 @@ class Tracker:
         last = prior_T_cw if prior_T_cw is not None else \
             (self._history[-1][1] if self._history else None)
         query = self.localizer.describe(image_rgb, camera, self._next_turn(last))
-        result = self.step_features(query, stamp_s, prior_T_cw, start_time=t0)
-        if not result.success and self.localizer.config.roll.hypotheses:
+        fallbacks = not stamp_s - self._fallbacks_s < self.conf.fallback_retry_s
+        result = self.step_features(query, stamp_s, prior_T_cw, start_time=t0,
+                                    fallbacks=fallbacks)
+        if not result.success and fallbacks:
+            self._fallbacks_s = stamp_s
+        if not result.success and fallbacks and self.localizer.config.roll.hypotheses:
             turned = self.localizer.localize_turned(image_rgb, camera, prior_T_cw,
                                                     query.turn_deg, t0)
             if turned is not None:
@@ -199,7 +206,8 @@ class Tracker:
 
     def step_features(self, query: QueryFeatures, stamp_s: float,
                       prior_T_cw: Optional[np.ndarray] = None,
-                      start_time: Optional[float] = None) -> LocalizationResult:
+                      start_time: Optional[float] = None,
+                      fallbacks: bool = True) -> LocalizationResult:
         """
         :meth:`step` on features already described (:meth:`Localizer.describe`).
 
@@ -208,6 +216,7 @@ class Tracker:
         :param prior_T_cw: as for :meth:`step` (validated by the caller)
         :param start_time: ``time.perf_counter()`` at which the frame's work began (default
             now): ``times['total']`` counts from there
+        :param fallbacks: a relocalization may try the retrieval starts
         :return: the result, with ``mode`` and ``fallback_reason`` set
         """
         t0 = time.perf_counter() if start_time is None else start_time
@@ -230,7 +239,8 @@ class Tracker:
                 return tracked
             logger.debug('tracking lost at %.3f s: %s', stamp_s, reason)
         result = self.localizer.localize_features(query, prior_T_cw, start_time=t0,
-                                                  keep_view=self.conf.reuse_render)
+                                                  keep_view=self.conf.reuse_render,
+                                                  retrieve=fallbacks)
         if tracked is not None:
             for k, v in tracked.times.items():
                 if k != 'total':
