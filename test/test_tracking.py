@@ -115,7 +115,7 @@ class FakeLocalizer(Localizer):
             return LocalizationResult(False, 'no pose', None, None, 'none')
         return self._result(self.truth, 'dense')
 
-    def localize_turned(self, image_rgb, camera, prior, tried, start_time=None):
+    def localize_turned(self, image_rgb, camera, prior, tried, start_time=None, beat=0):
         self.calls.append(('turned', tried))
         if not self.turned_ok:
             return None

@@ -188,32 +188,44 @@ class Localizer:
         :raises ValueError: on an invalid image, camera or prior
 
         The image is described upright (``config.roll``): turned by the prior's roll against
-        the map's up when there is a prior, and, when that fails, turned by each roll
-        hypothesis in turn until one localizes; the first failure's reason is kept.
+        the map's up when there is a prior; when that fails, turned by the roll hypotheses
+        (:meth:`localize_turned`) before the retrieval starts are tried upright; the upright
+        failure's reason is kept.
         """
         t0 = time.perf_counter()
         if prior_T_cw is not None:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
         turn = self.upright_turn(prior_T_cw) or 0.0
-        result = self.localize_features(self.describe(image_rgb, camera, turn), prior_T_cw, t0)
-        if not result.success:
-            result = self.localize_turned(image_rgb, camera, prior_T_cw, turn, t0) or result
+        query = self.describe(image_rgb, camera, turn)
+        turns = bool(self.config.roll.hypotheses)
+        result = self.localize_features(query, prior_T_cw, t0, retrieve=not turns)
+        if not result.success and turns:
+            turned = self.localize_turned(image_rgb, camera, prior_T_cw, turn, t0,
+                                          beat=result.sparse_inliers)
+            if turned is not None:
+                result = turned
+            elif self.config.retrieval.enabled and self.views.can_retrieve:
+                result = self.localize_features(query, prior_T_cw, t0)    # now with them
         result.times['total'] = time.perf_counter() - t0
         return result
 
     def localize_turned(self, image_rgb: np.ndarray, camera: Camera,
                         prior: Optional[np.ndarray], tried: float,
-                        start_time: Optional[float] = None) -> Optional[LocalizationResult]:
+                        start_time: Optional[float] = None,
+                        beat: int = 0) -> Optional[LocalizationResult]:
         """
         Localize the image turned by each ``roll.hypotheses`` angle but ``tried``.
 
-        The ``roll.max_tries`` turns whose sparse stage finds the most inliers (a cheap
-        ranking that puts the upright one first) are tried in that order until one
-        localizes (:meth:`localize` after an upright failure; a tracker when relocalizing).
+        The ``roll.max_tries`` turns whose sparse stage finds the most inliers, more than
+        ``beat`` (a cheap ranking that puts the upright one first), are tried in that order
+        until one localizes (:meth:`localize` after an upright failure; a tracker when
+        relocalizing).
 
         :param prior: validated world-to-camera prior, or None
         :param tried: the turn (degrees) already tried
         :param start_time: ``time.perf_counter()`` the query started at (default: now)
+        :param beat: the sparse inliers of the turn tried: a turn with no more is not the
+            image's upright (the query failed for another reason) and is not localized
         :return: the first successful result (its ``turn_deg`` says which), None when none
         """
         t0 = time.perf_counter() if start_time is None else start_time
@@ -227,6 +239,8 @@ class Localizer:
                 scores.append(self.sparse.run(q.desc, q.camera, px,
                                               {k: 0.0 for k in TIME_KEYS})[2])
         for i in np.argsort(-np.asarray(scores), kind='stable')[:self.config.roll.max_tries]:
+            if scores[i] <= beat:
+                break
             result = self.localize_features(queries[i], prior, t0)
             if result.success:
                 return result

@@ -197,7 +197,8 @@ class Tracker:
             self._fallbacks_s = stamp_s
         if not result.success and fallbacks and self.localizer.config.roll.hypotheses:
             turned = self.localizer.localize_turned(image_rgb, camera, prior_T_cw,
-                                                    query.turn_deg, t0)
+                                                    query.turn_deg, t0,
+                                                    beat=result.sparse_inliers)
             if turned is not None:
                 turned.mode, turned.fallback_reason = result.mode, result.fallback_reason
                 self._remember(stamp_s, turned, turned.turn_deg)
