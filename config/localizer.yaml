@@ -72,8 +72,9 @@
     prior_mode: auto
     # [runtime] When no sparse start is confirmed, start the dense stage from the mapping
     # views that look most like the image (maps made before they stored global descriptors
-    # cannot; the log says so at configure).
-    retrieval: true
+    # cannot; the log says so at configure). Off by default: on far views that see no mapped
+    # surface they let wrong poses through.
+    retrieval: false
     # [runtime] When an image fails, try it again turned by 90, -90 and 180 degrees about the
     # optical axis (a camera mounted or held on its side); with a prior or a tracked pose the
     # image is turned upright by its roll in any case.

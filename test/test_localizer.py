@@ -421,7 +421,7 @@ def test_retrieved_view_start_localizes_when_every_sparse_start_fails(synthetic_
     image = read_image(fr.image_path)
     # a dense step gate no sparse start passes; a view start has its own first-step gate
     cfg = with_overrides(LocalizerConfig(), {'dense.max_step_m': 1e-9, 'dense.require': True,
-                                             'roll.hypotheses': ()})
+                                             'roll.hypotheses': (), 'retrieval.enabled': True})
     loc = Localizer(path, cfg)
     assert loc.views.can_retrieve
     res = loc.localize(image, fr.camera)
@@ -431,8 +431,8 @@ def test_retrieved_view_start_localizes_when_every_sparse_start_fails(synthetic_
     assert not any(a.kept for a in res.attempts[:-1]) and 'sparse' in kinds
     assert res.times['retrieval'] > 0
     assert pose_error(res.T_cw, fr.T_cw)[0] < 5 * MAX_T_CM
-    # without retrieval the same query fails, and says which starts it tried
-    loc.config = with_overrides(cfg, {'retrieval.enabled': False})
+    # without retrieval (the default) the same query fails, and says which starts it tried
+    loc.config = with_overrides(cfg, {'retrieval.enabled': LocalizerConfig().retrieval.enabled})
     res = loc.localize(image, fr.camera)
     assert not res.success and 'did not confirm' in res.reason
 
@@ -510,12 +510,12 @@ def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
     assert res.attempts[-1].kept == res.success
     loc.dense.run = lambda desc, cam, T_start, *a, **kw: real(
         desc, cam, T_start, *a, **kw)._replace(best=None, reason='forced')
-    loc.config = with_overrides(cfg, {'dense.require': True})
+    loc.config = cfg                                    # required: the default
     res = loc.localize_features(query)
     assert not res.success and f'did not confirm {len(hyps)} sparse poses (forced)' in res.reason
     assert [a.kept for a in res.attempts] == [False] * len(hyps)
-    # not required (the default): the first sparse pose stands, being supported
-    loc.config = cfg
+    # not required: the first sparse pose stands, being supported
+    loc.config = with_overrides(cfg, {'dense.require': False})
     res = loc.localize_features(query)
     assert hyps[0].supported and res.success and res.source == 'sparse'
     assert np.allclose(res.T_cw, hyps[0].estimate.T_cw)

@@ -277,9 +277,10 @@ class DenseConf:
     :param max_step_deg: largest rotation an iteration may make (degrees)
     :param keep_best: return the kept iteration with the highest inlier ratio instead of the
         last one (later iterations can drift on an imperfect map)
-    :param require: with ``iters > 0``, fail when no iteration is kept (the dense stage then
-        verifies the sparse pose; a wrong sparse pose rarely survives); False: the first
-        sparse pose then stands when it is supported (``sparse.support_max_m``)
+    :param require: with ``iters > 0`` (the default), fail when no iteration is kept: the
+        dense stage verifies the sparse pose (on far views, sparse poses it refused stood
+        70-80 cm off however well supported); False: the first sparse pose then stands when
+        it is supported (``sparse.support_max_m``)
     :param stop_step_m: stop after a kept iteration whose camera-centre step is below this
         and whose rotation step is below ``stop_step_deg`` (0 with 0: always run ``iters``)
     :param stop_step_deg: see ``stop_step_m`` (degrees)
@@ -306,7 +307,7 @@ class DenseConf:
     max_step_m: float = 1.0
     max_step_deg: float = 20.0
     keep_best: bool = True
-    require: bool = False
+    require: bool = True
     stop_step_m: float = 0.001
     stop_step_deg: float = 0.05
     stop_no_gain: bool = False
@@ -461,7 +462,9 @@ class RetrievalConf:
     landmarks inside their frusta (far fewer wrong matches than against the whole map), then
     the dense stage from each view's own pose, all-vs-all, which matches globally in the
     image and so can turn from a view 20-50 deg away. A map without global descriptors
-    skips both.
+    skips both. Off by default: on the far-view splits measured they found no right pose a
+    default start missed, and on views that see no mapped surface they let wrong ones
+    (11-34 cm off) through the dense stage's acceptance.
 
     :param enabled: try them at all
     :param top_k: mapping views retrieved
@@ -477,7 +480,7 @@ class RetrievalConf:
 
     _PATH: ClassVar[str] = 'retrieval'
 
-    enabled: bool = True
+    enabled: bool = False
     top_k: int = 3
     covisible: bool = True
     view_starts: bool = True

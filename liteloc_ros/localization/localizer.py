@@ -20,13 +20,16 @@ sub-config of :class:`~liteloc_ros.localization.config.LocalizerConfig` named in
 
 1. The image is undistorted (when the camera has distortion) and resized to the map's
    descriptor input size; everything below works in that pinhole "working" camera, and the
-   pose, being independent of the image scale, is reported for the caller's camera.
+   pose, being independent of the image scale, is reported for the caller's camera. The
+   image is turned upright about its optical axis by its prior's roll [``roll``]; a query
+   that fails is tried again turned by the roll hypotheses (:mod:`.upright`).
 2. Sparse stage [``sparse``]: scene detector keypoints on the query descriptor map,
    descriptors sampled there, cosine top-k against the map's landmarks, PnP-RANSAC -> up to
    ``sparse.hypotheses`` coarse poses (each next one from the matches the previous ones did
    not explain), tried in turn by the dense stage; without a dense confirmation a sparse pose
    is a result only when its inliers pin it down (``sparse.support_max_m``, and
-   ``dense.require`` off).
+   ``dense.require`` off). With [``retrieval``] on, when no sparse start is kept, the mapping
+   views nearest by global descriptor give more starts (:mod:`.views`).
 3. Dense stage [``dense``], at most ``dense.iters`` times from the sparse pose (or the prior,
    [``prior``]): render features, depth and alpha at the current pose, coarse dual-softmax MNN
    on the 1/8 grids [``dense.coarse``], fine MNN in the windows under the coarse matches

@@ -182,10 +182,12 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
               'Use of the prior pose: auto (dense start when the sparse pose fails or is far '
               'from the prior), always (skip the sparse stage when a prior is present), '
               'never.', when='runtime', choices=PRIOR_MODES),
-    ParamSpec('retrieval', True,
+    ParamSpec('retrieval', False,
               'When no sparse start is confirmed, start the dense stage from the mapping '
               'views that look most like the image (maps made before they stored global '
-              'descriptors cannot; the log says so at configure).', when='runtime'),
+              'descriptors cannot; the log says so at configure). Off by default: on far '
+              'views that see no mapped surface they let wrong poses through.',
+              when='runtime'),
     ParamSpec('roll_search', True,
               'When an image fails, try it again turned by 90, -90 and 180 degrees about the '
               'optical axis (a camera mounted or held on its side); with a prior or a '
