@@ -49,6 +49,11 @@ LIFT_DEPTHS = ('expected', 'median')
 REFERENCE_LONG_SIDE = 640.0
 
 
+def pixel_scale(camera: Any) -> float:
+    """Return the factor that turns reference pixel thresholds into ``camera``'s pixels."""
+    return max(camera.width, camera.height) / REFERENCE_LONG_SIDE
+
+
 def _label(conf: Any, name: str) -> str:
     return f'{conf._PATH}.{name}' if conf._PATH else name
 

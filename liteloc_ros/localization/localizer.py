@@ -66,7 +66,7 @@ import torch
 import torch.nn.functional as F
 
 from . import profiling
-from .config import LocalizerConfig, REFERENCE_LONG_SIDE
+from .config import LocalizerConfig, pixel_scale
 from .covariance import pose_covariance
 from .dense import DenseStage, pose_step
 from .dense_view import DenseGrid, DenseView
@@ -237,7 +237,7 @@ class Localizer:
         queries = [self.describe(image_rgb, camera, a) for a in angles]
         scores = []
         for q in queries:
-            px = max(q.camera.width, q.camera.height) / REFERENCE_LONG_SIDE
+            px = pixel_scale(q.camera)
             with torch.inference_mode():
                 scores.append(self.sparse.run(q.desc, q.camera, px,
                                               {k: 0.0 for k in TIME_KEYS})[2])
@@ -453,7 +453,7 @@ class Localizer:
             if not v >= 0:
                 raise ValueError(f'{name} must be >= 0, got {v!r}')
         times = {k: 0.0 for k in TIME_KEYS}
-        px = max(query.camera.width, query.camera.height) / REFERENCE_LONG_SIDE
+        px = pixel_scale(query.camera)
         with torch.inference_mode():
             out = self.dense.run(query.desc, query.camera, turn_pose(T_start, query.turn_deg),
                                  px, times,
@@ -514,7 +514,7 @@ class Localizer:
         """
         cfg = self.config
         cam_w = query.camera
-        px = max(cam_w.width, cam_w.height) / REFERENCE_LONG_SIDE
+        px = pixel_scale(cam_w)
         use_prior = prior is not None and cfg.prior.mode != 'never'
         first, hyps, reason, sparse_inl = self._sparse_starts(query, prior, use_prior, px,
                                                               times)

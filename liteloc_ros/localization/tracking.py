@@ -56,7 +56,7 @@ from typing import List, Optional, Tuple
 import cv2
 import numpy as np
 
-from .config import REFERENCE_LONG_SIDE, TrackingConf
+from .config import pixel_scale, TrackingConf
 from .dense_view import DenseView
 from .localizer import Localizer
 from .results import LocalizationResult, QueryFeatures, validate_pose
@@ -296,7 +296,7 @@ class Tracker:
             T_a, T_b = T_last, T_pred
         depth = self._depth_m if self._depth_m > 0 else DEFAULT_DEPTH_M
         motion = image_motion_px(T_a, T_b, cam, depth)
-        scale = max(cam.width, cam.height) / REFERENCE_LONG_SIDE
+        scale = pixel_scale(cam)
         cells = (conf.motion_gain * motion + conf.margin_px * scale) / self.localizer.stride
         radius = conf.max_radius if not math.isfinite(cells) else int(math.ceil(cells))
         return T_pred, min(max(radius, conf.min_radius), conf.max_radius)
