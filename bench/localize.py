@@ -238,8 +238,8 @@ def _ratio(a, b):
     return float(a / b) if a is not None and b else None
 
 
-def main() -> None:
-    """Parse arguments, run every variant interleaved, print (and write) the JSON report."""
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--map', required=True, type=Path)
     p.add_argument('--dataset', required=True, type=Path)
@@ -269,7 +269,12 @@ def main() -> None:
                    metavar='CHANGE', help='query copies to run: none, roll:DEG, dark, bright, '
                    'gamma, blur, noise, jpeg, occluder (one report each)')
     p.add_argument('--out', type=Path, default=None, help='also write the report here')
-    args = p.parse_args()
+    return p
+
+
+def main() -> None:
+    """Parse arguments, run every variant interleaved, print (and write) the JSON report."""
+    args = build_parser().parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     ds = load_dataset(args.dataset, format=args.format)
