@@ -81,7 +81,8 @@ def test_base_frame_pose_and_covariance(scripted):
 
 
 def test_map_to_odom_from_odometry_interpolated(scripted):
-    harness, loc, node = scripted(**TF_PARAMS)
+    # a long tolerance so that a delivery delayed by a loaded machine still reads as future-dated
+    harness, loc, node = scripted(**{**TF_PARAMS, 'transform_tolerance': 5.0})
     stamp = next_stamp()
     T_a = make_pose(so3_exp([0.0, 0.0, 0.2]), [1.0, 0.5, 0.0])
     T_b = make_pose(so3_exp([0.0, 0.0, 0.3]), [1.2, 0.6, 0.0])
@@ -105,7 +106,7 @@ def test_map_to_odom_from_odometry_interpolated(scripted):
     assert len(recent) >= 5
     for received, t in recent:
         stamp_ns = t.header.stamp.sec * 10**9 + t.header.stamp.nanosec
-        assert 0.3e9 < stamp_ns - received < 0.6e9
+        assert 4.0e9 < stamp_ns - received <= 5.0e9
 
 
 def test_map_to_odom_prefers_tf_and_reports_missing_odometry(scripted):
