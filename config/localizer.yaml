@@ -75,10 +75,17 @@
     # cannot; the log says so at configure). Off by default: on far views that see no mapped
     # surface they let wrong poses through.
     retrieval: false
-    # [runtime] When an image fails, try it again turned by 90, -90 and 180 degrees about the
-    # optical axis (a camera mounted or held on its side); with a prior or a tracked pose the
-    # image is turned upright by its roll in any case.
+    # [runtime] When an image fails, try it again turned about the optical axis, every 45
+    # degrees (the two turns with the most sparse inliers: a camera mounted or held on its
+    # side); with a prior, a tracked pose or imu_topic the image is turned upright by its roll
+    # in any case (and with imu_topic not searched).
     roll_search: true
+    # [configure] sensor_msgs/Imu (empty: none): without a prior or a track its gravity gives
+    # the image's roll (orientation when reported, else the accelerometer at about 1 g); the
+    # mount is TF (image frame -> Imu frame_id), or the camera mount for an IMU in base_frame.
+    imu_topic: ''
+    # [configure] An Imu sample must be this close to the image stamp (seconds).
+    imu_tolerance_s: 0.05
     # [runtime] A prior is used only if its stamp is within this many seconds of the image's.
     prior_timeout_s: 1.0
     # [configure] Torch device: cpu | cuda.

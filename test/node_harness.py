@@ -44,7 +44,7 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from tf2_msgs.msg import TFMessage
 
 DOMAINS = itertools.count(40 + os.getpid() % 20 * 3)
@@ -83,6 +83,7 @@ class Harness:
         self.info_pub = n.create_publisher(CameraInfo, '/camera/camera_info', 10)
         self.prior_pub = n.create_publisher(PoseWithCovarianceStamped, '/liteloc/prior_pose', 10)
         self.odom_pub = n.create_publisher(Odometry, '/odom', 10)
+        self.imu_pub = n.create_publisher(Imu, '/imu/data', 10)
         self.tf_pub = n.create_publisher(TFMessage, '/tf', QoSProfile(depth=100))
         n.create_subscription(LocalizationStatus, '/liteloc/status', self._on(self.statuses), 100)
         n.create_subscription(PoseWithCovarianceStamped, '/liteloc/pose', self._on(self.poses),
@@ -212,13 +213,15 @@ class ScriptedLocalizer:
         self.delay = delay
         self.name = name
         self.calls = []
+        self.ups = []                       # the up direction each call was given
         self.T_cw = make_pose(so3_exp([0.1, 0.2, -0.1]), [0.5, -0.2, 1.5])
         self.covariance = np.diag([1e-4, 2e-4, 3e-4, 1e-5, 2e-5, 3e-5])
         if meta is not None:
             self.map = type('Map', (), {'meta': meta})()
 
-    def localize(self, image, camera, prior_T_cw=None) -> LocalizationResult:
+    def localize(self, image, camera, prior_T_cw=None, up=None) -> LocalizationResult:
         self.calls.append((image, camera, prior_T_cw))
+        self.ups.append(up)
         time.sleep(self.delay)
         return LocalizationResult(success=True, reason='', T_cw=self.T_cw,
                                   covariance=self.covariance.copy(), source='sparse',

@@ -125,7 +125,7 @@ class GroundTruthLocalizer:
         self.fail_every = fail_every
         self.calls = 0
 
-    def localize(self, image, camera, prior_T_cw=None) -> LocalizationResult:
+    def localize(self, image, camera, prior_T_cw=None, up=None) -> LocalizationResult:
         self.calls += 1
         T_cw = self.poses[image.tobytes()].copy()
         T_cw[:3, 3] += [0.01, 0.0, 0.0]           # the camera centre moves by exactly 1 cm

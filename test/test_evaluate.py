@@ -111,7 +111,7 @@ class _FakeLocalizer:
     def __init__(self, map_path, config):
         self.config, self.frames, self.calls = config, {}, 0
 
-    def localize(self, image, camera, prior_T_cw=None):
+    def localize(self, image, camera, prior_T_cw=None, up=None):
         self.calls += 1
         gt = _FakeLocalizer.gt.pop(0)
         if self.calls % 3 == 0:

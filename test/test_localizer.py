@@ -32,7 +32,7 @@ from liteloc_ros.localization.dense_view import lifting_depth
 from liteloc_ros.localization.pnp import PnPResult
 from liteloc_ros.localization.results import QueryFeatures, TIME_KEYS, validate_pose
 from liteloc_ros.localization.tracking import warm_up as warm_up_tracker
-from liteloc_ros.localization.upright import rz, turn_image
+from liteloc_ros.localization.upright import roll_deg, rz, turn_image
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.networks.detector import SceneDetector
 from liteloc_ros.networks.features import DescriptorExtractor
@@ -467,6 +467,10 @@ def test_rolled_camera_localizes_by_its_prior_s_roll_or_a_roll_hypothesis(synthe
         # the inliers are pixels of the image given (residuals of a few px, as upright),
         # not of the turned one (tens of px off at the image's rim)
         assert _median_residual_px(res) < 2 * _median_residual_px(upright) + 1.0
+        # so does the up direction an IMU measures in the camera, without a prior
+        res = loc.localize(rolled, fr.camera, up=T_true[:3, :3] @ loc.views.up)
+        assert res.success and pose_error(res.T_cw, T_true)[0] < 5 * MAX_T_CM, res.reason
+        assert res.turn_deg == pytest.approx(roll_deg(T_true, loc.views.up), abs=1e-6)
         loc.config = LocalizerConfig()
 
 

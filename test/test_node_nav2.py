@@ -161,7 +161,7 @@ class GateRecorder(ScriptedLocalizer):
         self.config = LocalizerConfig()
         self.gates = []
 
-    def localize(self, image, camera, prior_T_cw=None):
+    def localize(self, image, camera, prior_T_cw=None, up=None):
         self.gates.append((self.config.prior.max_translation_m,
                            self.config.prior.max_rotation_deg))
         return super().localize(image, camera, prior_T_cw)
@@ -339,7 +339,7 @@ def test_rviz_config_shows_the_outputs_with_matching_qos():
 class InlierStub(ScriptedLocalizer):
     """A scripted result with one inlier match, at the centre of the working image."""
 
-    def localize(self, image, camera, prior_T_cw=None):
+    def localize(self, image, camera, prior_T_cw=None, up=None):
         result = super().localize(image, camera, prior_T_cw)
         working = camera.undistorted()
         X_cam = working.unproject(np.array([[16.5, 12.5]]), depth=np.array([2.0]))

@@ -20,6 +20,7 @@ from liteloc_ros.localization import (DenseView, LocalizationResult, Localizer,
                                       LocalizerConfig, QueryFeatures, Tracker, TrackingConf,
                                       with_overrides)
 from liteloc_ros.localization.tracking import extrapolate, image_motion_px
+from liteloc_ros.localization.upright import rz
 import numpy as np
 import pytest
 import torch
@@ -205,6 +206,23 @@ def test_tracker_tries_the_turns_when_relocalizing_fails_and_tracks_on_turned():
     loc.single_ok = False
     assert not Tracker(loc).step(IMAGE, CAM, 0.0).success
     assert [c[0] for c in loc.calls] == ['single']
+
+
+def test_tracker_turns_a_first_frame_by_gravity_and_searches_no_roll():
+    loc = FakeLocalizer()
+    tr = Tracker(loc)
+    loc.single_ok = False
+    up = rz(-60.0).T @ np.array([0.0, -1.0, 0.0])     # a camera rolled: the up seen turned
+    res = tr.step(IMAGE, CAM, 0.0, up=up)
+    assert not res.success and [c[0] for c in loc.calls] == ['single']
+    assert loc.turns[-1] == pytest.approx(-60.0)
+    # a track's pose, not the IMU, tells the roll of the frames that follow it
+    loc.single_ok = True
+    assert tr.step(IMAGE, CAM, 10.0, up=up).success
+    tr.step(IMAGE, CAM, 10.1, up=np.array([0.0, -1.0, 0.0]))
+    assert loc.turns[-1] == pytest.approx(-60.0) and loc.calls[-1][0] == 'refine'
+    with pytest.raises(ValueError, match='up'):
+        tr.step(IMAGE, CAM, 10.2, up=np.zeros(3))
 
 
 def test_tracker_prior_and_few_inliers():

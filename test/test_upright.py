@@ -16,7 +16,8 @@
 
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose
-from liteloc_ros.localization.upright import roll_deg, rz, turn_back, turn_image, turn_pixels
+from liteloc_ros.localization.upright import (MIN_UP_TILT_DEG, roll_deg, rz, turn_back,
+                                              turn_image, turn_pixels, up_roll)
 import numpy as np
 import pytest
 
@@ -44,6 +45,20 @@ def test_roll_is_the_turn_that_uprights_the_camera(roll):
     upright = make_pose(rz(turn), np.zeros(3)) @ rolled
     np.testing.assert_allclose(upright, T, atol=1e-9)
     assert turn == pytest.approx(roll, abs=1e-9)
+
+
+@pytest.mark.parametrize('roll', [0.0, 30.0, -120.0])
+def test_measured_up_gives_the_pose_s_roll(roll):
+    T = turn_back(_upright_pose(40.0), roll)
+    up_cam = T[:3, :3] @ UP
+    assert up_roll(3.7 * up_cam) == pytest.approx(roll_deg(T, UP), abs=1e-9)
+    assert up_roll(up_cam) == pytest.approx(roll, abs=1e-9)
+    # a camera looking (almost) straight up has no upright
+    tilt = np.radians(MIN_UP_TILT_DEG - 1.0)
+    assert up_roll([np.sin(tilt), 0.0, -np.cos(tilt)]) is None
+    for bad in ([0.0, 0.0, 0.0], [1.0, np.nan, 0.0], [1.0, 0.0]):
+        with pytest.raises(ValueError, match='up'):
+            up_roll(bad)
 
 
 def test_turn_back_undoes_the_turn_and_keeps_the_centre():

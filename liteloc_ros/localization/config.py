@@ -511,6 +511,8 @@ class RollConf:
     map without its mapping views has no up: only the hypotheses are tried.
 
     :param use_prior: turn the query by its prior's roll when it exceeds ``min_deg``
+    :param use_gravity: without a prior, turn the query by the roll of a measured up direction
+        (an IMU's gravity) when one is given; the roll hypotheses are then not tried
     :param min_deg: a smaller roll is left alone (the descriptors tolerate it)
     :param hypotheses: image rotations (degrees) tried after an upright query fails; every
         45 degrees, since a roll 45 degrees from the nearest one already loses views; empty:
@@ -522,6 +524,7 @@ class RollConf:
     _PATH: ClassVar[str] = 'roll'
 
     use_prior: bool = True
+    use_gravity: bool = True
     min_deg: float = 10.0
     hypotheses: tuple = (90.0, -90.0, 180.0, 45.0, -45.0, 135.0, -135.0)
     max_tries: int = 2

@@ -74,7 +74,7 @@ from .profiling import Timer
 from .results import Estimate, LocalizationResult, QueryFeatures, TIME_KEYS, validate_pose
 from .sparse import Hypothesis, SparseStage
 from .starts import AttemptLog, Start
-from .upright import roll_deg, turn_image, turn_pose, turn_result_back
+from .upright import roll_deg, turn_image, turn_pose, turn_result_back, up_roll
 from .views import MapViews
 from ..camera import Camera
 from ..gaussians.rendering import render
@@ -180,27 +180,33 @@ class Localizer:
     # ------------------------------------------------------------------ public API
 
     def localize(self, image_rgb: np.ndarray, camera: Camera,
-                 prior_T_cw: Optional[np.ndarray] = None) -> LocalizationResult:
+                 prior_T_cw: Optional[np.ndarray] = None,
+                 up: Optional[np.ndarray] = None) -> LocalizationResult:
         """
         Pose of the camera that took ``image_rgb``.
 
         :param image_rgb: RGB image, uint8 [H, W, 3], the size of ``camera``
         :param camera: intrinsics of the image (distortion allowed)
         :param prior_T_cw: optional world-to-camera prior pose (see ``config.prior.mode``)
+        :param up: optional up direction (gravity's opposite) measured in the camera's axes,
+            e.g. by an IMU; it tells the roll when there is no prior (:meth:`gravity_turn`)
         :return: the result; a failure has ``success=False``, a ``reason`` and no pose
-        :raises ValueError: on an invalid image, camera or prior
+        :raises ValueError: on an invalid image, camera, prior or up
 
         The image is described upright (``config.roll``): turned by the prior's roll against
-        the map's up when there is a prior; when that fails, turned by the roll hypotheses
-        (:meth:`localize_turned`) before the retrieval starts are tried upright; the upright
+        the map's up when there is a prior, else by the roll ``up`` measures; when that fails,
+        turned by the roll hypotheses (:meth:`localize_turned`; not after a measured roll,
+        which they cannot better) before the retrieval starts are tried upright; the upright
         failure's reason is kept.
         """
         t0 = time.perf_counter()
         if prior_T_cw is not None:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
-        turn = self.upright_turn(prior_T_cw) or 0.0
+        turn, gravity = self.upright_turn(prior_T_cw), self.gravity_turn(up)
+        measured = turn is None and gravity is not None
+        turn = (gravity if measured else turn) or 0.0
         query = self.describe(image_rgb, camera, turn)
-        turns = bool(self.config.roll.hypotheses)
+        turns = bool(self.config.roll.hypotheses) and not measured
         result = self.localize_features(query, prior_T_cw, t0, retrieve=not turns)
         if not result.success and turns:
             turned = self.localize_turned(image_rgb, camera, prior_T_cw, turn, t0,
@@ -261,6 +267,23 @@ class Localizer:
             return None
         turn = roll_deg(T_cw, self.views.up)
         return turn if abs(turn) >= rc.min_deg else 0.0
+
+    def gravity_turn(self, up: Optional[np.ndarray]) -> Optional[float]:
+        """
+        Turn (degrees) that makes a camera upright by a measured up direction in its axes.
+
+        The map's up is taken to be gravity's opposite (the mapping cameras were held level);
+        None without ``up``, with ``roll.use_gravity`` off, or when ``up`` is too close to the
+        optical axis to tell a roll; 0 below ``roll.min_deg``.
+
+        :raises ValueError: when ``up`` is not a finite non-zero 3-vector
+        """
+        if up is None:
+            return None
+        turn = up_roll(up)
+        if turn is None or not self.config.roll.use_gravity:
+            return None
+        return turn if abs(turn) >= self.config.roll.min_deg else 0.0
 
     def warm_up(self, camera: Optional[Camera] = None) -> float:
         """

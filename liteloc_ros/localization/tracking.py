@@ -164,7 +164,8 @@ class Tracker:
         self._view = None
 
     def step(self, image_rgb: np.ndarray, camera: Camera, stamp_s: float,
-             prior_T_cw: Optional[np.ndarray] = None) -> LocalizationResult:
+             prior_T_cw: Optional[np.ndarray] = None,
+             up: Optional[np.ndarray] = None) -> LocalizationResult:
         """
         Localize the next frame, by tracking when possible, else single-shot.
 
@@ -174,11 +175,15 @@ class Tracker:
         :param prior_T_cw: optional world-to-camera pose from elsewhere (e.g. odometry): while
             tracking it replaces the motion model's prediction; when relocalizing it is the
             single-shot prior (``config.prior.mode``)
+        :param up: optional up direction measured in the camera's axes (an IMU's gravity):
+            the frame's roll when there is neither a prior nor a track
+            (:meth:`Localizer.gravity_turn`)
         :return: the result, with ``mode`` and ``fallback_reason`` set
-        :raises ValueError: on an invalid image, camera, stamp or prior
+        :raises ValueError: on an invalid image, camera, stamp, prior or up
 
         A frame that fails single-shot is tried turned about its optical axis
-        (``roll.hypotheses``, :meth:`Localizer.localize_turned`) before the failure stands;
+        (``roll.hypotheses``, :meth:`Localizer.localize_turned`; not when ``up`` gave its
+        roll) before the failure stands;
         while relocalizing fails, that and the retrieval starts run at most once per
         ``tracking.fallback_retry_s``.
         """
@@ -189,13 +194,17 @@ class Tracker:
             prior_T_cw = validate_pose(prior_T_cw, 'prior_T_cw')
         last = prior_T_cw if prior_T_cw is not None else \
             (self._history[-1][1] if self._history else None)
-        query = self.localizer.describe(image_rgb, camera, self._next_turn(last))
+        gravity = self.localizer.gravity_turn(up)
+        measured = last is None and gravity is not None
+        turn = gravity if measured else self._next_turn(last)
+        query = self.localizer.describe(image_rgb, camera, turn)
         fallbacks = not stamp_s - self._fallbacks_s < self.conf.fallback_retry_s
         result = self.step_features(query, stamp_s, prior_T_cw, start_time=t0,
                                     fallbacks=fallbacks)
         if not result.success and fallbacks:
             self._fallbacks_s = stamp_s
-        if not result.success and fallbacks and self.localizer.config.roll.hypotheses:
+        if not result.success and fallbacks and not measured and \
+                self.localizer.config.roll.hypotheses:
             turned = self.localizer.localize_turned(image_rgb, camera, prior_T_cw,
                                                     query.turn_deg, t0,
                                                     beat=result.sparse_inliers)

@@ -20,6 +20,9 @@ warped by the homography ``K Rz K^-1`` of a rotation ``Rz`` about the optical ax
 any pinhole ``K``, unlike a rotation of the pixels), which makes it the image of a camera
 ``c'`` with ``R_c'c = Rz`` at the same centre. A pose found for ``c'`` is turned back by
 ``Rz^T``; the world-frame covariance is the same for both cameras.
+
+The turn comes from a pose (its roll against the map's up) or from the up direction measured
+in the camera (gravity from an IMU), which are the same thing: the up vector in camera axes.
 """
 
 from typing import Optional
@@ -39,6 +42,11 @@ def rz(angle_deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+#: An up direction closer than this to the optical axis (degrees) tells no roll: the camera
+#: looks straight up or down, and the image has no upright.
+MIN_UP_TILT_DEG = 15.0
+
+
 def roll_deg(T_cw: np.ndarray, up: np.ndarray) -> float:
     """
     Roll of a camera against the map's up: the turn :func:`turn_image` must apply to upright it.
@@ -47,8 +55,30 @@ def roll_deg(T_cw: np.ndarray, up: np.ndarray) -> float:
     :param up: the map's unit up vector (world)
     :return: degrees in (-180, 180]; 0 when the up vector projects onto the image's -v axis
     """
-    u = T_cw[:3, :3] @ up                  # up in camera axes (x right, y down)
-    return float(np.degrees(np.arctan2(-u[0], -u[1])))
+    return roll_of_up(T_cw[:3, :3] @ up)
+
+
+def roll_of_up(up_cam: np.ndarray) -> float:
+    """Return the roll (:func:`roll_deg`) of a camera seeing up along ``up_cam`` (its axes)."""
+    return float(np.degrees(np.arctan2(-up_cam[0], -up_cam[1])))
+
+
+def up_roll(up_cam) -> Optional[float]:
+    """
+    Roll of a camera from a measured up direction in its axes (gravity's opposite, e.g. an IMU).
+
+    :param up_cam: 3-vector, any non-zero length
+    :return: degrees as :func:`roll_deg`; None when ``up_cam`` is within
+        :data:`MIN_UP_TILT_DEG` of the optical axis
+    :raises ValueError: when it is not a finite non-zero 3-vector
+    """
+    u = np.asarray(up_cam, dtype=np.float64)
+    if u.shape != (3,) or not np.all(np.isfinite(u)) or not np.linalg.norm(u) > 0:
+        raise ValueError(f'up must be a finite non-zero 3-vector, got {up_cam!r}')
+    u = u / np.linalg.norm(u)
+    if np.hypot(u[0], u[1]) < np.sin(np.radians(MIN_UP_TILT_DEG)):
+        return None
+    return roll_of_up(u)
 
 
 def turn_image(image: np.ndarray, camera: Camera, angle_deg: float) -> np.ndarray:

@@ -103,6 +103,14 @@ class Frames:
         except TransformError as e:
             return None, f'waiting for the camera mount {base} -> {frame} on TF: {e}', []
 
+    def lookup(self, target: str, source: str, stamp_ns: int) -> np.ndarray:
+        """
+        ``T_target_source`` on /tf and /tf_static at a stamp (within ``odom_tolerance_s``).
+
+        :raises TransformError: while TF does not have it
+        """
+        return self._tf.lookup(target, source, stamp_ns, self._tol_ns)
+
     def odom_base_at(self, stamp_ns: int) -> Tuple[Optional[np.ndarray], str, str]:
         """``(T_odom_base, source, '')`` at a stamp from a /tf chain or odometry; else why not."""
         s = self._s

@@ -30,8 +30,10 @@ node's namespace; ``/tf``, ``/tf_static`` and ``/diagnostics`` are absolute): im
 (``sensor_msgs/Image``, or ``sensor_msgs/CompressedImage`` on ``<image_topic>/compressed``
 with ``image_transport: compressed``) and ``CameraInfo`` in (sensor-data QoS unless
 ``image_qos`` is ``reliable``), an optional prior pose in (of the camera, or of the base with
-``prior_frame: base``), ``initialpose`` in (RViz's robot pose in ``map_frame``, as AMCL takes
-it: seeds the next frame, widens its prior gate by its covariance, restarts tracking);
+``prior_frame: base``), an optional ``sensor_msgs/Imu`` on ``imu_topic`` (without a prior or
+a track, its gravity tells the roll the image is turned upright by), ``initialpose`` in
+(RViz's robot pose in ``map_frame``, as AMCL takes it: seeds the next frame, widens its prior
+gate by its covariance, restarts tracking);
 ``PoseWithCovarianceStamped`` out (RELIABLE + TRANSIENT_LOCAL, depth 1): the camera's optical
 frame in ``map_frame``, or with ``base_frame`` set the base's pose with the covariance carried
 over to it; the camera mount is ``base_from_camera`` or, with ``camera_mount`` resolving to
@@ -97,7 +99,7 @@ from rclpy.qos import (DurabilityPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
@@ -105,6 +107,7 @@ from tf2_msgs.msg import TFMessage
 from .convert import (camera_from_info, compressed_to_rgb, error_status, fill_profile,
                       image_to_rgb, result_to_status, stamp_to_ns)
 from .frames import Frames
+from .gravity import Gravity
 from .logs import LogRoute
 from .outputs import diagnostic_array, Outputs
 from .params import (check_choices, CONFIG_PARAMETERS, localizer_config, PARAMETERS, Settings,
@@ -207,6 +210,7 @@ class LocalizerNode(LifecycleNode):
         self._mounts_logged: Dict[str, str] = {}
         self._prior_timeout_ns = int(self._params['prior_timeout_s'] * 1e9)
         self._frames: Optional[Frames] = None
+        self._gravity: Optional[Gravity] = None
         self._out: Optional[Outputs] = None
         # ~/load_map: its own group, so an executor of several threads (a host's) runs it
         # beside the inputs; on main()'s single thread a load holds the callbacks that long
@@ -255,6 +259,8 @@ class LocalizerNode(LifecycleNode):
         self._map_record = _map_camera_record(localizer)
         self._prior_timeout_ns = int(settings['prior_timeout_s'] * 1e9)
         self._frames = Frames(settings)
+        self._gravity = Gravity(self._frames, settings['imu_tolerance_s'],
+                                settings['base_frame']) if settings['imu_topic'] else None
         self._out = Outputs(self, settings)
         self._entities['relocalize_srv'] = self.create_service(Trigger, '~/relocalize',
                                                                self._on_relocalize)
@@ -297,7 +303,10 @@ class LocalizerNode(LifecycleNode):
         # relative, as AMCL's: RViz's "2D Pose Estimate" publishes /initialpose
         subs.append(self.create_subscription(PoseWithCovarianceStamped, 'initialpose',
                                              self._on_initialpose, 10))
-        if s['publish_tf'] or s.mount == 'tf':
+        if s['imu_topic']:
+            subs.append(self.create_subscription(Imu, s['imu_topic'], self._on_imu,
+                                                 qos_profile_sensor_data))
+        if s['publish_tf'] or s.mount == 'tf' or s['imu_topic']:
             subs.append(self.create_subscription(TFMessage, '/tf', self._on_tf,
                                                  QoSProfile(depth=100)))
             # a mount published before this node started must arrive: transient local
@@ -522,17 +531,23 @@ class LocalizerNode(LifecycleNode):
         try:
             self._frames.add_odometry(msg)
         except ValueError as e:
-            self._report_bad_odometry(msg.header, str(e))
+            self._report_bad_side_input(msg.header, str(e))
+
+    def _on_imu(self, msg: Imu) -> None:
+        try:
+            self._gravity.add(msg)
+        except ValueError as e:
+            self._report_bad_side_input(msg.header, f'Imu rejected: {e}')
 
     def _on_tf(self, msg: TFMessage) -> None:
         for header, reason in self._frames.add_transforms(msg, static=False):
-            self._report_bad_odometry(header, reason)
+            self._report_bad_side_input(header, reason)
 
     def _on_tf_static(self, msg: TFMessage) -> None:
         for header, reason in self._frames.add_transforms(msg, static=True):
-            self._report_bad_odometry(header, reason)
+            self._report_bad_side_input(header, reason)
 
-    def _report_bad_odometry(self, header: Header, reason: str) -> None:
+    def _report_bad_side_input(self, header: Header, reason: str) -> None:
         now = time.monotonic()
         if now - self._bad_reported.get(reason, -1e9) < BAD_ODOM_REPORT_S:
             return
@@ -568,6 +583,10 @@ class LocalizerNode(LifecycleNode):
         if why:
             self._reject(header, LocalizationStatus.WAITING_FOR_TRANSFORM, _join(why, note))
             return
+        up = None
+        if self._gravity is not None:
+            up, why = self._gravity.up_in_camera(header.frame_id, stamp_ns, T_base_cam)
+            note = _join(note, why)
         prior = self._priors.take(stamp_ns, self._params['prior_mode'], self._prior_timeout_ns)
         prior_T_cw = None
         if prior is not None:
@@ -575,7 +594,7 @@ class LocalizerNode(LifecycleNode):
             prior_T_cw = invert_pose(T_map_cam)
         self._worker.slot.put(Job(header, stamp_ns, decode, camera, prior_T_cw, received, note,
                                   T_base_cam, prior.widen if prior is not None else None,
-                                  prior is not None and prior.initial))
+                                  prior is not None and prior.initial, up=up))
 
     def _camera_mount(self, image_frame: str, stamp_ns: int) -> Tuple[Optional[np.ndarray], str]:
         """``(T_base_cam, '')`` of an image, or ``(None, why)`` while TF does not have it."""
@@ -733,6 +752,8 @@ class LocalizerNode(LifecycleNode):
             values['camera_mount'] = self._settings.mount
         if self._settings is not None and self._settings['publish_tf'] and self._frames:
             values.update(self._frames.diagnostics())
+        if self._gravity is not None:
+            values.update(self._gravity.diagnostics())
         self._diag_pub.publish(diagnostic_array(
             f'{self.get_name()}: localization', level, message, str(self._params['map']),
             values, self.get_clock().now().to_msg()))

@@ -38,7 +38,7 @@ prior_mode          prior.mode              str
 device              device                  str
 tracking_max_gap_s  tracking.max_gap_s      float
 retrieval           retrieval.enabled       bool
-roll_search         roll.hypotheses         (90, -90, 180) if true, else none
+roll_search         roll.hypotheses         every 45 degrees if true, else none
 ==================  ======================  =========================================
 """
 
@@ -189,10 +189,20 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
               'views that see no mapped surface they let wrong poses through.',
               when='runtime'),
     ParamSpec('roll_search', True,
-              'When an image fails, try it again turned by 90, -90 and 180 degrees about the '
-              'optical axis (a camera mounted or held on its side); with a prior or a '
-              'tracked pose the image is turned upright by its roll in any case.',
+              'When an image fails, try it again turned about the optical axis, every 45 '
+              'degrees (the two turns with the most sparse inliers: a camera mounted or held '
+              'on its side); with a prior, a tracked pose or imu_topic the image is turned '
+              'upright by its roll in any case (and with imu_topic not searched).',
               when='runtime'),
+    ParamSpec('imu_topic', '',
+              'Input sensor_msgs/Imu (optional, empty: none): without a prior or a track, '
+              'its gravity gives the roll the image is turned upright by (its orientation '
+              'when it reports one, else its accelerometer at about 1 g). The IMU mount is '
+              'TF (the image frame -> the Imu frame_id), or the camera mount for an IMU in '
+              'base_frame.'),
+    ParamSpec('imu_tolerance_s', 0.05,
+              'An Imu sample must be this close to the image stamp (seconds).',
+              value_range=(0.0, 10.0)),
     ParamSpec('prior_timeout_s', 1.0,
               'A prior is used only if its stamp is within this many seconds of the image.',
               when='runtime', value_range=(0.0, 1e6)),
@@ -266,7 +276,7 @@ CONFIG_PARAMETERS: Tuple[ConfigParam, ...] = (
     ConfigParam('tracking_max_gap_s', 'tracking.max_gap_s', float, 'float'),
     ConfigParam('retrieval', 'retrieval.enabled', bool, 'bool'),
     ConfigParam('roll_search', 'roll.hypotheses', _roll_hypotheses,
-                '(90, -90, 180) if true, else none'),
+                'every 45 degrees if true, else none'),
 )
 
 

@@ -222,6 +222,7 @@ class Job:
     :param T_base_cam: the camera mount (None without ``base_frame``)
     :param widen: widening of the prior gate (m, deg) for this frame
     :param restart: restart tracking from the prior (an initial pose)
+    :param up: the up direction in the camera's axes (an IMU's gravity) or None
     :param image: the decoded image (set by the worker)
     """
 
@@ -235,6 +236,7 @@ class Job:
     T_base_cam: Optional[np.ndarray] = None
     widen: Optional[Tuple[float, float]] = None
     restart: bool = False
+    up: Optional[np.ndarray] = None
     image: Optional[np.ndarray] = None
 
 
@@ -425,14 +427,15 @@ class FrameWorker:
         """Track (a :class:`Tracker` over a real :class:`Localizer`) or localize single-shot."""
         if not (self._tracking() and isinstance(localizer, Localizer)):
             self._tracker, self._track = None, None
-            return localizer.localize(job.image, job.camera, prior_T_cw=prior)
+            return localizer.localize(job.image, job.camera, prior_T_cw=prior, up=job.up)
         tracker = self._tracker_for(localizer)
         if relocalize or job.restart:
             tracker.reset()
         tracker.conf = localizer.config.tracking       # tracking_max_gap_s at runtime
         if prior is None:
             prior = self._odometry_prior(tracker, job)
-        result = tracker.step(job.image, job.camera, job.stamp_ns * 1e-9, prior_T_cw=prior)
+        result = tracker.step(job.image, job.camera, job.stamp_ns * 1e-9, prior_T_cw=prior,
+                              up=job.up)
         if result.success and tracker.tracking and job.T_base_cam is not None:
             self._track = _Track(job.stamp_ns, np.asarray(result.T_cw), job.T_base_cam)
         elif not tracker.tracking:
