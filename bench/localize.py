@@ -27,6 +27,10 @@ shared machine whose load drifts: compare ratios. Rows (:data:`VARIANTS`):
 - ``tracking``: a :class:`~liteloc_ros.localization.tracking.Tracker` over the queries in
   dataset order (stamps from the frame numbers, ``--fps``); ``tracking_1`` /
   ``tracking_1_uncondensed``: the same with one dense iteration, condensed or not;
+- ``fixed_point``: the dense stage started at the ground-truth pose (``prior.mode='always'``
+  with the true pose as the prior): where it settles is the field's own precision, reported
+  in cm and as ``median_px_at_depth`` (the camera-centre error in 640 px pixels at the scene's
+  depth); ``--extra fixed_point_NAME:...`` rows are the same with overrides;
 - the condensing ablation, single-shot: ``condensed_4`` / ``uncondensed_4`` (fixed 4
   iterations), ``condensed_1`` / ``uncondensed_1`` (1 iteration);
 - ``sift``: the structure-based SIFT peer (``bench/sift_peer.py``), built from the training
@@ -79,6 +83,7 @@ import torch
 #: Variant name -> (preset, overrides of it, tracking).
 VARIANTS = {
     'single_shot': ('default', {}, False),
+    'fixed_point': ('default', {}, False),
     'fixed4': ('fixed4', {}, False),
     'tracking': ('default', {}, True),
     'tracking_1': ('default', {'tracking.dense_iters': 1}, True),
@@ -116,9 +121,12 @@ def parse_tree_row(spec: str):
     return name, (Path(src), kw, name.startswith('tracking'))
 
 
-def make_localize(loc_module, camera_cls, map_arg, conf, tracking: bool):
+def make_localize(loc_module, camera_cls, map_arg, conf, tracking: bool,
+                  from_truth: bool = False):
     """
     One row's ``localize(image, frame, stamp)`` with a package's own localizer.
+
+    With ``from_truth`` (single-shot rows only) the frame's ground-truth pose is the prior.
 
     :param loc_module: a ``localization`` module (this tree's or another tree's,
         :mod:`baseline_tree`), with its ``Localizer``, ``Tracker``
@@ -132,7 +140,8 @@ def make_localize(loc_module, camera_cls, map_arg, conf, tracking: bool):
         c = fr.camera
         return c if isinstance(c, camera_cls) else camera_cls(c.width, c.height, c.K, c.dist)
     if not tracking:
-        return (lambda image, fr, stamp: loc.localize(image, cam(fr))), None
+        return (lambda image, fr, stamp: loc.localize(
+            image, cam(fr), prior_T_cw=fr.T_cw if from_truth else None)), None
     tracker = loc_module.Tracker(loc)
 
     def step(image, fr, stamp, seq=[None]):
@@ -178,6 +187,10 @@ class Runner:
                        attempts=attempt_records(res, frame.T_cw) if hasattr(res, 'attempts')
                        else [])
         t, r = pose_error(T_cw, frame.T_cw) if ok else (math.inf, math.inf)
+        depth = getattr(res, 'scene_depth_m', 0.0) if ok else 0.0
+        if depth > 0:              # the centre error in 640 px pixels at the scene's depth
+            c = frame.camera
+            rec['px_at_depth'] = t * 1e-2 * c.K[0, 0] * 640.0 / max(c.size) / depth
         cov = getattr(res, 'covariance', None) if ok else None
         rec.update(t_err_cm=t, r_err_deg=r, covariance=cov,
                    error6=pose_error_vector(T_cw, frame.T_cw) if cov is not None else None)
@@ -202,6 +215,8 @@ class Runner:
             'median_cpu_s': float(np.median([r['cpu_s'] for r in recs])),
             'mean_dense_iterations': float(np.mean([r['dense_iterations'] for r in recs])),
             'tracked': int(sum(r['mode'] == 'tracking' for r in recs)),
+            'median_px_at_depth': fin(np.median([r['px_at_depth'] for r in recs
+                                                 if 'px_at_depth' in r] or [math.inf])),
             'covariance': covariance_report(recs),
             'refusals': refusal_report(recs),
             'fallback_reasons': dict(Counter(
@@ -287,9 +302,11 @@ def main() -> None:
     specs = {name: VARIANTS[name] for name in args.variants}
     specs.update(parse_extra(spec) for spec in args.extra)
     for name, (preset, kw, tracking) in specs.items():
+        truth = name.startswith('fixed_point')
         cfg = with_overrides(get_conf(preset), dict(kw, device=args.device,
-                                                    render_backend=args.backend))
-        localize, reset = make_localize(localization, Camera, m, cfg, tracking)
+                                                    render_backend=args.backend,
+                                                    **({'prior.mode': 'always'} if truth else {})))
+        localize, reset = make_localize(localization, Camera, m, cfg, tracking, truth)
         runners.append(Runner(name, localize, args.profile, reset=reset))
     trees = dict(parse_tree_row(spec) for spec in args.tree_row)
     if args.baseline_src is not None:

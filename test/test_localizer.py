@@ -22,13 +22,16 @@ import cv2
 from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.datasets.synthetic import generate_scene
+from liteloc_ros.gaussians.constants import EPS2D
 from liteloc_ros.gaussians.gaussian_field import GaussianField
 from liteloc_ros.gaussians.render_types import RenderOutput
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
+from liteloc_ros.localization import dense as dense_module
 from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, Localizer,
                                       LocalizerConfig, PriorConf, Tracker, with_overrides)
 from liteloc_ros.localization.dense import Trial
-from liteloc_ros.localization.dense_view import lifting_depth
+from liteloc_ros.localization.dense_view import DenseGrid, lifting_depth
+from liteloc_ros.localization.localizer import train_scale
 from liteloc_ros.localization.pnp import PnPResult
 from liteloc_ros.localization.results import QueryFeatures, TIME_KEYS, validate_pose
 from liteloc_ros.localization.tracking import warm_up as warm_up_tracker
@@ -543,3 +546,26 @@ def test_final_iteration_renders_finer_and_runs_once_more(synthetic_map, monkeyp
     assert pose_error(res.T_cw, fr.T_cw)[0] <= 2 * MAX_T_CM
     with pytest.raises(ValueError, match='final_downsample'):
         DenseConf(final_downsample=3)
+
+
+def test_dense_stage_renders_with_the_dilation_its_field_was_trained_with(monkeypatch):
+    class Rendered(Exception):
+        pass
+
+    seen = []
+
+    def fake_render(*args, eps2d, **kwargs):
+        seen.append(eps2d)
+        raise Rendered
+    monkeypatch.setattr(dense_module, 'render', fake_render)
+    grid = DenseGrid.of(Camera.pinhole(640, 480, 500.0, 500.0, 320.0, 240.0), 8, 4, False)
+    # renders at 1/4 of a field trained at 1/8 widen the dilation 4x; trained at 1/4, not at all
+    for scale, expected in ((1, 4 * EPS2D), (2, EPS2D)):
+        stage = dense_module.DenseStage(None, 8, LocalizerConfig(), train_scale=scale)
+        with pytest.raises(Rendered):
+            stage.render_view(np.eye(4), grid)
+        assert seen[-1] == pytest.approx(expected)
+    assert train_scale({}) == 1 and train_scale({'field': {'train_scale': 2}}) == 2
+    for bad in (0, 1.5, True, '2'):
+        with pytest.raises(ValueError, match='train_scale'):
+            train_scale({'field': {'train_scale': bad}})

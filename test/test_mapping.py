@@ -62,6 +62,7 @@ def test_map_file_loads_with_meta(mapped):
                                   'global_descriptors'}
     assert np.isfinite(tr['final_loss'])
     assert m.meta['detector']['stride'] == 4.0
+    assert m.meta['field'] == {'train_scale': 1}
     # the mapping cameras travel with the map, in the dataset's order
     frames = load_dataset(mapped[0]).split('train')
     assert m.views['T_cw'].shape[0] == len(frames) == m.meta['dataset']['train_frames']
@@ -337,3 +338,34 @@ def test_validation_views_steer_the_schedule(mapped, tmp_path):
     assert not (tmp_path / 'val' / 'field_best.safetensors').exists()
     with pytest.raises(ValueError, match='validation_stride'):
         train.TrainConf(validation_every=10, validation_stride=1)
+
+
+def test_fine_steps_fit_the_finer_renders_and_the_map_records_their_scale(mapped, tmp_path):
+    root, out, conf = mapped
+    work = Path(str(out) + '.work')
+    frames = load_dataset(root).split('train')
+    views = train.load_views(frames, descriptors.DescriptorCache(
+        work / 'descriptors' / 'xfeat-64d-160'), None)
+    v = views[0]
+    cam, gt, _ = v.at_scale(2)
+    assert (cam.width, cam.height) == (2 * v.camera.width, 2 * v.camera.height)
+    torch.testing.assert_close(gt.norm(dim=-1), torch.ones(gt.shape[:2]))
+    # the upsampled targets, pooled back onto the grid, are the grid's descriptors
+    pooled = F.avg_pool2d(gt.permute(2, 0, 1)[None], 2)[0].permute(1, 2, 0)
+    cos = F.cosine_similarity(pooled, v.desc.float(), dim=-1)
+    assert float(cos.mean()) > 0.95
+    # fine steps are the last ones, and fit the renders at that scale better than before
+    c = replace(conf.train, steps=40, fine_steps=30, fine_scale=2, densify=False,
+                checkpoint_every=0)
+    trainer = train.Trainer(c, load_map(out).field, train.scene_extent(frames))
+    before = train.validation_score(trainer.field, views, scale=2)
+    scales = []
+    for _ in range(c.steps):
+        scales.append(trainer.scale)
+        trainer.train_step(views[train.view_order(len(views), c.seed, trainer.step)])
+    assert scales == [1] * 10 + [2] * 30
+    assert train.validation_score(trainer.field, views, scale=2) > before
+    with pytest.raises(ValueError, match='fine_scale'):
+        train.TrainConf(fine_scale=3)
+    with pytest.raises(ValueError, match='fine_steps'):
+        train.TrainConf(steps=10, fine_steps=11)

@@ -103,10 +103,14 @@ class DenseStage:
     :param field: the map's Gaussian field (float32, on the localizer's device)
     :param stride: descriptor grid stride of the map's backbone (working pixels per cell)
     :param config: the localizer's options (``dense``, ``pnp``, ``render_backend``)
+    :param train_scale: the render scale the field was last trained at, in multiples of the
+        descriptor grid (the map's ``field.train_scale``; 1 for maps that do not say)
     """
 
-    def __init__(self, field: GaussianField, stride: int, config: LocalizerConfig):
+    def __init__(self, field: GaussianField, stride: int, config: LocalizerConfig,
+                 train_scale: int = 1):
         self.field, self.stride, self.config = field, stride, config
+        self.train_scale = train_scale
 
     @property
     def _pnp_args(self) -> Dict[str, object]:
@@ -278,10 +282,10 @@ class DenseStage:
     def render_view(self, T_cw: np.ndarray, grid: DenseGrid) -> DenseView:
         """Render features, alpha and the lifting depth at ``T_cw`` at the render resolution."""
         cam = grid.cam_render
-        # The field was fitted to renders on the descriptor grid (1 / stride of the working
-        # image), dilation included: rendering k times finer needs a k^2 larger dilation to
+        # The field was fitted to renders at train_scale x the descriptor grid, dilation
+        # included: rendering k times finer than that needs a k^2 larger dilation to
         # reproduce those renders rather than sharper, untrained ones.
-        k = cam.width / grid.w
+        k = cam.width / (grid.w * self.train_scale)
         dense = self.config.dense
         out = render(self.field, cam.K, T_cw, cam.width, cam.height,
                      backend=self.config.render_backend, eps2d=EPS2D * k * k,

@@ -96,6 +96,20 @@ _MMAP_THRESHOLD_BYTES = 32 << 20          # glibc's largest allowed value on 64-
 _TRIM_THRESHOLD_BYTES = 256 << 20
 
 
+def train_scale(meta: dict) -> int:
+    """
+    Return the render scale a map's field was trained at (``meta['field']['train_scale']``).
+
+    1 when the map does not say (maps made before the scale was recorded).
+
+    :raises ValueError: when the map records one that is not a positive integer
+    """
+    scale = (meta.get('field') or {}).get('train_scale', 1)
+    if isinstance(scale, bool) or not isinstance(scale, int) or scale < 1:
+        raise ValueError(f'map meta field.train_scale must be a positive integer, got {scale!r}')
+    return scale
+
+
 def reuse_freed_memory() -> bool:
     """
     Make glibc keep freed memory for reuse instead of returning it to the system.
@@ -160,7 +174,7 @@ class Localizer:
         self.landmark_xyz = self.field.means[ids].detach().cpu().double().numpy()
         self.sparse = SparseStage(self.detector, self.landmark_desc, self.landmark_xyz,
                                   self.stride, config)
-        self.dense = DenseStage(self.field, self.stride, config)
+        self.dense = DenseStage(self.field, self.stride, config, train_scale(m.meta))
         self.views = MapViews(getattr(m, 'views', {}) or {}, getattr(m, 'retrieval', {}) or {},
                               self.landmark_xyz)
         if not self.views.can_retrieve:

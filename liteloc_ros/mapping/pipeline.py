@@ -250,6 +250,7 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
         'cameras': camera_record(f.camera for f in ds.split('train')),
         'detector': {'upsample': conf.detector.upsample,
                      'stride': cache.backbone['stride'] / conf.detector.upsample},
+        'field': {'train_scale': int(summary.get('train_scale', 1))},
         'training': dict(summary, num_gaussians=field.num,
                          num_landmarks=int(landmarks.load(lm_path).numel()),
                          phase_s=times),

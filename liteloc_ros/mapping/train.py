@@ -28,6 +28,13 @@ per parameter group (features ``lr_features = 1e-3`` as in LiteLoc; positions ``
 times the scene extent, decayed exponentially to 1 % as 3DGS). Adaptive density control comes from
 :mod:`liteloc_ros.gaussians.strategy`, driven by the feature loss, capped at ``max_gaussians``.
 
+With ``fine_steps``, the last steps render at ``fine_scale`` times the descriptor grid (2: 1/4
+of the network input) against the descriptor maps upsampled bilinearly and renormalised: the
+dense stage matches at 1/4, and a field fitted only at 1/8 cannot hold what a 1/4 render
+shows (where Gaussians sit, how sharp their edges are). The map records the scale, so that
+the dense stage renders it with the dilation it was trained with. Density control reads
+image-plane gradients normalised by the render's size, so its threshold holds at any scale.
+
 With ``validation_every``, every ``validation_stride``-th training view is held out of the
 optimisation, and every ``validation_every`` steps the field is scored on those views (mean
 cosine of the rendered features and the descriptors where the render is opaque); the field
@@ -70,6 +77,8 @@ logger = logging.getLogger(__name__)
 
 PathLike = Union[str, Path]
 DEPTH_SOURCES = ('auto', 'sensor', 'points')
+#: Render scales of the fine steps (multiples of the descriptor grid).
+FINE_SCALES = (1, 2, 4)
 
 
 @dataclass
@@ -106,6 +115,9 @@ class TrainConf:
     :param validation_every: score held-out training views every this many steps and keep the
         best field (0: off, every view trains and the last field is kept)
     :param validation_stride: every this many-th training view is held out for that
+    :param fine_scale: render scale of the last ``fine_steps`` steps, in multiples of the
+        descriptor grid (1: the grid itself)
+    :param fine_steps: how many of the ``steps`` (the last ones) train at ``fine_scale``
     :param snapshot_steps: steps after which the field is also saved as
         ``field_<step>.safetensors`` (for fidelity-against-steps curves).
     :param seed: random seed.
@@ -136,6 +148,8 @@ class TrainConf:
     checkpoint_every: int = 500
     validation_every: int = 0
     validation_stride: int = 10
+    fine_scale: int = 1
+    fine_steps: int = 0
     snapshot_steps: Tuple[int, ...] = ()
     seed: int = 0
     device: str = 'cpu'
@@ -148,6 +162,9 @@ class TrainConf:
             raise ValueError('max_gaussians_per_cell must be >= 0')
         if self.validation_every < 0 or self.validation_stride < 2:
             raise ValueError('validation_every must be >= 0 and validation_stride >= 2')
+        if self.fine_scale not in FINE_SCALES or not 0 <= self.fine_steps <= self.steps:
+            raise ValueError(f'fine_scale must be one of {FINE_SCALES} and fine_steps in '
+                             f'[0, steps], got {self.fine_scale} and {self.fine_steps}')
         for name in ('depth_weight', 'flat_weight', 'opacity_weight'):
             if not getattr(self, name) >= 0:
                 raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
@@ -162,6 +179,24 @@ class View:
     T_cw: np.ndarray
     desc: torch.Tensor                    # [h, w, D] float16
     depth: Optional[torch.Tensor] = None  # [h, w] metres, 0 = invalid
+
+    def at_scale(self, scale: int) -> Tuple[Camera, torch.Tensor, Optional[torch.Tensor]]:
+        """
+        Camera, float32 target descriptors and depth of this view at ``scale`` x its grid.
+
+        Descriptors are upsampled bilinearly and renormalised (the teacher's map is smooth
+        between its cells); depth by nearest neighbour (0 stays "no measurement").
+        """
+        desc = self.desc.float()
+        if scale == 1:
+            return self.camera, desc, self.depth
+        cam = self.camera.scaled(self.camera.width * scale, self.camera.height * scale)
+        up = torch.nn.functional.interpolate(desc.permute(2, 0, 1)[None], scale_factor=scale,
+                                             mode='bilinear', align_corners=False)
+        desc = torch.nn.functional.normalize(up[0].permute(1, 2, 0), dim=-1).contiguous()
+        depth = None if self.depth is None else torch.nn.functional.interpolate(
+            self.depth[None, None], scale_factor=scale, mode='nearest')[0, 0]
+        return cam, desc, depth
 
 
 def grid_depth(frame: Frame, cam: Camera) -> Optional[np.ndarray]:
@@ -294,19 +329,24 @@ class Trainer:
         for g in self.optimizers['means'].param_groups:
             g['lr'] = lr
 
+    @property
+    def scale(self) -> int:
+        """Render scale of the current step (``fine_scale`` during the last ``fine_steps``)."""
+        c = self.conf
+        return c.fine_scale if c.fine_steps and self.step >= c.steps - c.fine_steps else 1
+
     def train_step(self, view: View) -> Dict[str, float]:
         """One render, loss, backward, optimizer and density-control step."""
         torch.manual_seed(self.conf.seed * 1_000_003 + self.step)
         self.set_lr()
         f = self.field
-        cam = view.camera
+        cam, gt, depth = view.at_scale(self.scale)
         out = render(f, cam.K, view.T_cw, cam.width, cam.height, backend=self.conf.backend)
-        gt = view.desc.to(self.device, torch.float32)
-        loss_f = (out.features - gt).abs().mean()
+        loss_f = (out.features - gt.to(self.device)).abs().mean()
         loss = loss_f
         loss_d = torch.zeros(())
-        if self.conf.depth_weight > 0 and view.depth is not None:
-            d = view.depth.to(self.device)
+        if self.conf.depth_weight > 0 and depth is not None:
+            d = depth.to(self.device)
             m = (d > 0) & (out.alpha > 0.5)
             if bool(m.any()):
                 loss_d = ((out.depth - d).abs() / d.clamp_min(0.1))[m].mean()
@@ -379,22 +419,24 @@ def shape_prior(field: GaussianField, flat_weight: float,
 
 
 @torch.no_grad()
-def validation_score(field: GaussianField, views: List[View], backend: str = 'auto') -> float:
+def validation_score(field: GaussianField, views: List[View], backend: str = 'auto',
+                     scale: int = 1) -> float:
     """
     Mean cosine of rendered features and descriptors over the views' opaque cells.
 
     :param field: the field
     :param views: held-out views
     :param backend: renderer backend
+    :param scale: render scale (:meth:`View.at_scale`), the one the field trains at
     :return: the mean over every cell whose rendered alpha exceeds 0.5 (0 when none does)
     """
     total, n = 0.0, 0
     for v in views:
-        cam = v.camera
+        cam, desc, _ = v.at_scale(scale)
         out = render(field, cam.K, v.T_cw, cam.width, cam.height, backend=backend)
         m = out.alpha > 0.5
         if bool(m.any()):
-            desc = torch.nn.functional.normalize(v.desc.float(), dim=-1)
+            desc = torch.nn.functional.normalize(desc, dim=-1)
             total += float((out.features[m].float() * desc[m]).sum())
             n += int(m.sum())
     return total / max(n, 1)
@@ -472,7 +514,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
         bar.update(1)
         if val_views and (trainer.step % conf.validation_every == 0
                           or trainer.step == conf.steps):
-            score = validation_score(trainer.field, val_views, conf.backend)
+            score = validation_score(trainer.field, val_views, conf.backend, trainer.scale)
             best = max((sc for _, sc in record['validation']), default=-np.inf)
             record['validation'].append([trainer.step, score])
             if score > best:
@@ -499,6 +541,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
                'scene_extent': extent, 'load_s': t_load, 'train_s': record['train_s'],
                'losses': record['losses'], 'validation': record['validation'],
                'selected_step': record['best_step'] if val_views else conf.steps,
+               'train_scale': conf.fine_scale if conf.fine_steps else 1,
                'conf': asdict(conf)}
     save_field(final, out, meta={'num': str(final.num)})
     (out_dir / 'train.json').write_text(json.dumps(summary, indent=1))
