@@ -29,9 +29,8 @@ from liteloc_ros.geometry import make_pose, pose_error, so3_exp
 from liteloc_ros.localization import dense as dense_module
 from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, Localizer,
                                       LocalizerConfig, PriorConf, Tracker, with_overrides)
-from liteloc_ros.localization.dense import Trial
+from liteloc_ros.localization.dense import train_scale, Trial
 from liteloc_ros.localization.dense_view import DenseGrid, lifting_depth
-from liteloc_ros.localization.localizer import train_scale
 from liteloc_ros.localization.pnp import PnPResult
 from liteloc_ros.localization.results import QueryFeatures, TIME_KEYS, validate_pose
 from liteloc_ros.localization.tracking import warm_up as warm_up_tracker

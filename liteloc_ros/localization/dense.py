@@ -96,6 +96,20 @@ class DenseOutcome(NamedTuple):
     view: Optional[DenseView]
 
 
+def train_scale(meta: dict) -> int:
+    """
+    Return the render scale a map's field was trained at (``meta['field']['train_scale']``).
+
+    1 when the map does not say (maps made before the scale was recorded).
+
+    :raises ValueError: when the map records one that is not a positive integer
+    """
+    scale = (meta.get('field') or {}).get('train_scale', 1)
+    if isinstance(scale, bool) or not isinstance(scale, int) or scale < 1:
+        raise ValueError(f'map meta field.train_scale must be a positive integer, got {scale!r}')
+    return scale
+
+
 class DenseStage:
     """
     The dense stage of one map's field: :meth:`run` refines a start pose.

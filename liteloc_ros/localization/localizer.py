@@ -21,8 +21,9 @@ sub-config of :class:`~liteloc_ros.localization.config.LocalizerConfig` named in
 1. The image is undistorted (when the camera has distortion) and resized to the map's
    descriptor input size; everything below works in that pinhole "working" camera, and the
    pose, being independent of the image scale, is reported for the caller's camera. The
-   image is turned upright about its optical axis by its prior's roll [``roll``]; a query
-   that fails is tried again turned by the roll hypotheses (:mod:`.upright`).
+   image is turned upright about its optical axis by its prior's roll, or by the roll of a
+   measured up direction (an IMU's gravity) [``roll``]; a query that fails is tried again
+   turned by the roll hypotheses (:mod:`.upright`).
 2. Sparse stage [``sparse``]: scene detector keypoints on the query descriptor map,
    descriptors sampled there, cosine top-k against the map's landmarks, PnP-RANSAC -> up to
    ``sparse.hypotheses`` coarse poses (each next one from the matches the previous ones did
@@ -52,11 +53,9 @@ uses faiss' OpenMP threads, also left to the caller (``faiss.omp_set_num_threads
 OpenMP pools of torch and numba starve each other.
 """
 
-import ctypes
 import itertools
 import logging
 from pathlib import Path
-import sys
 import time
 from typing import Dict, Iterator, Optional, Tuple
 
@@ -65,11 +64,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import profiling
+from . import allocator, profiling, warm_up
 from .config import LocalizerConfig, pixel_scale
 from .covariance import pose_covariance
-from .dense import DenseStage, pose_step
-from .dense_view import DenseGrid, DenseView
+from .dense import DenseStage, pose_step, train_scale
+from .dense_view import DenseView
 from .profiling import Timer
 from .results import Estimate, LocalizationResult, QueryFeatures, TIME_KEYS, validate_pose
 from .sparse import Hypothesis, SparseStage
@@ -77,59 +76,11 @@ from .starts import AttemptLog, Start
 from .upright import roll_deg, turn_image, turn_pose, turn_result_back, up_roll
 from .views import MapViews
 from ..camera import Camera
-from ..gaussians.rendering import render
-from ..geometry import make_pose
 from ..mapfile import load_map
 from ..networks.detector import SceneDetector
 from ..networks.features import DescriptorExtractor
 
 logger = logging.getLogger(__name__)
-
-#: Mapping cameras :meth:`Localizer.synthetic_query` chooses its view among.
-SYNTHETIC_CANDIDATES = 8
-#: Camera of :meth:`Localizer.warm_up` when none is given (a 640x480 VGA camera).
-WARM_UP_CAMERA = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
-
-#: glibc ``mallopt`` parameters (malloc.h) and the values :func:`reuse_freed_memory` sets.
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-_MMAP_THRESHOLD_BYTES = 32 << 20          # glibc's largest allowed value on 64-bit
-_TRIM_THRESHOLD_BYTES = 256 << 20
-
-
-def train_scale(meta: dict) -> int:
-    """
-    Return the render scale a map's field was trained at (``meta['field']['train_scale']``).
-
-    1 when the map does not say (maps made before the scale was recorded).
-
-    :raises ValueError: when the map records one that is not a positive integer
-    """
-    scale = (meta.get('field') or {}).get('train_scale', 1)
-    if isinstance(scale, bool) or not isinstance(scale, int) or scale < 1:
-        raise ValueError(f'map meta field.train_scale must be a positive integer, got {scale!r}')
-    return scale
-
-
-def reuse_freed_memory() -> bool:
-    """
-    Make glibc keep freed memory for reuse instead of returning it to the system.
-
-    A query allocates and frees buffers of a few MB (renders, correlation blocks, kernel
-    outputs); by default glibc maps such buffers fresh and unmaps them on free, so every query
-    faults their pages in again (about 2,300 page faults, 10 ms, per render on the 2-core
-    development VM). With buffers below 32 MB served from the heap and the heap trimmed only
-    above 256 MB free, they are reused. Process-wide; resident memory stays near its peak.
-
-    :return: whether the thresholds were set (False off glibc Linux)
-    """
-    if not sys.platform.startswith('linux'):
-        return False
-    try:
-        libc = ctypes.CDLL(None)
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES)) and \
-            bool(libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES))
-    except (OSError, AttributeError):
-        return False
 
 
 class Localizer:
@@ -137,7 +88,7 @@ class Localizer:
     Localizes images against one LiteLoc map, loaded once.
 
     With ``config.reuse_freed_memory`` (the default) the constructor calls
-    :func:`reuse_freed_memory`, a process-wide allocator setting.
+    :func:`.allocator.reuse_freed_memory`, a process-wide allocator setting.
 
     :param map_or_path: a :class:`liteloc_ros.mapfile.LiteLocMap` or the path of a map file
     :param config: options (:class:`LocalizerConfig`)
@@ -148,7 +99,7 @@ class Localizer:
         self._config = config
         self.device = torch.device(config.device)
         if config.reuse_freed_memory:
-            reuse_freed_memory()
+            allocator.reuse_freed_memory()
         if isinstance(map_or_path, (str, Path)):
             self.map = load_map(map_or_path, device=self.device)
         else:
@@ -300,93 +251,17 @@ class Localizer:
         return turn if abs(turn) >= self.config.roll.min_deg else 0.0
 
     def warm_up(self, camera: Optional[Camera] = None) -> float:
-        """
-        Run every stage once on a synthetic view of the map, so no real frame runs one first.
-
-        numba compiles the kernels on first use and caches them on disk; in the first process
-        after an install that takes tens of seconds on two cores. The thread pools of torch
-        and numba (OpenMP) belong to the thread that calls them, so a server calls this on
-        the thread that will localize, before it takes frames. The descriptors of the view
-        are the field's own render (:meth:`synthetic_query`), so the stages that run only
-        once a pose is found (condensing, the later dense iterations, the covariance) run
-        too. The results are discarded.
-
-        :param camera: camera of the images to come (default: :data:`WARM_UP_CAMERA`)
-        :return: seconds it took
-        """
-        t0 = time.perf_counter()
-        query, T_cw = self.warm_up_view(camera)
-        with torch.inference_mode():
-            self.refine(query, T_cw, first_radius=0, max_iters=1)
-            self.refine(query, T_cw, first_radius=self.config.dense.coarse.radius or 2,
-                        max_iters=1)
-        return time.perf_counter() - t0
+        """Run every stage once on a view of the map (:func:`.warm_up.warm_up`); seconds."""
+        return warm_up.warm_up(self, camera)
 
     def warm_up_view(self, camera: Optional[Camera] = None
                      ) -> Tuple[QueryFeatures, np.ndarray]:
-        """
-        Run the single-shot stages once on a noise image and once on a synthetic view.
-
-        The first half of :meth:`warm_up`, for callers that go on with tracked steps on the
-        same view (``tracking.warm_up``) instead of :meth:`warm_up`'s two refinements.
-
-        :param camera: camera of the images to come (default: :data:`WARM_UP_CAMERA`)
-        :return: ``(query, T_cw)`` of :meth:`synthetic_query`
-        """
-        cam = camera or WARM_UP_CAMERA
-        image = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3),
-                                                  dtype=np.uint8)
-        with torch.inference_mode():
-            noise = self.describe(image, cam)
-            self.localize_features(noise)
-            query, T_cw = self.synthetic_query(noise)
-            self.localize_features(query)
-        return query, T_cw
+        """Run the single-shot stages once (:func:`.warm_up.warm_up_view`); its view."""
+        return warm_up.warm_up_view(self, camera)
 
     def synthetic_query(self, like: QueryFeatures) -> Tuple[QueryFeatures, np.ndarray]:
-        """
-        Features of a view of the map made from the field itself, for warm-ups and checks.
-
-        The pose is the one, of up to :data:`SYNTHETIC_CANDIDATES` of the map's mapping cameras,
-        whose render is most covered; a map without its mapping cameras looks from the centre
-        of the Gaussians along an axis (or from 2 m in front of the landmarks' median). The
-        descriptor map is the field's render on the descriptor grid, L2-normalised.
-
-        :param like: features of a real image (:meth:`describe`): the working camera and the
-            descriptor type to use
-        :return: ``(query, T_cw)``: the features and the world-to-camera pose they show
-        """
-        cam_w = like.camera
-        grid = DenseGrid.of(cam_w, self.stride, 1, False)
-        cam = cam_w.scaled(grid.w, grid.h)
-        best = None
-        for T_cw in self._candidate_views():
-            out = render(self.field, cam.K, T_cw, cam.width, cam.height,
-                         backend=self.config.render_backend)
-            cover = float(out.alpha.mean())
-            if best is None or cover > best[0]:
-                best = (cover, T_cw, out.features)
-        _, T_cw, feats = best
-        desc = F.normalize(feats.float().permute(2, 0, 1), dim=0).contiguous()
-        return QueryFeatures(cam_w, desc.to(like.desc.dtype), 0.0), T_cw
-
-    def _candidate_views(self) -> Iterator[np.ndarray]:
-        """World-to-camera poses that may see the map (see :meth:`synthetic_query`)."""
-        views = getattr(self.map, 'views', None)
-        if views:
-            T = views['T_cw'].numpy()
-            for i in np.linspace(0, len(T) - 1, min(len(T), SYNTHETIC_CANDIDATES)).astype(int):
-                yield T[i]
-            return
-        centre = np.median(self.landmark_xyz, axis=0)
-        yield make_pose(np.eye(3), -(centre - np.array([0.0, 0.0, 2.0])))
-        inside = self.field.means.detach().double().cpu().numpy().mean(axis=0)
-        for forward in np.vstack([np.eye(3), -np.eye(3)]):
-            up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.9 else np.array([0, 1.0, 0])
-            right = np.cross(forward, up)
-            right /= np.linalg.norm(right)
-            R_wc = np.stack([right, np.cross(forward, right), forward], axis=1)
-            yield make_pose(R_wc.T, -R_wc.T @ inside)
+        """Features and pose of a view of the map made from the field itself (:mod:`.warm_up`)."""
+        return warm_up.synthetic_query(self, like)
 
     def describe(self, image_rgb: np.ndarray, camera: Camera,
                  turn_deg: float = 0.0) -> QueryFeatures:

@@ -359,7 +359,7 @@ def warm_up(tracker: Tracker, camera: Optional[Camera] = None) -> float:
     thread's pools started, the tracked path's renders, windows and warps run once.
 
     :param tracker: the tracker (its track is reset afterwards)
-    :param camera: camera of the images to come (default: the localizer's ``WARM_UP_CAMERA``)
+    :param camera: camera of the images to come (default: :data:`.warm_up.WARM_UP_CAMERA`)
     :return: seconds it took
     """
     t0 = time.perf_counter()

@@ -48,9 +48,10 @@ import torch
 from ..camera import Camera
 from ..geometry import invert_pose
 from ..localization.config import with_overrides
-from ..localization.localizer import Localizer, WARM_UP_CAMERA
+from ..localization.localizer import Localizer
 from ..localization.profiling import FrameUse, profile_frame
 from ..localization.tracking import Tracker, warm_up as warm_up_tracker
+from ..localization.warm_up import WARM_UP_CAMERA
 
 try:  # optional: numba's kernels and faiss' condensing have fallbacks
     import numba
