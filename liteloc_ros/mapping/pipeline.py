@@ -72,7 +72,7 @@ from .. import mapfile, overrides
 from ..camera import camera_record
 from ..datasets import Dataset, DatasetError, detect_format, FORMATS, load_dataset
 from ..datasets import rosbag
-from ..gaussians.gaussian_field import load_field
+from ..gaussians.gaussian_field import GaussianField, load_field
 
 logger = logging.getLogger(__name__)
 
@@ -236,10 +236,37 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
     times['global_descriptors'] = time.perf_counter() - t
 
     field = load_field(field_path)
+    meta = dict(map_meta(conf, ds, desc_dir, work / 'train', field, lm_path, times),
+                **(extra_meta or {}))
+    train_frames = ds.split('train')
+    views = mapfile.views_of([f.T_cw for f in train_frames], [f.camera.K for f in train_frames],
+                             [f.camera.size for f in train_frames])
+    m = mapfile.LiteLocMap(field=field, landmark_ids=landmarks.load(lm_path).long(),
+                           detector_state=train_detector.load(det_path), meta=meta, views=views,
+                           retrieval=global_descriptors.load(gd_path))
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(out_path.name + '.tmp')
+    mapfile.save_map(tmp, m, half_features=conf.half_features)
+    shutil.move(str(tmp), str(out_path))
+    logger.info('map %s: %d Gaussians, %d landmarks, %.1f MB, phases %s, peak RSS %.0f MiB',
+                out_path, field.num, m.landmark_ids.numel(), out_path.stat().st_size / 1e6,
+                {k: round(v, 1) for k, v in times.items()}, peak_rss_mb())
+    return out_path
+
+
+def map_meta(conf: MapConf, ds: Dataset, desc_dir: Path, train_dir: Path,
+             field: GaussianField, lm_path: Path, times: Dict[str, float]) -> Dict[str, Any]:
+    """
+    Return the map file's metadata: backbone, conventions, bounds, preset, dataset, records.
+
+    :param desc_dir: the descriptor cache; ``train_dir``: the training stage's directory
+    :param field: the trained field; ``lm_path``: the landmarks
+    :param times: seconds per mapping phase
+    """
     cache = descriptors.DescriptorCache(desc_dir)
-    summary = train.summary(work / 'train')
+    summary = train.summary(train_dir)
     summary.pop('losses', None)
-    meta = {
+    return {
         'backbone': cache.backbone,
         'conventions': MAP_CONVENTIONS,
         'bounds': mapfile.bounds_record(field.means.numpy()),
@@ -255,21 +282,6 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
                          num_landmarks=int(landmarks.load(lm_path).numel()),
                          phase_s=times),
     }
-    meta.update(extra_meta or {})
-    train_frames = ds.split('train')
-    views = mapfile.views_of([f.T_cw for f in train_frames], [f.camera.K for f in train_frames],
-                             [f.camera.size for f in train_frames])
-    m = mapfile.LiteLocMap(field=field, landmark_ids=landmarks.load(lm_path).long(),
-                           detector_state=train_detector.load(det_path), meta=meta, views=views,
-                           retrieval=global_descriptors.load(gd_path))
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(out_path.name + '.tmp')
-    mapfile.save_map(tmp, m, half_features=conf.half_features)
-    shutil.move(str(tmp), str(out_path))
-    logger.info('map %s: %d Gaussians, %d landmarks, %.1f MB, phases %s, peak RSS %.0f MiB',
-                out_path, field.num, m.landmark_ids.numel(), out_path.stat().st_size / 1e6,
-                {k: round(v, 1) for k, v in times.items()}, peak_rss_mb())
-    return out_path
 
 
 def build_parser() -> argparse.ArgumentParser:
