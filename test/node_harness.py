@@ -41,6 +41,7 @@ import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -93,8 +94,24 @@ class Harness:
         n.create_subscription(DiagnosticArray, '/diagnostics', self._on(self.diagnostics), 100)
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(n)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
+
+    def _spin(self) -> None:
+        """
+        Spin until the executor shuts down, on through rclpy's destruction race.
+
+        A lifecycle transition run on one of the executor's worker threads destroys entities
+        (subscriptions, publishers and their QoS event handlers) while the spinning thread may
+        be adding them to its wait set; rclpy 7.1 then raises ``InvalidHandle`` there. The
+        next wait set no longer holds them, so a host of several threads spins on.
+        """
+        while True:
+            try:
+                self.executor.spin()
+                return
+            except _rclpy.InvalidHandle:
+                continue
 
     def host(self, node: LocalizerNode) -> LocalizerNode:
         """Spin a node under test in this context (it is stopped and destroyed by close)."""

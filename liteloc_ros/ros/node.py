@@ -62,7 +62,9 @@ the prior, the next frame runs the sparse stage) and ``~/load_map``
 frames; the old map stays on any failure). The load runs in the service callback, in a
 callback group of its own: on :func:`main`'s single thread it holds the other callbacks for
 as long as it takes (30 ms for a 12.6 MB map here; the worker keeps localizing meanwhile),
-on a host's executor of several threads it runs beside them.
+on a host's executor of several threads it runs beside them (rclpy 7.1's multi-threaded
+executor can raise ``InvalidHandle`` in its spinning thread when a lifecycle transition
+destroys entities while it builds a wait set; such a host spins on when it does).
 
 Threads: the executor's callbacks only buffer inputs and hand frames to one worker thread
 through a latest-only slot of length 1 (a frame that arrives while another waits replaces it
