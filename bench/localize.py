@@ -71,6 +71,7 @@ from liteloc_ros.camera import Camera
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.geometry import pose_error, recall
 from liteloc_ros.localization import get_conf, with_overrides
+from liteloc_ros.localization.config import pixel_scale
 from liteloc_ros.localization.covariance import covariance_bounds, pose_error_vector
 from liteloc_ros.localization.evaluate import (attempt_records, covariance_report,
                                                frame_stamps, refusal_report)
@@ -190,7 +191,7 @@ class Runner:
         depth = getattr(res, 'scene_depth_m', 0.0) if ok else 0.0
         if depth > 0:              # the centre error in 640 px pixels at the scene's depth
             c = frame.camera
-            rec['px_at_depth'] = t * 1e-2 * c.K[0, 0] * 640.0 / max(c.size) / depth
+            rec['px_at_depth'] = t * 1e-2 * c.K[0, 0] / pixel_scale(c) / depth
         cov = getattr(res, 'covariance', None) if ok else None
         rec.update(t_err_cm=t, r_err_deg=r, covariance=cov,
                    error6=pose_error_vector(T_cw, frame.T_cw) if cov is not None else None)

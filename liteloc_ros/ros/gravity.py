@@ -30,6 +30,7 @@ from typing import Deque, Dict, Optional, Tuple
 import numpy as np
 from sensor_msgs.msg import Imu
 
+from .convert import stamp_to_ns
 from .frames import Frames
 from .transforms import strip_frame
 from ..geometry import quat_to_rotmat
@@ -98,7 +99,7 @@ class Gravity:
         frame = strip_frame(msg.header.frame_id)
         if not frame:
             raise ValueError('the Imu message has no frame_id: its mount cannot be known')
-        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        stamp = stamp_to_ns(msg.header.stamp)
         with self._lock:
             self._samples.append((stamp, frame, up, why))
 
@@ -114,8 +115,7 @@ class Gravity:
         with self._lock:
             near = min(self._samples, key=lambda s: abs(s[0] - stamp_ns), default=None)
         if near is None or abs(near[0] - stamp_ns) > self._tol_ns:
-            up, why = None, (f'no Imu sample within {self._tol_ns * 1e-9:.3f} s of the image: '
-                             'its roll is searched')
+            up, why = None, f'no Imu sample within {self._tol_ns * 1e-9:.3f} s of the image'
         elif near[2] is None:
             up, why = None, near[3]
         else:

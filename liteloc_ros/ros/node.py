@@ -132,7 +132,7 @@ NODE_NAME = 'localizer'
 #: seconds in the first process after an install) before it subscribes.
 WARM_UP_TIMEOUT_S = 300.0
 #: A bad-input status about odometry or /tf is sent at most this often per distinct reason.
-BAD_ODOM_REPORT_S = 1.0
+BAD_SIDE_INPUT_REPORT_S = 1.0
 
 
 def load_localizer(path: str, config: LocalizerConfig) -> Localizer:
@@ -551,7 +551,7 @@ class LocalizerNode(LifecycleNode):
 
     def _report_bad_side_input(self, header: Header, reason: str) -> None:
         now = time.monotonic()
-        if now - self._bad_reported.get(reason, -1e9) < BAD_ODOM_REPORT_S:
+        if now - self._bad_reported.get(reason, -1e9) < BAD_SIDE_INPUT_REPORT_S:
             return
         self._bad_reported[reason] = now
         self.get_logger().warning(reason, throttle_duration_sec=5.0)
