@@ -455,6 +455,46 @@ def view_order(n: int, seed: int, step: int) -> int:
     return int(np.random.default_rng([seed, epoch]).permutation(n)[i])
 
 
+def _optimise(trainer: Trainer, views: List[View], val_views: List[View], record: Dict,
+              out_dir: Path, best_path: Path) -> Optional[float]:
+    """
+    Run the remaining steps: losses, held-out scores, snapshots and checkpoints into ``record``.
+
+    :return: the smoothed feature loss at the end (None when no step ran)
+    """
+    conf = trainer.conf
+    t1 = time.perf_counter()
+    ema = None
+    bar = tqdm(total=conf.steps, initial=trainer.step, desc='train', unit='step')
+    while trainer.step < conf.steps:
+        r = trainer.train_step(views[view_order(len(views), conf.seed, trainer.step)])
+        ema = r['loss'] if ema is None else 0.95 * ema + 0.05 * r['loss']
+        if trainer.step % 50 == 0:
+            record['losses'].append([trainer.step, ema, r['depth_loss']])
+            bar.set_postfix(loss=f'{ema:.4f}', n=trainer.field.num)
+        bar.update(1)
+        if val_views and (trainer.step % conf.validation_every == 0
+                          or trainer.step == conf.steps):
+            score = validation_score(trainer.field, val_views, conf.backend, trainer.scale)
+            best = max((sc for _, sc in record['validation']), default=-np.inf)
+            record['validation'].append([trainer.step, score])
+            if score > best:
+                record['best_step'] = trainer.step
+                save_field(trainer.field.detach(), best_path,
+                           meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
+        if trainer.step in conf.snapshot_steps:
+            save_field(trainer.field.detach(), out_dir / f'field_{trainer.step:06d}.safetensors',
+                       meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
+        if conf.checkpoint_every > 0 and trainer.step % conf.checkpoint_every == 0 \
+                and trainer.step < conf.steps:
+            record['train_s'] += time.perf_counter() - t1
+            t1 = time.perf_counter()
+            _save_checkpoint(trainer, out_dir, record)
+    bar.close()
+    record['train_s'] += time.perf_counter() - t1
+    return ema
+
+
 def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLike,
          init_path: PathLike, export_dir: PathLike, overwrite: bool = False) -> Path:
     """
@@ -502,35 +542,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
         record.setdefault('best_step', None)
         trainer.load_state_tensors(load_file(str(ckpt)), int(record['step']))
         logger.info('train: resuming from step %d (%s)', trainer.step, ckpt)
-    t1 = time.perf_counter()
-    ema = None
-    bar = tqdm(total=conf.steps, initial=trainer.step, desc='train', unit='step')
-    while trainer.step < conf.steps:
-        r = trainer.train_step(views[view_order(len(views), conf.seed, trainer.step)])
-        ema = r['loss'] if ema is None else 0.95 * ema + 0.05 * r['loss']
-        if trainer.step % 50 == 0:
-            record['losses'].append([trainer.step, ema, r['depth_loss']])
-            bar.set_postfix(loss=f'{ema:.4f}', n=trainer.field.num)
-        bar.update(1)
-        if val_views and (trainer.step % conf.validation_every == 0
-                          or trainer.step == conf.steps):
-            score = validation_score(trainer.field, val_views, conf.backend, trainer.scale)
-            best = max((sc for _, sc in record['validation']), default=-np.inf)
-            record['validation'].append([trainer.step, score])
-            if score > best:
-                record['best_step'] = trainer.step
-                save_field(trainer.field.detach(), best_path,
-                           meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
-        if trainer.step in conf.snapshot_steps:
-            save_field(trainer.field.detach(), out_dir / f'field_{trainer.step:06d}.safetensors',
-                       meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
-        if conf.checkpoint_every > 0 and trainer.step % conf.checkpoint_every == 0 \
-                and trainer.step < conf.steps:
-            record['train_s'] += time.perf_counter() - t1
-            t1 = time.perf_counter()
-            _save_checkpoint(trainer, out_dir, record)
-    bar.close()
-    record['train_s'] += time.perf_counter() - t1
+    ema = _optimise(trainer, views, val_views, record, out_dir, best_path)
     final = trainer.field.detach()
     if val_views:
         final = load_field(best_path)
