@@ -51,7 +51,7 @@ from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.mapfile import load_map
 from liteloc_ros.mapping import pipeline
 from liteloc_ros.mapping.descriptors import grid_camera
-from liteloc_ros.mapping.train import grid_depth
+from liteloc_ros.mapping.train_views import grid_depth
 from liteloc_ros.networks.detector import SceneDetector
 from liteloc_ros.networks.features import DescriptorExtractor
 import numpy as np

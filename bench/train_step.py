@@ -19,9 +19,11 @@ Builds a :class:`liteloc_ros.mapping.train.Trainer` of each tree on the same fie
 ``field.safetensors`` or a training ``checkpoint.safetensors``) and the same training views
 (descriptor maps of a dataset's train split, from a descriptor cache), with densification off
 so both keep the same Gaussians, and calls ``train_step`` alternately (the order flips every
-step). Prints one JSON object: median wall and process-CPU milliseconds per step of each tree,
-their ratios, the mean losses and the Gaussian count. Run from the repository root with the
-tree on ``PYTHONPATH``.
+step). ``--grey-weight`` / ``--grey-scale`` give this tree's trainer the training-only grey
+term (the views then carry grey images; the other tree ignores them). Prints one JSON
+object: median wall and process-CPU milliseconds per step of each tree, their ratios, the
+mean losses and the Gaussian count. Run from the repository root with the tree on
+``PYTHONPATH``.
 
 Example::
 
@@ -42,6 +44,7 @@ from liteloc_ros.datasets import load_dataset
 from liteloc_ros.gaussians.gaussian_field import GaussianField, PARAM_NAMES
 from liteloc_ros.mapping import train as new_train
 from liteloc_ros.mapping.descriptors import DescriptorCache
+from liteloc_ros.mapping.train_views import load_views
 from safetensors.torch import load_file
 from tqdm import tqdm
 
@@ -79,16 +82,23 @@ def main(argv=None) -> int:
     p.add_argument('--views', type=int, default=30, help='training views, evenly spaced')
     p.add_argument('--steps', type=int, default=30, help='timed steps per tree')
     p.add_argument('--warmup', type=int, default=2)
+    p.add_argument('--grey-weight', type=float, default=0.0,
+                   help="this tree's train.grey_weight (0: off)")
+    p.add_argument('--grey-scale', type=int, default=2, help="this tree's train.grey_scale")
     args = p.parse_args(argv)
     old_train, OldField = load_baseline(args.baseline_src)
     tensors = read_field(args.field)
     frames = load_dataset(args.dataset).split('train')
     frames = frames[::max(1, len(frames) // args.views)][:args.views]
-    views = new_train.load_views(frames, DescriptorCache(args.descriptors), None)
+    views = load_views(frames, DescriptorCache(args.descriptors), None,
+                       grey_scale=args.grey_scale if args.grey_weight > 0 else 0)
     extent = new_train.scene_extent(frames)
     trainers = {}
-    for name, mod, cls in (('old', old_train, OldField), ('new', new_train, GaussianField)):
-        trainers[name] = mod.Trainer(mod.TrainConf(densify=False), cls(**tensors), extent)
+    grey = {'grey_weight': args.grey_weight, 'grey_scale': args.grey_scale} \
+        if args.grey_weight > 0 else {}
+    for name, mod, cls, kw in (('old', old_train, OldField, {}),
+                               ('new', new_train, GaussianField, grey)):
+        trainers[name] = mod.Trainer(mod.TrainConf(densify=False, **kw), cls(**tensors), extent)
     rec = {n: {'wall': [], 'cpu': [], 'loss': []} for n in trainers}
     for i in tqdm(range(args.warmup + args.steps), desc='steps', unit='step'):
         for name in (('old', 'new') if i % 2 == 0 else ('new', 'old')):
@@ -99,7 +109,8 @@ def main(argv=None) -> int:
                 rec[name]['wall'].append(wall)
                 rec[name]['cpu'].append(cpu)
                 rec[name]['loss'].append(r['loss'])
-    out = {'steps': args.steps, 'views': len(views), 'gaussians': trainers['new'].field.num}
+    out = {'steps': args.steps, 'views': len(views), 'gaussians': trainers['new'].field.num,
+           'new_grey': grey}
     for kind in ('wall', 'cpu'):
         old, new = (statistics.median(rec[n][kind]) for n in ('old', 'new'))
         out[f'old_{kind}_ms'], out[f'new_{kind}_ms'] = round(1e3 * old, 1), round(1e3 * new, 1)

@@ -23,7 +23,7 @@ from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField, load_field
 from liteloc_ros.gaussians.rendering import render
 from liteloc_ros.mapfile import load_map
-from liteloc_ros.mapping import descriptors, init_points, pipeline, train
+from liteloc_ros.mapping import descriptors, init_points, pipeline, train, train_views
 from liteloc_ros.mapping.landmarks import visible_projections
 from liteloc_ros.networks.detector import SceneDetector
 import numpy as np
@@ -136,7 +136,7 @@ def test_training_resume_is_deterministic(mapped):
     ds = load_dataset(root)
     cache = descriptors.DescriptorCache(work / 'descriptors' / 'xfeat-64d-160')
     frames = ds.split('train')
-    views = train.load_views(frames, cache, None)
+    views = train_views.load_views(frames, cache, None)
     means, feats = init_points.load(work / 'init_points.safetensors')
     keep = torch.arange(0, len(means), 4)
     c = replace(conf.train, steps=12, densify_start=3, densify_every=4, grad_threshold=1e-6,
@@ -183,11 +183,11 @@ def test_points_depth_keeps_the_nearest_point_per_cell():
     wall = cam.unproject(uv, np.full(len(uv), 2.0)) - [0, 0, 1.0]
     near = cam.unproject(uv[:1], np.array([1.5])) - [0, 0, 1.0]   # occludes cell (0, 0)
     behind = np.array([[0.0, 0.0, -5.0]])                         # behind the camera
-    d = train.points_depth(np.vstack([wall, near, behind]), cam, T)
+    d = train_views.points_depth(np.vstack([wall, near, behind]), cam, T)
     assert d.shape == (6, 8) and d[0, 0] == pytest.approx(1.5)
     np.testing.assert_allclose(d.ravel()[1:], 2.0, rtol=1e-6)
-    assert not train.points_depth(wall[:3], cam, T)[3:].any()    # no point, no depth
-    view = train.View('v', cam, T, torch.zeros(6, 8, 4), torch.from_numpy(d))
+    assert not train_views.points_depth(wall[:3], cam, T)[3:].any()    # no point, no depth
+    view = train_views.View('v', cam, T, torch.zeros(6, 8, 4), torch.from_numpy(d))
     c = train.TrainConf(max_gaussians=1000, max_gaussians_per_cell=0.5)
     assert train.gaussian_cap(c, [view, view]) == 48
     assert train.gaussian_cap(replace(c, max_gaussians_per_cell=0.0), [view]) == 1000
@@ -309,14 +309,14 @@ def test_depth_of_a_second_camera_reaches_the_colour_grid_through_its_extrinsic(
     ref = load_dataset(generate_scene(tmp_path / 'ref', **kw)).split('train')[0]
     assert frame.depth_camera is not None and ref.depth_camera is None
     cam = Camera.pinhole(80, 60, 131.25 / 2, 131.25 / 2, 40.0, 30.0)
-    true = train.grid_depth(ref, cam)
+    true = train_views.grid_depth(ref, cam)
 
     def error(depth):
         m = (depth > 0) & (true > 0)
         assert m.mean() > 0.8
         return float(np.median(np.abs(depth[m] - true[m])))
-    registered = error(train.grid_depth(replace(frame, T_color_depth=T_cd), cam))
-    assert registered < 0.3 * error(train.grid_depth(frame, cam))
+    registered = error(train_views.grid_depth(replace(frame, T_color_depth=T_cd), cam))
+    assert registered < 0.3 * error(train_views.grid_depth(frame, cam))
 
 
 def test_validation_views_steer_the_schedule(mapped, tmp_path):
@@ -332,7 +332,7 @@ def test_validation_views_steer_the_schedule(mapped, tmp_path):
     best_step, best = max(s['validation'], key=lambda r: r[1])
     assert s['selected_step'] == best_step
     frames = load_dataset(root).split('train')
-    held = train.load_views(frames[::4], descriptors.DescriptorCache(desc), None)
+    held = train_views.load_views(frames[::4], descriptors.DescriptorCache(desc), None)
     field = load_field(field_path)
     assert train.validation_score(field, held) == pytest.approx(best, abs=1e-5)
     assert not (tmp_path / 'val' / 'field_best.safetensors').exists()
@@ -344,7 +344,7 @@ def test_fine_steps_fit_the_finer_renders_and_the_map_records_their_scale(mapped
     root, out, conf = mapped
     work = Path(str(out) + '.work')
     frames = load_dataset(root).split('train')
-    views = train.load_views(frames, descriptors.DescriptorCache(
+    views = train_views.load_views(frames, descriptors.DescriptorCache(
         work / 'descriptors' / 'xfeat-64d-160'), None)
     v = views[0]
     cam, gt, _ = v.at_scale(2)

@@ -35,6 +35,10 @@ shows (where Gaussians sit, how sharp their edges are). The map records the scal
 the dense stage renders it with the dilation it was trained with. Density control reads
 image-plane gradients normalised by the render's size, so its threshold holds at any scale.
 
+With ``grey_weight``, each step also renders a training-only grey level per Gaussian at
+``grey_scale`` x the grid against the grey image (:mod:`.grey`): an image term whose edges
+the descriptor maps cannot show; the channels are dropped from every saved field.
+
 With ``validation_every``, every ``validation_stride``-th training view is held out of the
 optimisation, and every ``validation_every`` steps the field is scored on those views (mean
 cosine of the rendered features and the descriptors where the render is opaque); the field
@@ -46,7 +50,8 @@ state are written to ``checkpoint.safetensors`` and the step, losses and timings
 ``checkpoint.json``; a rerun continues from there. Each step seeds torch with
 ``(seed, step)``, so a resumed run takes the same random decisions. Output:
 ``field.safetensors`` (the field's tensors, :func:`liteloc_ros.gaussians.save_field`) and
-``train.json`` (summary).
+``train.json`` (summary; ``losses`` rows are step, smoothed feature loss, depth loss and grey
+loss).
 """
 
 import argparse
@@ -63,11 +68,11 @@ from safetensors.torch import load_file, save_file
 import torch
 from tqdm import tqdm
 
-from . import init_points
+from . import grey, init_points
 from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache
-from ..camera import Camera
-from ..datasets import Dataset, Frame, read_depth
+from .train_views import load_views, View
+from ..datasets import Dataset, Frame
 from ..gaussians.gaussian_field import GaussianField, load_field, PARAM_NAMES, save_field
 from ..gaussians.rendering import render
 from ..gaussians.strategy import DefaultStrategy
@@ -118,6 +123,9 @@ class TrainConf:
     :param fine_scale: render scale of the last ``fine_steps`` steps, in multiples of the
         descriptor grid (1: the grid itself)
     :param fine_steps: how many of the ``steps`` (the last ones) train at ``fine_scale``
+    :param grey_weight: weight of the training-only grey-level term (:mod:`.grey`; 0
+        disables it)
+    :param grey_scale: render scale of that term, in multiples of the descriptor grid
     :param snapshot_steps: steps after which the field is also saved as
         ``field_<step>.safetensors`` (for fidelity-against-steps curves).
     :param seed: random seed.
@@ -150,6 +158,8 @@ class TrainConf:
     validation_stride: int = 10
     fine_scale: int = 1
     fine_steps: int = 0
+    grey_weight: float = 0.0
+    grey_scale: int = 2
     snapshot_steps: Tuple[int, ...] = ()
     seed: int = 0
     device: str = 'cpu'
@@ -165,101 +175,11 @@ class TrainConf:
         if self.fine_scale not in FINE_SCALES or not 0 <= self.fine_steps <= self.steps:
             raise ValueError(f'fine_scale must be one of {FINE_SCALES} and fine_steps in '
                              f'[0, steps], got {self.fine_scale} and {self.fine_steps}')
-        for name in ('depth_weight', 'flat_weight', 'opacity_weight'):
+        if self.grey_scale not in FINE_SCALES:
+            raise ValueError(f'grey_scale must be one of {FINE_SCALES}, got {self.grey_scale}')
+        for name in ('depth_weight', 'flat_weight', 'opacity_weight', 'grey_weight'):
             if not getattr(self, name) >= 0:
                 raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
-
-
-@dataclass
-class View:
-    """One training view at the descriptor resolution."""
-
-    name: str
-    camera: Camera
-    T_cw: np.ndarray
-    desc: torch.Tensor                    # [h, w, D] float16
-    depth: Optional[torch.Tensor] = None  # [h, w] metres, 0 = invalid
-
-    def at_scale(self, scale: int) -> Tuple[Camera, torch.Tensor, Optional[torch.Tensor]]:
-        """
-        Camera, float32 target descriptors and depth of this view at ``scale`` x its grid.
-
-        Descriptors are upsampled bilinearly and renormalised (the teacher's map is smooth
-        between its cells); depth by nearest neighbour (0 stays "no measurement").
-        """
-        desc = self.desc.float()
-        if scale == 1:
-            return self.camera, desc, self.depth
-        cam = self.camera.scaled(self.camera.width * scale, self.camera.height * scale)
-        up = torch.nn.functional.interpolate(desc.permute(2, 0, 1)[None], scale_factor=scale,
-                                             mode='bilinear', align_corners=False)
-        desc = torch.nn.functional.normalize(up[0].permute(1, 2, 0), dim=-1).contiguous()
-        depth = None if self.depth is None else torch.nn.functional.interpolate(
-            self.depth[None, None], scale_factor=scale, mode='nearest')[0, 0]
-        return cam, desc, depth
-
-
-def grid_depth(frame: Frame, cam: Camera) -> Optional[np.ndarray]:
-    """
-    Measured depth of a frame resampled onto the grid camera ``cam`` (nearest surface wins).
-
-    Depth that is not registered to colour is lifted with the depth camera's intrinsics,
-    moved into the colour camera by ``frame.T_color_depth`` (when it has one) and reprojected
-    into ``cam``.
-
-    :return: ``[h, w]`` float32 metres, 0 where no measurement falls, or None without depth.
-    """
-    depth = read_depth(frame)
-    if depth is None:
-        return None
-    dcam = frame.depth_camera or frame.camera
-    if (depth.shape[1], depth.shape[0]) != dcam.size:
-        dcam = dcam.scaled(depth.shape[1], depth.shape[0])
-    ii, jj = np.nonzero(depth > 0)
-    X = dcam.unproject(np.stack([jj + 0.5, ii + 0.5], 1), depth[ii, jj])
-    T = np.eye(4) if frame.T_color_depth is None else frame.T_color_depth
-    return points_depth(X, cam, T)
-
-
-def points_depth(points: np.ndarray, cam: Camera, T_cw: np.ndarray) -> np.ndarray:
-    """
-    Sparse depth of a view from 3D points: the nearest point's depth in each grid cell.
-
-    :param points: ``[N, 3]`` world points.
-    :param cam: grid camera.
-    :param T_cw: world-to-camera pose.
-    :return: ``[h, w]`` float32 metres, 0 in cells no point falls in.
-    """
-    X = points @ T_cw[:3, :3].T + T_cw[:3, 3]
-    uv, valid = cam.project(X)
-    u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-    valid &= (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-    out = np.full(cam.height * cam.width, np.inf, dtype=np.float32)
-    np.minimum.at(out, v[valid] * cam.width + u[valid], X[valid, 2].astype(np.float32))
-    out[~np.isfinite(out)] = 0.0
-    return out.reshape(cam.height, cam.width)
-
-
-def load_views(frames: List[Frame], cache: DescriptorCache, depth_source: Optional[str],
-               points: Optional[np.ndarray] = None) -> List[View]:
-    """
-    Training views with their descriptor maps and, unless ``depth_source`` is None, depth.
-
-    :param depth_source: ``'sensor'``, ``'points'``, ``'auto'`` (:class:`TrainConf`) or None.
-    :param points: world points for ``'points'`` depth (``[N, 3]``).
-    """
-    views = []
-    for f in tqdm(frames, desc='load views', unit='view', disable=len(frames) < 50):
-        cam = cache.grid_camera(f)
-        desc = cache.load(f.name, torch.float16).permute(1, 2, 0).contiguous()
-        depth = None
-        if depth_source in ('sensor', 'auto'):
-            depth = grid_depth(f, cam)
-        if depth is None and depth_source in ('points', 'auto') and points is not None:
-            depth = points_depth(points, cam, f.T_cw)
-        views.append(View(f.name, cam, f.T_cw, desc,
-                          None if depth is None else torch.from_numpy(depth)))
-    return views
 
 
 def gaussian_cap(conf: TrainConf, views: List[View]) -> int:
@@ -289,6 +209,9 @@ class Trainer:
         self.conf = conf
         self.extent = extent
         self.device = torch.device(conf.device)
+        self.dim = field.dim
+        if conf.grey_weight > 0:
+            field = grey.with_grey(field)
         self.field = GaussianField(**{
             k: torch.nn.Parameter(v.detach().to(self.device, torch.float32).contiguous())
             for k, v in field.tensors().items()})
@@ -341,9 +264,11 @@ class Trainer:
         self.set_lr()
         f = self.field
         cam, gt, depth = view.at_scale(self.scale)
-        out = render(f, cam.K, view.T_cw, cam.width, cam.height, backend=self.conf.backend)
+        out = render(self.descriptor_field, cam.K, view.T_cw, cam.width, cam.height,
+                     backend=self.conf.backend)
         loss_f = (out.features - gt.to(self.device)).abs().mean()
-        loss = loss_f
+        loss_g = self.grey_term(view)
+        loss = loss_f + loss_g
         loss_d = torch.zeros(())
         if self.conf.depth_weight > 0 and depth is not None:
             d = depth.to(self.device)
@@ -361,7 +286,24 @@ class Trainer:
             opt.step()
             opt.zero_grad(set_to_none=True)
         self.step += 1
-        return {'loss': float(loss_f.detach()), 'depth_loss': float(loss_d.detach())}
+        return {'loss': float(loss_f.detach()), 'depth_loss': float(loss_d.detach()),
+                'grey_loss': float(loss_g.detach())}
+
+    @property
+    def descriptor_field(self) -> GaussianField:
+        """Return the field without its grey channels (rendered against descriptors, saved)."""
+        return grey.without_grey(self.field, self.dim)
+
+    def grey_term(self, view: View) -> torch.Tensor:
+        """``grey_weight`` x the grey-level loss of a render at ``grey_scale`` (0 when off)."""
+        c = self.conf
+        if c.grey_weight <= 0 or view.grey is None:
+            return torch.zeros((), device=self.device)
+        g = grey.split(self.field, self.dim)[1]
+        cam = view.camera.scaled(view.camera.width * c.grey_scale,
+                                 view.camera.height * c.grey_scale)
+        out = render(g, cam.K, view.T_cw, cam.width, cam.height, backend=c.backend)
+        return c.grey_weight * grey.grey_loss(out.features, view.grey)
 
     def state_tensors(self) -> Dict[str, torch.Tensor]:
         """Parameters, Adam moments and strategy state for a checkpoint."""
@@ -470,20 +412,22 @@ def _optimise(trainer: Trainer, views: List[View], val_views: List[View], record
         r = trainer.train_step(views[view_order(len(views), conf.seed, trainer.step)])
         ema = r['loss'] if ema is None else 0.95 * ema + 0.05 * r['loss']
         if trainer.step % 50 == 0:
-            record['losses'].append([trainer.step, ema, r['depth_loss']])
+            record['losses'].append([trainer.step, ema, r['depth_loss'], r['grey_loss']])
             bar.set_postfix(loss=f'{ema:.4f}', n=trainer.field.num)
         bar.update(1)
         if val_views and (trainer.step % conf.validation_every == 0
                           or trainer.step == conf.steps):
-            score = validation_score(trainer.field, val_views, conf.backend, trainer.scale)
+            score = validation_score(trainer.descriptor_field, val_views, conf.backend,
+                                     trainer.scale)
             best = max((sc for _, sc in record['validation']), default=-np.inf)
             record['validation'].append([trainer.step, score])
             if score > best:
                 record['best_step'] = trainer.step
-                save_field(trainer.field.detach(), best_path,
+                save_field(trainer.descriptor_field.detach(), best_path,
                            meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
         if trainer.step in conf.snapshot_steps:
-            save_field(trainer.field.detach(), out_dir / f'field_{trainer.step:06d}.safetensors',
+            save_field(trainer.descriptor_field.detach(),
+                       out_dir / f'field_{trainer.step:06d}.safetensors',
                        meta={'num': str(trainer.field.num), 'step': str(trainer.step)})
         if conf.checkpoint_every > 0 and trainer.step % conf.checkpoint_every == 0 \
                 and trainer.step < conf.steps:
@@ -519,7 +463,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
     t0 = time.perf_counter()
     means, feats = init_points.load(init_path)
     views = load_views(frames, cache, conf.depth_source if conf.depth_weight > 0 else None,
-                       means.double().numpy())
+                       means.double().numpy(), conf.grey_scale if conf.grey_weight > 0 else 0)
     t_load = time.perf_counter() - t0
     cap = gaussian_cap(conf, views)
     if cap < conf.max_gaussians:
@@ -543,7 +487,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
         trainer.load_state_tensors(load_file(str(ckpt)), int(record['step']))
         logger.info('train: resuming from step %d (%s)', trainer.step, ckpt)
     ema = _optimise(trainer, views, val_views, record, out_dir, best_path)
-    final = trainer.field.detach()
+    final = trainer.descriptor_field.detach()
     if val_views:
         final = load_field(best_path)
         logger.info('train: held-out views scored best at step %d of %d', record['best_step'],
