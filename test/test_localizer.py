@@ -175,20 +175,22 @@ def test_prior_always_without_agreement_fails(random_map, first_radius):
         loc.refine(q, np.eye(4), first_radius=-1)
 
 
-def _scripted_refine(random_map, monkeypatch):
+def _scripted_refine(random_map, monkeypatch, steps=(0.05, 1e-4, 1e-4, 1e-4), **overrides):
     """
     Make a 4-iteration localizer whose match-and-solve steps are scripted.
 
-    The first step moves the camera 5 cm (the render's content about 2 px), the later ones
-    0.1 mm (hundredths of a pixel).
+    By default the first step moves the camera 5 cm (the render's content about 2 px), the
+    later ones 0.1 mm (hundredths of a pixel).
 
+    :param steps: the camera's step (metres, along x) of each iteration
+    :param overrides: more localizer options
     :return: the localizer, a query, the list of rendered poses and the list of matched views
     """
     loc = Localizer(random_map, with_overrides(LocalizerConfig(), {
-        'dense.iters': 4, 'dense.stop_step_m': 0.0, 'dense.stop_step_deg': 0.0}))
+        'dense.iters': 4, 'dense.stop_step_m': 0.0, 'dense.stop_step_deg': 0.0, **overrides}))
     rng = np.random.default_rng(3)
     X = rng.uniform([-1, -1, 2], [1, 1, 4], (200, 3))
-    renders, matched, steps = [], [], iter([0.05, 1e-4, 1e-4, 1e-4])
+    renders, matched, steps = [], [], iter(steps)
     render_view = loc.dense.render_view
 
     def counting_render(T_cw, grid):
@@ -238,6 +240,26 @@ def test_refine_warp_px_warps_the_last_render_for_small_moves(random_map, monkey
     assert res.view is not None and any(res.view.T_cw is T for T in renders)  # a real render
     with pytest.raises(ValueError, match='warp_px'):
         loc.refine(q, np.eye(4), warp_px=-1.0)
+
+
+def test_dense_stage_refuses_iterations_that_never_settle(random_map, monkeypatch):
+    # Four steps of 30 cm (tens of pixels each) never settle: refused with the reason. A
+    # walk that ends in sub-pixel steps settles; a single iteration is not judged; 0 is off.
+    walk = (0.3, 0.3, 0.3, 0.3)
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, walk, **{'dense.settle_px': 8.0})
+    res = loc.refine(q, np.eye(4))
+    assert not res.success and 'did not settle' in res.reason and 'settle_px' in res.reason
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, (0.3, 1e-4, 1e-4, 1e-4),
+                                    **{'dense.settle_px': 8.0})
+    assert loc.refine(q, np.eye(4)).success
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, walk,
+                                    **{'dense.settle_px': 8.0, 'dense.iters': 1})
+    res = loc.refine(q, np.eye(4))
+    assert res.success and res.dense_iterations == 1
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, walk, **{'dense.settle_px': 0.0})
+    assert loc.refine(q, np.eye(4)).success
+    with pytest.raises(ValueError, match='settle_px'):
+        with_overrides(LocalizerConfig(), {'dense.settle_px': -1.0})
 
 
 @pytest.fixture(scope='module')
@@ -421,9 +443,11 @@ def test_retrieved_view_start_localizes_when_every_sparse_start_fails(synthetic_
     path, scene = synthetic_map
     fr = load_dataset(scene).split('test')[0]
     image = read_image(fr.image_path)
-    # a dense step gate no sparse start passes; a view start has its own first-step gate
+    # a dense step gate no sparse start passes; a view start has its own first-step gate (the
+    # gate stops every later iteration, so none can confirm the first: dense.settle_px off)
     cfg = with_overrides(LocalizerConfig(), {'dense.max_step_m': 1e-9, 'dense.require': True,
-                                             'roll.hypotheses': (), 'retrieval.enabled': True})
+                                             'dense.settle_px': 0.0, 'roll.hypotheses': (),
+                                             'retrieval.enabled': True})
     loc = Localizer(path, cfg)
     assert loc.views.can_retrieve
     res = loc.localize(image, fr.camera)

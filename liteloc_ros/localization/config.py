@@ -33,10 +33,12 @@ are: ``docs/decisions/localization.md``.
 """
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Dict, Iterable, Mapping, Optional
+from typing import Any, Callable, ClassVar, Dict, Optional
 
 import numpy as np
 
+from ._checks import (check_choice, check_ints, check_non_negative, check_positive,
+                      check_types, check_unit)
 from .condense import BACKENDS as CONDENSE_BACKENDS
 from ..cpu import PRECISIONS
 from ..overrides import get_field, with_overrides  # noqa: F401 (this module's API)
@@ -52,51 +54,6 @@ REFERENCE_LONG_SIDE = 640.0
 def pixel_scale(camera: Any) -> float:
     """Return the factor that turns reference pixel thresholds into ``camera``'s pixels."""
     return max(camera.width, camera.height) / REFERENCE_LONG_SIDE
-
-
-def _label(conf: Any, name: str) -> str:
-    return f'{conf._PATH}.{name}' if conf._PATH else name
-
-
-def _check_ints(conf: Any, lows: Mapping[str, int]) -> None:
-    for name, low in lows.items():
-        v = getattr(conf, name)
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
-            raise ValueError(f'{_label(conf, name)} must be an integer >= {low}, got {v!r}')
-
-
-def _check_positive(conf: Any, names: Iterable[str]) -> None:
-    for name in names:
-        v = getattr(conf, name)
-        if not (np.isfinite(v) and v > 0):
-            raise ValueError(f'{_label(conf, name)} must be positive, got {v!r}')
-
-
-def _check_unit(conf: Any, names: Iterable[str]) -> None:
-    for name in names:
-        v = getattr(conf, name)
-        if not 0.0 <= v < 1.0:
-            raise ValueError(f'{_label(conf, name)} must be in [0, 1), got {v!r}')
-
-
-def _check_non_negative(conf: Any, names: Iterable[str]) -> None:
-    for name in names:
-        v = getattr(conf, name)
-        if not (np.isfinite(v) and v >= 0):
-            raise ValueError(f'{_label(conf, name)} must be >= 0, got {v!r}')
-
-
-def _check_choice(conf: Any, name: str, choices: tuple) -> None:
-    v = getattr(conf, name)
-    if v not in choices:
-        raise ValueError(f'{_label(conf, name)} must be one of {choices}, got {v!r}')
-
-
-def _check_types(conf: Any, types: Mapping[str, type]) -> None:
-    for name, cls in types.items():
-        v = getattr(conf, name)
-        if not isinstance(v, cls):
-            raise ValueError(f'{_label(conf, name)} must be a {cls.__name__}, got {v!r}')
 
 
 @dataclass(frozen=True)
@@ -149,10 +106,10 @@ class SparseConf:
     covariance_scale: float = 3.0
 
     def __post_init__(self) -> None:
-        _check_ints(self, {'top_k': 1, 'min_inliers': 4, 'candidates': 1, 'hypotheses': 1})
-        _check_positive(self, ('threshold_px', 'nms_radius_px'))
-        _check_unit(self, ('min_inlier_ratio', 'support_min_ratio'))
-        _check_positive(self, ('support_max_m', 'support_max_deg', 'covariance_scale'))
+        check_ints(self, {'top_k': 1, 'min_inliers': 4, 'candidates': 1, 'hypotheses': 1})
+        check_positive(self, ('threshold_px', 'nms_radius_px'))
+        check_unit(self, ('min_inlier_ratio', 'support_min_ratio'))
+        check_positive(self, ('support_max_m', 'support_max_deg', 'covariance_scale'))
         if not -1.0 <= self.min_similarity < 1.0:
             raise ValueError(f'{self._PATH}.min_similarity must be in [-1, 1), got '
                              f'{self.min_similarity!r}')
@@ -186,9 +143,9 @@ class CoarseConf:
     first_radius: int = 0
 
     def __post_init__(self) -> None:
-        _check_ints(self, {'radius': 0, 'first_radius': 0})
-        _check_positive(self, ('temperature',))
-        _check_unit(self, ('min_confidence',))
+        check_ints(self, {'radius': 0, 'first_radius': 0})
+        check_positive(self, ('temperature',))
+        check_unit(self, ('min_confidence',))
 
 
 @dataclass(frozen=True)
@@ -212,8 +169,8 @@ class FineConf:
     full_res: bool = False
 
     def __post_init__(self) -> None:
-        _check_positive(self, ('temperature',))
-        _check_unit(self, ('min_confidence',))
+        check_positive(self, ('temperature',))
+        check_unit(self, ('min_confidence',))
 
 
 @dataclass(frozen=True)
@@ -240,8 +197,8 @@ class CondenseConf:
     warm_start: bool = True
 
     def __post_init__(self) -> None:
-        _check_choice(self, 'backend', CONDENSE_BACKENDS)
-        _check_ints(self, {'k': 4, 'points_per_centroid': 1, 'kmeans_iters': 0})
+        check_choice(self, 'backend', CONDENSE_BACKENDS)
+        check_ints(self, {'k': 4, 'points_per_centroid': 1, 'kmeans_iters': 0})
 
 
 @dataclass(frozen=True)
@@ -292,6 +249,10 @@ class DenseConf:
     :param stop_no_gain: also stop after a kept iteration whose PnP inlier ratio is not above
         the best one so far (off: on fountain-P11 the ratio saturates while the pose still
         improves by centimetres per iteration)
+    :param settle_px: with two or more iterations allowed, refuse unless some kept iteration
+        moved the content of the render it matched by less than this (pixels at 640 px, the
+        90th percentile of the rendered surface's motion): a pose the field reproduces when
+        re-rendered, to within one descriptor cell (8 px at 640; 0: off)
     """
 
     _PATH: ClassVar[str] = 'dense'
@@ -316,18 +277,19 @@ class DenseConf:
     stop_step_m: float = 0.001
     stop_step_deg: float = 0.05
     stop_no_gain: bool = False
+    settle_px: float = 8.0
 
     def __post_init__(self) -> None:
-        _check_types(self, {'coarse': CoarseConf, 'fine': FineConf, 'condense': CondenseConf})
-        _check_choice(self, 'render_downsample', RENDER_DOWNSAMPLES)
-        _check_choice(self, 'lift_depth', LIFT_DEPTHS)
+        check_types(self, {'coarse': CoarseConf, 'fine': FineConf, 'condense': CondenseConf})
+        check_choice(self, 'render_downsample', RENDER_DOWNSAMPLES)
+        check_choice(self, 'lift_depth', LIFT_DEPTHS)
         if self.final_downsample:
-            _check_choice(self, 'final_downsample', RENDER_DOWNSAMPLES)
-        _check_ints(self, {'min_inliers': 4, 'iters': 0})
-        _check_positive(self, ('threshold_px', 'depth_max_rel_spread', 'max_step_m',
-                               'max_step_deg'))
-        _check_unit(self, ('min_alpha', 'min_inlier_ratio', 'min_inlier_ratio_local'))
-        _check_non_negative(self, ('stop_step_m', 'stop_step_deg'))
+            check_choice(self, 'final_downsample', RENDER_DOWNSAMPLES)
+        check_ints(self, {'min_inliers': 4, 'iters': 0})
+        check_positive(self, ('threshold_px', 'depth_max_rel_spread', 'max_step_m',
+                              'max_step_deg'))
+        check_unit(self, ('min_alpha', 'min_inlier_ratio', 'min_inlier_ratio_local'))
+        check_non_negative(self, ('stop_step_m', 'stop_step_deg', 'settle_px'))
 
 
 @dataclass(frozen=True)
@@ -349,8 +311,8 @@ class PriorConf:
     max_rotation_deg: float = 20.0
 
     def __post_init__(self) -> None:
-        _check_choice(self, 'mode', PRIOR_MODES)
-        _check_positive(self, ('max_translation_m', 'max_rotation_deg'))
+        check_choice(self, 'mode', PRIOR_MODES)
+        check_positive(self, ('max_translation_m', 'max_rotation_deg'))
 
 
 @dataclass(frozen=True)
@@ -370,7 +332,7 @@ class PnPConf:
     min_iters: int = 50
 
     def __post_init__(self) -> None:
-        _check_ints(self, {'max_iters': 1, 'min_iters': 0})
+        check_ints(self, {'max_iters': 1, 'min_iters': 0})
 
 
 @dataclass(frozen=True)
@@ -446,12 +408,12 @@ class TrackingConf:
     fallback_retry_s: float = 5.0
 
     def __post_init__(self) -> None:
-        _check_choice(self, 'motion_model', MOTION_MODELS)
-        _check_ints(self, {'dense_iters': 0, 'min_radius': 1, 'max_radius': 1,
-                           'initial_radius': 0, 'min_inliers': 4})
-        _check_positive(self, ('max_gap_s', 'max_jump_m', 'max_jump_deg'))
-        _check_non_negative(self, ('motion_gain', 'margin_px', 'stop_shift_px',
-                                   'warp_px', 'fallback_retry_s'))
+        check_choice(self, 'motion_model', MOTION_MODELS)
+        check_ints(self, {'dense_iters': 0, 'min_radius': 1, 'max_radius': 1,
+                          'initial_radius': 0, 'min_inliers': 4})
+        check_positive(self, ('max_gap_s', 'max_jump_m', 'max_jump_deg'))
+        check_non_negative(self, ('motion_gain', 'margin_px', 'stop_shift_px',
+                                  'warp_px', 'fallback_retry_s'))
         if self.max_radius < self.min_radius:
             raise ValueError(f'{self._PATH}.max_radius ({self.max_radius}) is below '
                              f'{self._PATH}.min_radius ({self.min_radius})')
@@ -494,8 +456,8 @@ class RetrievalConf:
     max_depth_m: float = 10.0
 
     def __post_init__(self) -> None:
-        _check_ints(self, {'top_k': 1})
-        _check_positive(self, ('first_step_m', 'first_step_deg', 'max_depth_m'))
+        check_ints(self, {'top_k': 1})
+        check_positive(self, ('first_step_m', 'first_step_deg', 'max_depth_m'))
 
 
 @dataclass(frozen=True)
@@ -530,7 +492,7 @@ class RollConf:
     max_tries: int = 2
 
     def __post_init__(self) -> None:
-        _check_non_negative(self, ('min_deg', 'max_tries'))
+        check_non_negative(self, ('min_deg', 'max_tries'))
         try:
             angles = tuple(float(a) for a in self.hypotheses)
         except (TypeError, ValueError) as e:
@@ -583,10 +545,10 @@ class LocalizerConfig:
     reuse_freed_memory: bool = True
 
     def __post_init__(self) -> None:
-        _check_types(self, {'sparse': SparseConf, 'dense': DenseConf, 'prior': PriorConf,
-                            'retrieval': RetrievalConf, 'roll': RollConf, 'pnp': PnPConf,
-                            'tracking': TrackingConf})
-        _check_positive(self, ('pose_min_sigma_px',))
+        check_types(self, {'sparse': SparseConf, 'dense': DenseConf, 'prior': PriorConf,
+                           'retrieval': RetrievalConf, 'roll': RollConf, 'pnp': PnPConf,
+                           'tracking': TrackingConf})
+        check_positive(self, ('pose_min_sigma_px',))
         if self.precision not in PRECISIONS:
             raise ValueError(f'precision must be one of {PRECISIONS}, got {self.precision!r}')
 

@@ -25,7 +25,7 @@ with ``dense.final_downsample`` one more iteration renders finer from the conver
 """
 
 import logging
-from typing import Dict, NamedTuple, Optional, Tuple
+from typing import Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 import torch
@@ -167,6 +167,7 @@ class DenseStage:
         n_iters = cfg.iters if iters is None else iters
         radius = cfg.coarse.first_radius if first_radius is None else first_radius
         it, why, n_run, last_render = 0, '', 0, None
+        moved = []                  # 640-px content motion of each kept iteration's step
         cell = self.stride // cfg.render_downsample                 # render pixels per cell
         view, offset, radius = self._first_window(first_view, grid, T, cell, radius)
         while it < n_iters:
@@ -189,6 +190,7 @@ class DenseStage:
                     continue
                 break
             step_m, step_deg = pose_step(res.T_cw, T)
+            moved.append(view.shift_px(res.T_cw, cell) * cfg.render_downsample / px)
             T = res.T_cw
             ratio = res.num_inliers / len(sel)
             gained = best is None or ratio > best_ratio
@@ -202,9 +204,29 @@ class DenseStage:
                 break
             if view is first_view:
                 view = None                           # render at the new pose next
+        unsettled = self._unsettled(moved, n_iters)
+        if best is not None and unsettled:
+            best, why = None, unsettled
         if best is not None and cfg.final_downsample:
             best, n_run = self.final_iteration(query_coarse, best, cam_w, px, times), n_run + 1
         return DenseOutcome(best, n_run, why, last_render)
+
+    def _unsettled(self, moved: List[float], n_iters: int) -> str:
+        """
+        Why the kept iterations do not count as settled ('' when they do, or the gate is off).
+
+        A pose is settled when an iteration that rendered there moved it by less than
+        ``dense.settle_px``: re-rendered, the field reproduces it. In a part of the field no
+        mapping view constrained, the iterations keep walking (5-15 cm and 1-3 deg a step)
+        with a third of the matches as inliers, towards poses tens of centimetres off;
+        converging iterations step by 1-3 cm at most after the first. One iteration (no
+        second render to confirm it) is not judged.
+        """
+        thr = self.config.dense.settle_px
+        if thr <= 0 or n_iters < 2 or not moved or min(moved) < thr:
+            return ''
+        return (f'dense stage did not settle: no kept iteration moved the view by less than '
+                f'dense.settle_px = {thr:g} px (last {moved[-1]:.1f} px)')
 
     def _render_for(self, T: np.ndarray, grid: DenseGrid, cell: int,
                     last_render: Optional[DenseView], warp_px: float,
