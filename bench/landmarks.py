@@ -126,12 +126,9 @@ def inlier_rates(loc: Localizer, frames, banks: Dict[str, Bank], limit: int) -> 
             t0 = time.perf_counter()
             m = matching.sparse_match(qd, d, precision='fp32')
             rec[name]['seconds'].append(time.perf_counter() - t0)
-            Xc = xyz[m.landmark_idx.numpy()] @ T[:3, :3].T + T[:3, 3]
-            z = np.maximum(Xc[:, 2], 1e-9)
-            p = np.stack([cam.K[0, 0] * Xc[:, 0] / z + cam.K[0, 2],
-                          cam.K[1, 1] * Xc[:, 1] / z + cam.K[1, 2]], 1)
+            p, front = cam.project(xyz[m.landmark_idx.numpy()] @ T[:3, :3].T + T[:3, 3])
             err = np.linalg.norm(p - uv[m.query_idx].double().numpy(), axis=1)
-            ok = (Xc[:, 2] > 0) & (err < cfg.threshold_px * pixel_scale(cam))
+            ok = front & (err < cfg.threshold_px * pixel_scale(cam))
             rec[name]['ratio'].append(float(ok.mean()) if len(ok) else 0.0)
     return rec
 

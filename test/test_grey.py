@@ -15,9 +15,9 @@
 """Tests of the training-only grey-level term (``liteloc_ros.mapping.grey``)."""
 
 from dataclasses import replace
-from pathlib import Path
 
-from liteloc_ros.datasets import load_dataset
+import cv2
+from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField, load_field
 from liteloc_ros.gaussians.rendering import render
@@ -94,10 +94,15 @@ def test_grey_term_fits_the_grey_images_and_leaves_the_saved_field_colour_free(s
         train.TrainConf(grey_weight=-1.0)
 
 
-def test_grey_targets_are_the_undistorted_image_area_averaged(scene):
+def test_grey_target_is_the_grey_image_area_averaged_to_the_camera(scene):
     root, cache, _, _ = scene
     fr = load_dataset(root).split('train')[0]
-    cam = descriptors.DescriptorCache(cache).grid_camera(fr)
+    cam = descriptors.DescriptorCache(cache).grid_camera(fr).scaled(40, 30)
     t = grey.grey_target(fr, cam)
     assert t.dtype == torch.float16 and t.shape == (cam.height, cam.width)
-    assert Path(fr.image_path).is_file()
+    full = cv2.cvtColor(fr.camera.undistort_image(read_image(fr.image_path)), cv2.COLOR_RGB2GRAY)
+    # each target pixel is the mean of the image block it covers (rounded to a grey level,
+    # stored as float16)
+    h, w = full.shape
+    blocks = full.reshape(cam.height, h // cam.height, cam.width, w // cam.width).mean((1, 3))
+    np.testing.assert_allclose(t.float().numpy(), blocks / 255.0, atol=0.5 / 255 + 5e-4)

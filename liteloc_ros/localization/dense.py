@@ -190,7 +190,8 @@ class DenseStage:
                     continue
                 break
             step_m, step_deg = pose_step(res.T_cw, T)
-            moved.append(view.shift_px(res.T_cw, cell) * cfg.render_downsample / px)
+            shift = view.shift_px(res.T_cw, cell)             # render pixels
+            moved.append(shift * cfg.render_downsample / px)
             T = res.T_cw
             ratio = res.num_inliers / len(sel)
             gained = best is None or ratio > best_ratio
@@ -198,7 +199,7 @@ class DenseStage:
                 best, best_ratio = trial.estimate(), ratio
             it += 1
             radius, offset = cfg.coarse.radius, (0, 0)
-            if (stop_shift_px > 0 and it < n_iters and view.shift_px(T, cell) < stop_shift_px) \
+            if (stop_shift_px > 0 and it < n_iters and shift < stop_shift_px) \
                     or self._converged(step_m, step_deg, gained, it - 1):
                 why = ''
                 break

@@ -26,7 +26,7 @@ the field is saved: the map stays colour-free and its size does not change.
 """
 
 import math
-from typing import List, Tuple
+from typing import Tuple
 
 import cv2
 import numpy as np
@@ -95,11 +95,6 @@ def grey_target(frame: Frame, cam: Camera) -> torch.Tensor:
     grey = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
     small = cv2.resize(grey, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
     return torch.from_numpy(small.astype(np.float32) / 255.0).half()
-
-
-def grey_targets(frames: List[Frame], cams: List[Camera]) -> List[torch.Tensor]:
-    """:func:`grey_target` of each frame at its camera."""
-    return [grey_target(f, c) for f, c in zip(frames, cams)]
 
 
 def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 7) -> torch.Tensor:
