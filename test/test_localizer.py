@@ -262,6 +262,21 @@ def test_dense_stage_refuses_iterations_that_never_settle(random_map, monkeypatc
         with_overrides(LocalizerConfig(), {'dense.settle_px': -1.0})
 
 
+def test_refine_settle_px_overrides_the_gate_for_one_call(random_map, monkeypatch):
+    # A tracker passes its own threshold: 0 accepts the walk the default gate refuses, a
+    # threshold above its steps accepts it too, and a negative one is rejected.
+    walk = (0.3, 0.3, 0.3, 0.3)
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, walk, **{'dense.settle_px': 8.0})
+    assert not loc.refine(q, np.eye(4)).success
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, walk, **{'dense.settle_px': 8.0})
+    res = loc.refine(q, np.eye(4), settle_px=0.0)
+    assert res.success and np.isclose(res.T_cw[0, 3], -1.2)
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, walk, **{'dense.settle_px': 8.0})
+    assert loc.refine(q, np.eye(4), settle_px=1e6).success
+    with pytest.raises(ValueError, match='settle_px'):
+        loc.refine(q, np.eye(4), settle_px=-1.0)
+
+
 @pytest.fixture(scope='module')
 def synthetic_map(tmp_path_factory):
     """Build a synthetic scene and its map with the mapping pipeline's fast preset, once."""

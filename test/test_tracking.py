@@ -64,7 +64,7 @@ def test_tracking_conf_validation():
     for path, value in (('tracking.motion_model', 'kalman'), ('tracking.max_gap_s', 0.0),
                         ('tracking.min_radius', 0), ('tracking.max_jump_m', -1.0),
                         ('tracking.margin_px', -1.0), ('tracking.stop_shift_px', -0.5),
-                        ('tracking.warp_px', -1.0)):
+                        ('tracking.warp_px', -1.0), ('tracking.settle_px', -1.0)):
         with pytest.raises(ValueError, match=path):
             with_overrides(LocalizerConfig(), {path: value})
     with pytest.raises(ValueError, match='max_radius'):
@@ -97,12 +97,14 @@ class FakeLocalizer(Localizer):
                                   scene_depth_m=2.0, view=f'view at {T[0, 3]:.2f}')
 
     def refine(self, query, T_start, first_radius=None, max_iters=None, first_view=None,
-               max_offset=None, stop_shift_px=0.0, warp_px=0.0, retry_all=False):
+               max_offset=None, stop_shift_px=0.0, warp_px=0.0, retry_all=False,
+               settle_px=None):
         self.calls.append(('refine', T_start.copy(), first_radius, first_view))
         assert retry_all == self.config.tracking.retry_all
         assert max_offset == (self.config.tracking.max_jump_m, self.config.tracking.max_jump_deg)
         assert stop_shift_px == self.config.tracking.stop_shift_px
         assert warp_px == self.config.tracking.warp_px
+        assert settle_px == self.config.tracking.settle_px
         assert max_iters == self.config.tracking.dense_iters
         if not self.refine_ok:
             return LocalizationResult(False, 'dense stage rejected the start pose', None, None,

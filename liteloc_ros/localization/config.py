@@ -386,6 +386,12 @@ class TrackingConf:
         shot (the retrieval starts, ``retrieval``; the turned tries, ``roll.hypotheses``:
         several localizations' time) run at most once per this many seconds of stream
         time, so that a camera seeing nothing mapped keeps answering its frames
+    :param settle_px: the dense stage's settle gate while tracking (``dense.settle_px``; 0:
+        off, the default): a tracked pose starts from the prediction and is bounded by
+        ``max_jump_*``; after dropped frames the prediction is off by tens of pixels, and two
+        iterations that have not yet come within 8 px are a pose still converging, which the
+        next frame continues (refusing them sent half a live 10 Hz stream's frames to
+        relocalization)
     """
 
     _PATH: ClassVar[str] = 'tracking'
@@ -406,6 +412,7 @@ class TrackingConf:
     warp_px: float = 0.0
     retry_all: bool = True
     fallback_retry_s: float = 5.0
+    settle_px: float = 0.0
 
     def __post_init__(self) -> None:
         check_choice(self, 'motion_model', MOTION_MODELS)
@@ -413,7 +420,7 @@ class TrackingConf:
                           'initial_radius': 0, 'min_inliers': 4})
         check_positive(self, ('max_gap_s', 'max_jump_m', 'max_jump_deg'))
         check_non_negative(self, ('motion_gain', 'margin_px', 'stop_shift_px',
-                                  'warp_px', 'fallback_retry_s'))
+                                  'warp_px', 'fallback_retry_s', 'settle_px'))
         if self.max_radius < self.min_radius:
             raise ValueError(f'{self._PATH}.max_radius ({self.max_radius}) is below '
                              f'{self._PATH}.min_radius ({self.min_radius})')

@@ -137,7 +137,8 @@ class DenseStage:
             first_view: Optional[DenseView] = None,
             max_offset: Optional[Tuple[float, float]] = None,
             stop_shift_px: float = 0.0, warp_px: float = 0.0,
-            first_step: Optional[Tuple[float, float]] = None) -> DenseOutcome:
+            first_step: Optional[Tuple[float, float]] = None,
+            settle_px: Optional[float] = None) -> DenseOutcome:
         """
         Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
@@ -155,6 +156,8 @@ class DenseStage:
             content by less than this (render pixels; 0: off; see :meth:`refine`)
         :param first_step: largest step ``(m, deg)`` until an iteration is kept (None: the
             ``dense.max_step_*`` of every iteration): a start far in angle must turn at once
+        :param settle_px: the settle gate's threshold (None: ``dense.settle_px``; 0: off;
+            see :meth:`_unsettled`)
         :return: the outcome (:class:`DenseOutcome`; its view is the last real render)
         """
         cfg = self.config.dense
@@ -205,29 +208,30 @@ class DenseStage:
                 break
             if view is first_view:
                 view = None                           # render at the new pose next
-        unsettled = self._unsettled(moved, n_iters)
+        unsettled = self._unsettled(moved, n_iters,
+                                    cfg.settle_px if settle_px is None else settle_px)
         if best is not None and unsettled:
             best, why = None, unsettled
         if best is not None and cfg.final_downsample:
             best, n_run = self.final_iteration(query_coarse, best, cam_w, px, times), n_run + 1
         return DenseOutcome(best, n_run, why, last_render)
 
-    def _unsettled(self, moved: List[float], n_iters: int) -> str:
+    @staticmethod
+    def _unsettled(moved: List[float], n_iters: int, thr: float) -> str:
         """
         Why the kept iterations do not count as settled ('' when they do, or the gate is off).
 
         A pose is settled when an iteration that rendered there moved it by less than
-        ``dense.settle_px``: re-rendered, the field reproduces it. In a part of the field no
-        mapping view constrained, the iterations keep walking (5-15 cm and 1-3 deg a step)
-        with a third of the matches as inliers, towards poses tens of centimetres off;
-        converging iterations step by 1-3 cm at most after the first. One iteration (no
-        second render to confirm it) is not judged.
+        ``thr`` (640-px pixels; 0: the gate is off): re-rendered, the field reproduces it. In
+        a part of the field no mapping view constrained, the iterations keep walking (5-15 cm
+        and 1-3 deg a step) with a third of the matches as inliers, towards poses tens of
+        centimetres off; converging iterations step by 1-3 cm at most after the first. One
+        iteration (no second render to confirm it) is not judged.
         """
-        thr = self.config.dense.settle_px
         if thr <= 0 or n_iters < 2 or not moved or min(moved) < thr:
             return ''
         return (f'dense stage did not settle: no kept iteration moved the view by less than '
-                f'dense.settle_px = {thr:g} px (last {moved[-1]:.1f} px)')
+                f'settle_px = {thr:g} px (last {moved[-1]:.1f} px)')
 
     def _render_for(self, T: np.ndarray, grid: DenseGrid, cell: int,
                     last_render: Optional[DenseView], warp_px: float,

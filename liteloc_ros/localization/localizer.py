@@ -320,7 +320,8 @@ class Localizer:
                first_view: Optional[DenseView] = None,
                max_offset: Optional[Tuple[float, float]] = None,
                stop_shift_px: float = 0.0, warp_px: float = 0.0,
-               retry_all: bool = False) -> LocalizationResult:
+               retry_all: bool = False,
+               settle_px: Optional[float] = None) -> LocalizationResult:
         """
         Dense stage only, from a given pose (no sparse stage): tracking's step.
 
@@ -347,6 +348,8 @@ class Localizer:
             pose (:meth:`DenseView.warped`) instead of a new render (0: off)
         :param retry_all: match a local first iteration that is not kept again all-vs-all
             against the same render (one coarse pass, far cheaper than relocalizing)
+        :param settle_px: refuse a pose no kept iteration moved by less than this (pixels at
+            640 px; None: ``dense.settle_px``; 0: off), see ``dense.settle_px``
         :return: the result (``source='prior'`` on success, ``view`` set to the last render);
             ``times`` has no descriptor time
         :raises ValueError: on an invalid pose, radius, cap or shift
@@ -361,7 +364,8 @@ class Localizer:
         iters = self.config.dense.iters if max_iters is None else int(max_iters)
         if iters < 1:
             raise ValueError(f'refine needs at least one dense iteration, got {iters}')
-        for name, v in (('stop_shift_px', stop_shift_px), ('warp_px', warp_px)):
+        for name, v in (('stop_shift_px', stop_shift_px), ('warp_px', warp_px),
+                        ('settle_px', 0.0 if settle_px is None else settle_px)):
             if not v >= 0:
                 raise ValueError(f'{name} must be >= 0, got {v!r}')
         times = {k: 0.0 for k in TIME_KEYS}
@@ -371,7 +375,8 @@ class Localizer:
                                  px, times,
                                  first_radius=first_radius, iters=iters, retry_all=retry_all,
                                  first_view=first_view, max_offset=max_offset,
-                                 stop_shift_px=stop_shift_px, warp_px=warp_px)
+                                 stop_shift_px=stop_shift_px, warp_px=warp_px,
+                                 settle_px=settle_px)
             if out.best is None:
                 result = self._failure(f'dense stage rejected the start pose ({out.reason})')
             else:

@@ -239,7 +239,7 @@ class Tracker:
                 query.turn_deg == self._turn else None,
                 max_offset=(self.conf.max_jump_m, self.conf.max_jump_deg),
                 stop_shift_px=self.conf.stop_shift_px, warp_px=self.conf.warp_px,
-                retry_all=self.conf.retry_all)
+                retry_all=self.conf.retry_all, settle_px=self.conf.settle_px)
             reason = self._rejection(tracked, T_pred)
             if not reason:
                 tracked.mode = 'tracking'
