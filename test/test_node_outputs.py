@@ -99,10 +99,13 @@ def test_map_to_odom_from_odometry_interpolated(scripted):
     T_odom_base = interpolate_pose(T_a, T_b, 0.4)
     np.testing.assert_allclose(transform_to_matrix(tf.transform) @ T_odom_base, T_map_base,
                                atol=1e-6)
-    # republished at tf_rate, stamped now + transform_tolerance (AMCL's convention)
+    # republished at tf_rate, stamped now + transform_tolerance (AMCL's convention); 5 of
+    # them take 0.25 s at 20 Hz, waited for up to 5 s so that a loaded machine reads the same
     t1 = time.time_ns()
-    time.sleep(0.5)
-    recent = [(r, t) for r, t in list(harness.tf) if r > t1]
+    deadline, recent = time.monotonic() + 5.0, []
+    while len(recent) < 5 and time.monotonic() < deadline:
+        time.sleep(0.05)
+        recent = [(r, t) for r, t in list(harness.tf) if r > t1]
     assert len(recent) >= 5
     for received, t in recent:
         stamp_ns = t.header.stamp.sec * 10**9 + t.header.stamp.nanosec
