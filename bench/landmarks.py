@@ -45,6 +45,7 @@ from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.localization import matching
 from liteloc_ros.localization.config import LocalizerConfig, pixel_scale
 from liteloc_ros.localization.localizer import Localizer
+from liteloc_ros.localization.pnp import reprojection_errors
 from liteloc_ros.mapping.descriptors import DescriptorCache, sample_descriptors
 from liteloc_ros.mapping.landmarks import visible_projections
 import numpy as np
@@ -126,9 +127,9 @@ def inlier_rates(loc: Localizer, frames, banks: Dict[str, Bank], limit: int) -> 
             t0 = time.perf_counter()
             m = matching.sparse_match(qd, d, precision='fp32')
             rec[name]['seconds'].append(time.perf_counter() - t0)
-            p, front = cam.project(xyz[m.landmark_idx.numpy()] @ T[:3, :3].T + T[:3, 3])
-            err = np.linalg.norm(p - uv[m.query_idx].double().numpy(), axis=1)
-            ok = front & (err < cfg.threshold_px * pixel_scale(cam))
+            err, _ = reprojection_errors(T, uv[m.query_idx].double().numpy(),
+                                         xyz[m.landmark_idx.numpy()], cam.K)
+            ok = err < cfg.threshold_px * pixel_scale(cam)         # inf behind the camera
             rec[name]['ratio'].append(float(ok.mean()) if len(ok) else 0.0)
     return rec
 
