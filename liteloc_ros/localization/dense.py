@@ -156,17 +156,14 @@ class DenseStage:
             content by less than this (render pixels; 0: off; see :meth:`refine`)
         :param first_step: largest step ``(m, deg)`` until an iteration is kept (None: the
             ``dense.max_step_*`` of every iteration): a start far in angle must turn at once
-        :param settle_px: the settle gate's threshold (None: ``dense.settle_px``; 0: off;
-            see :meth:`_unsettled`)
+        :param settle_px: the settle gate (None: ``dense.settle_px``; 0: off; :meth:`_unsettled`)
         :return: the outcome (:class:`DenseOutcome`; its view is the last real render)
         """
         cfg = self.config.dense
         grid = DenseGrid.of(cam_w, self.stride, cfg.render_downsample, cfg.fine.full_res)
         query_coarse = desc.permute(1, 2, 0)                      # [h, w, D]
-        query_fine = None
-        T = T_start
-        best, best_ratio = None, 0.0
-        centroids = None
+        query_fine, T = None, T_start
+        best, best_ratio, centroids = None, 0.0, None
         n_iters = cfg.iters if iters is None else iters
         radius = cfg.coarse.first_radius if first_radius is None else first_radius
         it, why, n_run, last_render = 0, '', 0, None
@@ -208,26 +205,26 @@ class DenseStage:
                 break
             if view is first_view:
                 view = None                           # render at the new pose next
-        unsettled = self._unsettled(moved, n_iters,
-                                    cfg.settle_px if settle_px is None else settle_px)
+        unsettled = self._unsettled(moved, n_iters, settle_px)
         if best is not None and unsettled:
             best, why = None, unsettled
         if best is not None and cfg.final_downsample:
             best, n_run = self.final_iteration(query_coarse, best, cam_w, px, times), n_run + 1
         return DenseOutcome(best, n_run, why, last_render)
 
-    @staticmethod
-    def _unsettled(moved: List[float], n_iters: int, thr: float) -> str:
+    def _unsettled(self, moved: List[float], n_iters: int, settle_px: Optional[float]) -> str:
         """
         Why the kept iterations do not count as settled ('' when they do, or the gate is off).
 
         A pose is settled when an iteration that rendered there moved it by less than
-        ``thr`` (640-px pixels; 0: the gate is off): re-rendered, the field reproduces it. In
-        a part of the field no mapping view constrained, the iterations keep walking (5-15 cm
-        and 1-3 deg a step) with a third of the matches as inliers, towards poses tens of
-        centimetres off; converging iterations step by 1-3 cm at most after the first. One
-        iteration (no second render to confirm it) is not judged.
+        ``settle_px`` (640-px pixels; None: ``dense.settle_px``; 0: the gate is off):
+        re-rendered, the field reproduces it. In a part of the field no mapping view
+        constrained, the iterations keep walking (5-15 cm and 1-3 deg a step) with a third of
+        the matches as inliers, towards poses tens of centimetres off; converging iterations
+        step by 1-3 cm at most after the first. One iteration (no second render to confirm
+        it) is not judged.
         """
+        thr = self.config.dense.settle_px if settle_px is None else settle_px
         if thr <= 0 or n_iters < 2 or not moved or min(moved) < thr:
             return ''
         return (f'dense stage did not settle: no kept iteration moved the view by less than '
