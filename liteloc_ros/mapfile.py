@@ -28,7 +28,13 @@ pickle). Tensors:
 - optional, with the views, their global descriptors for retrieval (maps written before they
   were stored have none, and the localizer says it cannot retrieve): ``retrieval.centres``
   [k, D] float32, the VLAD codebook, and ``retrieval.global`` [V, k * D] float16, one unit
-  vector per view (:mod:`liteloc_ros.retrieval`).
+  vector per view (:mod:`liteloc_ros.retrieval`);
+- optional, with the views, keypoints of some of them with their world points, for per-view
+  matching (:mod:`liteloc_ros.mapping.view_points`; maps written before have none, and the
+  localizer has no per-view starts): ``points.frames`` [F] int64 (view indices),
+  ``points.offsets`` [F + 1] int64, ``points.size`` [F, 2] int64, ``points.uv`` [M, 2]
+  float32, ``points.desc`` [M, 64] int8 (unit descriptors times :data:`POINT_DESC_SCALE`)
+  and ``points.xyz`` [M, 3] float32.
 
 The safetensors metadata header (string to string) holds ``format`` = ``'liteloc-map'``,
 ``version`` (an integer, :data:`FORMAT_VERSION`) and ``meta``, a JSON object with at least
@@ -70,6 +76,9 @@ _FIELD_SHAPES = {'means': 3, 'quats': 4, 'log_scales': 3, 'opacity_logits': None
 _MAX_HEADER = 100 * 1024 * 1024
 VIEWS_PREFIX = 'views.'
 RETRIEVAL_PREFIX = 'retrieval.'
+POINTS_PREFIX = 'points.'
+#: Scale of the view points' int8 descriptors: a unit descriptor times this, rounded.
+POINT_DESC_SCALE = 127.0
 #: The mapping cameras' tensors: name -> (shape after V, dtype).
 VIEW_SHAPES = {'T_cw': ((4, 4), torch.float64), 'K': ((3, 3), torch.float64),
                'size': ((2,), torch.int64)}
@@ -93,6 +102,8 @@ class LiteLocMap:
         (see :data:`VIEW_SHAPES`); empty when the map has none
     :param retrieval: the views' global descriptors, ``{'centres': [k, D] float32,
         'global': [V, k * D] float16}``; empty when the map has none
+    :param points: keypoints of some views with their world points (see the module
+        docstring, :data:`POINT_DTYPES`); empty when the map has none
     """
 
     field: GaussianField
@@ -101,6 +112,7 @@ class LiteLocMap:
     meta: Dict[str, Any] = dataclasses.field(default_factory=dict)
     views: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
     retrieval: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
+    points: Dict[str, Tensor] = dataclasses.field(default_factory=dict)
 
 
 def bounds_record(means: np.ndarray) -> Dict[str, List[float]]:
@@ -167,6 +179,39 @@ def _check_retrieval(retrieval: Dict[str, Tensor], views: Dict[str, Tensor], dim
                              f'expected float16 {(v, c.shape[0] * dim)}')
 
 
+#: The view points' tensors: name -> dtype (shapes in the module docstring).
+POINT_DTYPES = {'frames': torch.int64, 'offsets': torch.int64, 'size': torch.int64,
+                'uv': torch.float32, 'desc': torch.int8, 'xyz': torch.float32}
+
+
+def _check_points(points: Dict[str, Tensor], views: Dict[str, Tensor], where: str) -> None:
+    """Validate a map's ``points``: all six tensors or none, consistent shapes and indices."""
+    if not points:
+        return
+    if set(points) != set(POINT_DTYPES):
+        raise MapFormatError(f'{where}: points must hold {sorted(POINT_DTYPES)}, got '
+                             f'{sorted(points)}')
+    if not views:
+        raise MapFormatError(f'{where}: view points without the views they belong to')
+    bad = [k for k, dt in POINT_DTYPES.items() if points[k].dtype != dt]
+    if bad:
+        raise MapFormatError(f'{where}: points.{bad[0]} is {points[bad[0]].dtype}, expected '
+                             f'{POINT_DTYPES[bad[0]]}')
+    fr, off = points['frames'], points['offsets']
+    m = points['uv'].shape[0]
+    shapes_ok = (fr.dim() == 1 and off.shape == (fr.numel() + 1,)
+                 and points['size'].shape == (fr.numel(), 2)
+                 and points['uv'].shape == (m, 2) and points['xyz'].shape == (m, 3)
+                 and points['desc'].dim() == 2 and points['desc'].shape[0] == m)
+    if not shapes_ok:
+        raise MapFormatError(f'{where}: points tensors have inconsistent shapes')
+    v = views['T_cw'].shape[0]
+    if fr.numel() and (int(fr.min()) < 0 or int(fr.max()) >= v):
+        raise MapFormatError(f'{where}: points.frames outside the {v} views')
+    if int(off[0]) != 0 or int(off[-1]) != m or bool((off[1:] < off[:-1]).any()):
+        raise MapFormatError(f'{where}: points.offsets do not partition the {m} points')
+
+
 def _check_backbone(meta: Dict[str, Any], dim: int, where: str) -> None:
     """Validate ``meta['backbone']`` against the feature dimension."""
     bb = meta.get('backbone')
@@ -221,6 +266,9 @@ def save_map(path: Union[str, Path], m: LiteLocMap, half_features: bool = False)
     _check_retrieval(m.retrieval, m.views, f.dim, where)
     for k, v in m.retrieval.items():
         tensors[RETRIEVAL_PREFIX + k] = v.detach().cpu().contiguous()
+    _check_points(m.points, m.views, where)
+    for k, v in m.points.items():
+        tensors[POINTS_PREFIX + k] = v.detach().cpu().contiguous()
     metadata = {'format': FORMAT_NAME, 'version': str(FORMAT_VERSION), 'meta': meta_json}
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
@@ -350,7 +398,8 @@ def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -
                              f'max {int(ids.max())})')
     unknown = [k for k in tensors if k not in {f'field.{f}' for f in _FIELD_SHAPES}
                and k != 'landmark_ids'
-               and not k.startswith((DETECTOR_PREFIX, VIEWS_PREFIX, RETRIEVAL_PREFIX))]
+               and not k.startswith((DETECTOR_PREFIX, VIEWS_PREFIX, RETRIEVAL_PREFIX,
+                                     POINTS_PREFIX))]
     if unknown:
         logger.warning('%s: ignoring unknown tensors %s', path, unknown)
     field = GaussianField(**{k: tensors[f'field.{k}'].float() for k in _FIELD_SHAPES})
@@ -364,4 +413,7 @@ def load_map(path: Union[str, Path], device: Union[str, torch.device] = 'cpu') -
     retrieval = {k[len(RETRIEVAL_PREFIX):]: v for k, v in tensors.items()
                  if k.startswith(RETRIEVAL_PREFIX)}
     _check_retrieval(retrieval, views, dim, str(path))
-    return LiteLocMap(field.to(device=device), ids.to(device), det, meta, views, retrieval)
+    points = {k[len(POINTS_PREFIX):]: v for k, v in tensors.items() if k.startswith(POINTS_PREFIX)}
+    _check_points(points, views, str(path))
+    return LiteLocMap(field.to(device=device), ids.to(device), det, meta, views, retrieval,
+                      points)

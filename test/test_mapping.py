@@ -18,7 +18,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from liteloc_ros.camera import Camera
-from liteloc_ros.datasets import load_dataset
+from liteloc_ros.datasets import load_dataset, read_depth
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField, load_field
 from liteloc_ros.gaussians.rendering import render
@@ -59,7 +59,7 @@ def test_map_file_loads_with_meta(mapped):
     tr = m.meta['training']
     assert tr['steps'] == conf.train.steps and tr['num_gaussians'] == m.field.num
     assert set(tr['phase_s']) == {'descriptors', 'init', 'train', 'landmarks', 'detector',
-                                  'global_descriptors'}
+                                  'global_descriptors', 'view_points'}
     assert np.isfinite(tr['final_loss'])
     assert m.meta['detector']['stride'] == 4.0
     assert m.meta['field'] == {'train_scale': 1}
@@ -116,6 +116,33 @@ def test_landmarks_valid_and_detector_fires_near_them(mapped):
         near.append(float((d < 8).float().mean()))
         chance.append(float((torch.cdist(rand, uv_in).min(dim=1).values < 8).float().mean()))
     assert np.mean(near) > np.mean(chance) + 0.05, (near, chance)
+
+
+def test_view_points_lie_on_the_scene_where_the_mapping_views_see_it(mapped):
+    root, out, conf = mapped
+    m = load_map(out)
+    p = m.points
+    frames = load_dataset(root).split('train')
+    # every view is a keyframe here (the views are farther apart than the keyframe spacing)
+    assert p['frames'].tolist() == list(range(len(frames)))
+    assert int(p['offsets'][-1]) == p['uv'].shape[0] == p['xyz'].shape[0] > 50 * len(frames)
+    assert p['desc'].dtype == torch.int8 and p['size'][0].tolist() == [160, 128]
+    errors = []
+    for j, i in enumerate(p['frames'].tolist()):
+        a, b = int(p['offsets'][j]), int(p['offsets'][j + 1])
+        fr = frames[i]
+        X = p['xyz'][a:b].double().numpy() @ fr.T_cw[:3, :3].T + fr.T_cw[:3, 3]
+        # the lifted point is where the keypoint's ray meets the scene's true depth
+        depth = read_depth(fr)
+        s = np.array(depth.shape[::-1]) / p['size'][j].numpy()
+        px = np.floor(p['uv'][a:b].double().numpy() * s).astype(int)
+        z = depth[px[:, 1], px[:, 0]]
+        ok = z > 0
+        errors.append(np.abs(X[ok, 2] - z[ok]) / z[ok])
+    errors = np.concatenate(errors)
+    # this 150-step field: median 2.9 %, 83 % within 10 % (a point lifted from another view's
+    # pose or depth is off by tens of percent)
+    assert np.median(errors) < 0.05 and np.mean(errors < 0.1) > 0.7
 
 
 def test_stages_resume_from_their_outputs(mapped, caplog):

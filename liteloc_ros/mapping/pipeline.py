@@ -61,13 +61,14 @@ from typing import Any, Dict, List, Mapping, Optional, Union
 import torch
 
 from . import (descriptors, global_descriptors, init_points, landmarks, sfm, train,
-               train_detector, transform)
+               train_detector, transform, view_points)
 from .descriptors import DescriptorConf
 from .global_descriptors import GlobalDescriptorConf
 from .init_points import InitConf
 from .landmarks import LandmarkConf
 from .train import TrainConf
 from .train_detector import DetectorConf
+from .view_points import ViewPointsConf
 from .. import mapfile, overrides
 from ..camera import camera_record
 from ..datasets import Dataset, DatasetError, detect_format, FORMATS, load_dataset
@@ -98,6 +99,7 @@ class MapConf:
     :param landmarks: stage 4.
     :param detector: stage 5.
     :param global_descriptors: stage 6 (the mapping views' retrieval vectors).
+    :param view_points: stage 7 (keyframes' keypoints and world points, per-view matching).
     :param half_features: store the features as float16 in the map file.
     """
 
@@ -109,6 +111,7 @@ class MapConf:
     detector: DetectorConf = dataclasses.field(default_factory=DetectorConf)
     global_descriptors: GlobalDescriptorConf = dataclasses.field(
         default_factory=GlobalDescriptorConf)
+    view_points: ViewPointsConf = dataclasses.field(default_factory=ViewPointsConf)
     half_features: bool = True
 
 
@@ -234,6 +237,9 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
     t = time.perf_counter()
     gd_path = global_descriptors.main(conf.global_descriptors, ds, desc_dir, work, overwrite)
     times['global_descriptors'] = time.perf_counter() - t
+    t = time.perf_counter()
+    vp_path = view_points.main(conf.view_points, ds, desc_dir, field_path, work, overwrite)
+    times['view_points'] = time.perf_counter() - t
 
     field = load_field(field_path)
     meta = dict(map_meta(conf, ds, desc_dir, work / 'train', field, lm_path, times),
@@ -243,7 +249,8 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
                              [f.camera.size for f in train_frames])
     m = mapfile.LiteLocMap(field=field, landmark_ids=landmarks.load(lm_path).long(),
                            detector_state=train_detector.load(det_path), meta=meta, views=views,
-                           retrieval=global_descriptors.load(gd_path))
+                           retrieval=global_descriptors.load(gd_path),
+                           points=view_points.load(vp_path) if vp_path else {})
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(out_path.name + '.tmp')
     mapfile.save_map(tmp, m, half_features=conf.half_features)

@@ -28,7 +28,8 @@ with ``camera.scaled(W, H)``. Descriptor cell ``(i, j)`` of the ``[D, H/8, W/8]`
 resized-image pixels ``[8j, 8j + 8) x [8i, 8i + 8)``, so its centre is ``(8j + 4, 8i + 4)``
 under the +0.5 pixel-centre convention (``docs/conventions.md``).
 
-Only XFeat's descriptor branch runs (its keypoint and reliability heads are not used). With
+Only XFeat's descriptor branch runs, unless keypoints are asked for
+(:meth:`DescriptorExtractor.describe_sparse`: its keypoint and reliability heads too). With
 ``precision='auto'`` the network runs under bfloat16 autocast where the CPU has bf16 in hardware
 (:func:`liteloc_ros.cpu.use_bf16`): query time only; mapping keeps float32 (the default), so
 maps do not depend on the CPU they were made on.
@@ -46,6 +47,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from .keypoints import detect, SparseFeatures
 from ..cpu import use_bf16
 
 logger = logging.getLogger(__name__)
@@ -102,7 +104,26 @@ def xfeat_descriptors(net: XFeatModel, x: torch.Tensor) -> torch.Tensor:
     :param x: grayscale images ``[B, 1, H, W]``
     :return: raw (unnormalised) descriptors ``[B, 64, H/8, W/8]``
     """
+    return _xfeat_branch(net, net.norm(x))
+
+
+def xfeat_heads(net: XFeatModel, x: torch.Tensor
+                ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """
+    Compute XFeat's three outputs, ``net(x)``, for grayscale input.
+
+    :param net: the XFeat model
+    :param x: grayscale images ``[B, 1, H, W]``
+    :return: raw descriptors ``[B, 64, H/8, W/8]``, keypoint logits ``[B, 65, H/8, W/8]``
+        and reliability ``[B, 1, H/8, W/8]``
+    """
     x = net.norm(x)
+    feats = _xfeat_branch(net, x)
+    return feats, net.keypoint_head(net._unfold2d(x, ws=8)), net.heatmap_head(feats)
+
+
+def _xfeat_branch(net: XFeatModel, x: torch.Tensor) -> torch.Tensor:
+    """Run XFeat's backbone and pyramid fusion on an instance-normalised grey input."""
     x2 = net.block2(net.block1(x) + net.skip1(x))
     x3 = net.block3(x2)
     x4 = net.block4(x3)
@@ -275,6 +296,28 @@ class DescriptorExtractor:
             desc = xfeat_descriptors(self.net, x) if self.name == 'xfeat' else self.net(x)
         desc = F.normalize(desc[0].float(), dim=0)
         return desc.contiguous(), size
+
+    @torch.inference_mode()
+    def describe_sparse(self, image: np.ndarray, top_k: int, subpixel: bool = False
+                        ) -> Tuple[torch.Tensor, Tuple[int, int], SparseFeatures]:
+        """
+        Descriptor map and XFeat keypoints of one image, from one network pass.
+
+        :param image: as :meth:`describe`
+        :param top_k: most keypoints kept (:func:`.keypoints.detect`)
+        :param subpixel: refine keypoint positions within their pixel
+        :return: ``(descriptors [D, H'/8, W'/8], (W', H'), keypoints)``; keypoint positions
+            are pixels of the ``W' x H'`` input
+        :raises ValueError: for a backbone other than ``'xfeat'`` (only XFeat has the heads)
+        """
+        if self.name != 'xfeat':
+            raise ValueError(f'keypoints need the xfeat backbone, not {self.name!r}')
+        x, size = self._prepare(image)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            raw, logits, rel = xfeat_heads(self.net, x)
+        desc = F.normalize(raw[0].float(), dim=0).contiguous()
+        return desc, size, detect(desc, logits[0].float(), rel[0].float(), top_k,
+                                  subpixel=subpixel)
 
     def __call__(self, image: np.ndarray) -> torch.Tensor:
         """Descriptor map ``[D, H'/8, W'/8]`` of an image (see :meth:`describe`)."""
