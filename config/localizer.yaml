@@ -75,6 +75,11 @@
     # cannot; the log says so at configure). Off by default: on far views that see no mapped
     # surface they let wrong poses through.
     retrieval: false
+    # [runtime] When no sparse start is confirmed, match the image to the few mapping views
+    # that look most like it, one view at a time (LighterGlue), and start from the pose of
+    # those matches (maps made before they stored view points cannot; the log says so at
+    # configure): it localizes views far in angle from every mapping view.
+    per_view_matching: true
     # [runtime] When an image fails, try it again turned about the optical axis, every 45
     # degrees (the two turns with the most sparse inliers: a camera mounted or held on its
     # side); with a prior, a tracked pose or imu_topic the image is turned upright by its roll

@@ -478,6 +478,26 @@ def test_retrieved_view_start_localizes_when_every_sparse_start_fails(synthetic_
     assert not res.success and 'did not confirm' in res.reason
 
 
+def test_per_view_matching_start_localizes_when_the_sparse_stage_finds_none(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    image = read_image(fr.image_path)
+    # no sparse hypothesis has this many inliers; the per-view start has its own gates
+    cfg = with_overrides(LocalizerConfig(), {'sparse.min_inliers': 100000,
+                                             'roll.hypotheses': ()})
+    loc = Localizer(path, cfg)
+    assert loc.view_matcher.available
+    res = loc.localize(image, fr.camera)
+    assert res.success, res.reason
+    assert [a.source for a in res.attempts] == ['matched'] and res.attempts[0].kept
+    assert res.times['view_matching'] > 0 and res.source == 'dense'
+    assert pose_error(res.T_cw, fr.T_cw)[0] < MAX_T_CM
+    # without the map's view points the same query has no start at all
+    res = Localizer(path, with_overrides(cfg, {'views.enabled': False})).localize(image,
+                                                                                  fr.camera)
+    assert not res.success and res.attempts == [] and res.times['view_matching'] == 0
+
+
 def _median_residual_px(res):
     """Median reprojection residual of a result's inliers at its pose (working pixels)."""
     X = res.inliers_xyz @ res.T_cw[:3, :3].T + res.T_cw[:3, 3]

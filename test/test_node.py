@@ -88,7 +88,7 @@ def test_config_table_maps_node_parameters_onto_the_config():
     defaults = {spec.name: spec.default for spec in PARAMETERS}
     assert {row.param for row in CONFIG_PARAMETERS} == \
         {'dense_iterations', 'condense_k', 'prior_mode', 'device', 'tracking_max_gap_s',
-         'retrieval', 'roll_search'}
+         'retrieval', 'per_view_matching', 'roll_search'}
     for row in CONFIG_PARAMETERS:
         assert row.param in defaults
         get_field(LocalizerConfig(), row.path)        # raises on an unknown path
@@ -102,8 +102,10 @@ def test_config_table_maps_node_parameters_onto_the_config():
     with pytest.raises(ValueError, match='dense.condense.k'):
         localizer_config(dict(defaults, condense_k=2))
     # the fallbacks of far and turned views can be switched off, and on again
-    bare = localizer_config(dict(defaults, retrieval=False, roll_search=False))
+    bare = localizer_config(dict(defaults, retrieval=False, roll_search=False,
+                                 per_view_matching=False))
     assert not bare.retrieval.enabled and bare.roll.hypotheses == ()
+    assert not bare.views.enabled
     again = localizer_config(defaults, base=bare)
     assert again == LocalizerConfig()
 

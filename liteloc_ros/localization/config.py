@@ -41,6 +41,7 @@ from ._checks import (check_choice, check_ints, check_non_negative, check_positi
                       check_types, check_unit)
 from .condense import BACKENDS as CONDENSE_BACKENDS
 from ..cpu import PRECISIONS
+from ..networks.matchers import MATCHERS
 from ..overrides import get_field, with_overrides  # noqa: F401 (this module's API)
 
 PRIOR_MODES = ('auto', 'always', 'never')
@@ -468,6 +469,47 @@ class RetrievalConf:
 
 
 @dataclass(frozen=True)
+class ViewsConf:
+    """
+    Starts from per-view matching, when the sparse stage's hypotheses fail.
+
+    The query's XFeat keypoints are matched to each of the ``top_k`` keyframes of the map
+    (:mod:`liteloc_ros.mapping.view_points`) nearest it by global descriptor, one view at a
+    time, with a matcher that holds across 30-60 deg of viewpoint (:mod:`..networks.matchers`);
+    the matches, lifted through each keyframe's own 3D points, go to one PnP-RANSAC, as hloc
+    and the classical localizers do. A map without view points skips them.
+
+    :param enabled: try them at all
+    :param top_k: keyframes retrieved and matched
+    :param matcher: ``'lighterglue'`` or ``'mnn'`` (:data:`..networks.matchers.MATCHERS`)
+    :param min_confidence: least match probability kept (``lighterglue``)
+    :param ratio: distance ratio test (``mnn``; 1.0 disables it)
+    :param max_keypoints: most query keypoints
+    :param threshold_px: RANSAC threshold of the PnP (pixels at 640 px)
+    :param min_inliers: fewest inliers of a pose (and fewest matches to try PnP)
+    :param min_inlier_ratio: fewest inliers of a pose as a fraction of the pooled matches
+    """
+
+    _PATH: ClassVar[str] = 'views'
+
+    enabled: bool = True
+    top_k: int = 3
+    matcher: str = 'lighterglue'
+    min_confidence: float = 0.1
+    ratio: float = 0.9
+    max_keypoints: int = 1024
+    threshold_px: float = 8.0
+    min_inliers: int = 20
+    min_inlier_ratio: float = 0.1
+
+    def __post_init__(self) -> None:
+        check_ints(self, {'top_k': 1, 'max_keypoints': 8, 'min_inliers': 4})
+        check_positive(self, ('threshold_px',))
+        check_unit(self, ('min_confidence', 'ratio', 'min_inlier_ratio'))
+        check_choice(self, 'matcher', tuple(MATCHERS))
+
+
+@dataclass(frozen=True)
 class RollConf:
     """
     Turned cameras: the query rectified upright before it is described.
@@ -525,6 +567,7 @@ class LocalizerConfig:
     :param dense: dense refinement
     :param prior: use of a prior pose
     :param retrieval: starts from the mapping views nearest the query
+    :param views: starts from per-view matching against the retrieved keyframes
     :param roll: turned cameras
     :param pnp: PnP-RANSAC of both stages
     :param tracking: frame-to-frame tracking (used by
@@ -545,6 +588,7 @@ class LocalizerConfig:
     dense: DenseConf = field(default_factory=DenseConf)
     prior: PriorConf = field(default_factory=PriorConf)
     retrieval: RetrievalConf = field(default_factory=RetrievalConf)
+    views: ViewsConf = field(default_factory=ViewsConf)
     roll: RollConf = field(default_factory=RollConf)
     pnp: PnPConf = field(default_factory=PnPConf)
     tracking: TrackingConf = field(default_factory=TrackingConf)
@@ -553,7 +597,8 @@ class LocalizerConfig:
 
     def __post_init__(self) -> None:
         check_types(self, {'sparse': SparseConf, 'dense': DenseConf, 'prior': PriorConf,
-                           'retrieval': RetrievalConf, 'roll': RollConf, 'pnp': PnPConf,
+                           'retrieval': RetrievalConf, 'views': ViewsConf, 'roll': RollConf,
+                           'pnp': PnPConf,
                            'tracking': TrackingConf})
         check_positive(self, ('pose_min_sigma_px',))
         if self.precision not in PRECISIONS:

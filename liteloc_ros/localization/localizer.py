@@ -74,6 +74,7 @@ from .results import Estimate, LocalizationResult, QueryFeatures, TIME_KEYS, val
 from .sparse import Hypothesis, SparseStage
 from .starts import AttemptLog, Start
 from .upright import roll_deg, turn_image, turn_pose, turn_result_back, up_roll
+from .view_match import matched_starts, ViewMatcher
 from .views import MapViews
 from ..camera import Camera
 from ..mapfile import load_map
@@ -130,6 +131,9 @@ class Localizer:
                               self.landmark_xyz)
         if not self.views.can_retrieve:
             logger.info('the map has no global descriptors of its views: no retrieval starts')
+        self.view_matcher = ViewMatcher(m.points, self.views)
+        if not self.view_matcher.available:
+            logger.info('the map has no view points: no per-view matching starts')
         logger.info('localizer ready: %d Gaussians, %d landmarks, %s backbone, device %s',
                     self.field.num, ids.numel(), self.extractor.name, self.device)
 
@@ -281,8 +285,13 @@ class Localizer:
             image_w, cam_w = self._working_view(image_rgb, camera)
             if turn_deg:
                 image_w = turn_image(image_w, cam_w, turn_deg)
-            desc, _ = self.extractor.describe(image_w)          # [D, h, w]
-        return QueryFeatures(cam_w, desc, time.perf_counter() - t0, float(turn_deg))
+            keypoints = None
+            if self.view_matcher.available and self.config.views.enabled:
+                desc, _, keypoints = self.extractor.describe_sparse(
+                    image_w, self.config.views.max_keypoints)
+            else:
+                desc, _ = self.extractor.describe(image_w)      # [D, h, w]
+        return QueryFeatures(cam_w, desc, time.perf_counter() - t0, float(turn_deg), keypoints)
 
     def localize_features(self, query: QueryFeatures, prior_T_cw: Optional[np.ndarray] = None,
                           start_time: Optional[float] = None,
@@ -448,6 +457,9 @@ class Localizer:
             result = self._finish(first.estimate, cam_w, 'sparse', sparse_inl,
                                   first.covariance)
         else:
+            if best is None:
+                best = self._first_kept(query, matched_starts(self.view_matcher, self.sparse,
+                                                              query, px, times), px, times, log)
             if best is None and retrieve:
                 best = self._first_kept(query, self._retrieved_starts(query, px, times),
                                         px, times, log)

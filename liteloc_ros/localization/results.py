@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
+from ..networks.keypoints import SparseFeatures
 
 if TYPE_CHECKING:  # only for annotations: the dense stage imports this module
     from .dense_view import DenseView
@@ -35,7 +36,8 @@ if TYPE_CHECKING:  # only for annotations: the dense stage imports this module
 SOURCES = ('sparse', 'dense', 'prior', 'none')
 MODES = ('single_shot', 'tracking')
 TIME_KEYS = ('descriptors', 'detection', 'sparse_matching', 'sparse_pnp', 'retrieval',
-             'render', 'coarse_match', 'fine_match', 'clustering', 'dense_pnp', 'total')
+             'view_matching', 'render', 'coarse_match', 'fine_match', 'clustering', 'dense_pnp',
+             'total')
 
 
 @dataclass
@@ -188,9 +190,12 @@ class QueryFeatures:
         described (:mod:`liteloc_ros.localization.upright`): its poses are those of the
         turned camera until :class:`~liteloc_ros.localization.localizer.Localizer` turns them
         back
+    :param keypoints: the working image's XFeat keypoints, for per-view matching (None when
+        the map has no view points)
     """
 
     camera: Camera
     desc: torch.Tensor
     seconds: float
     turn_deg: float = 0.0
+    keypoints: Optional[SparseFeatures] = None

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from . import matching
-from .config import LocalizerConfig
+from .config import LocalizerConfig, SparseConf
 from .covariance import covariance_bounds, pose_covariance
 from .pnp import estimate_pose
 from .profiling import Timer
@@ -112,14 +112,17 @@ class SparseStage:
         return more(), '', n_inl
 
     def hypothesis(self, p2d: np.ndarray, p3d: np.ndarray, left: np.ndarray, cam_w: Camera,
-                   px: float, times: Dict[str, float]
+                   px: float, times: Dict[str, float], gates: Optional[SparseConf] = None
                    ) -> Tuple[Optional['Hypothesis'], str, np.ndarray, int]:
         """
         PnP-RANSAC on the matches ``left``: ``(hypothesis, why none, left after it, inliers)``.
 
         The inlier ratio is taken over all matches, so later hypotheses meet the same gates.
+
+        :param gates: the thresholds, inlier gates and support bounds (default
+            ``config.sparse``; per-view matches bring their own)
         """
-        cfg = self.config.sparse
+        cfg = self.config.sparse if gates is None else gates
         n = len(p2d)
         if len(left) < cfg.min_inliers:
             return None, f'{len(left)} sparse matches left', left, 0

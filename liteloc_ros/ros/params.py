@@ -38,6 +38,7 @@ prior_mode          prior.mode              str
 device              device                  str
 tracking_max_gap_s  tracking.max_gap_s      float
 retrieval           retrieval.enabled       bool
+per_view_matching   views.enabled           bool
 roll_search         roll.hypotheses         every 45 degrees if true, else none
 ==================  ======================  =========================================
 """
@@ -188,6 +189,12 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
               'descriptors cannot; the log says so at configure). Off by default: on far '
               'views that see no mapped surface they let wrong poses through.',
               when='runtime'),
+    ParamSpec('per_view_matching', True,
+              'When no sparse start is confirmed, match the image to the few mapping views '
+              'that look most like it, one view at a time (LighterGlue), and start from the '
+              'pose of those matches (maps made before they stored view points cannot; the '
+              'log says so at configure): it localizes views far in angle from every mapping '
+              'view.', when='runtime'),
     ParamSpec('roll_search', True,
               'When an image fails, try it again turned about the optical axis, every 45 '
               'degrees (the two turns with the most sparse inliers: a camera mounted or held '
@@ -275,6 +282,7 @@ CONFIG_PARAMETERS: Tuple[ConfigParam, ...] = (
     ConfigParam('device', 'device', str, 'str'),
     ConfigParam('tracking_max_gap_s', 'tracking.max_gap_s', float, 'float'),
     ConfigParam('retrieval', 'retrieval.enabled', bool, 'bool'),
+    ConfigParam('per_view_matching', 'views.enabled', bool, 'bool'),
     ConfigParam('roll_search', 'roll.hypotheses', _roll_hypotheses,
                 'every 45 degrees if true, else none'),
 )
