@@ -32,9 +32,12 @@ pickle). Tensors:
 - optional, with the views, keypoints of some of them with their world points, for per-view
   matching (:mod:`liteloc_ros.mapping.view_points`; maps written before have none, and the
   localizer has no per-view starts): ``points.frames`` [F] int64 (view indices),
-  ``points.offsets`` [F + 1] int64, ``points.size`` [F, 2] int64, ``points.uv`` [M, 2]
-  float32, ``points.desc`` [M, 64] int8 (unit descriptors times :data:`POINT_DESC_SCALE`)
-  and ``points.xyz`` [M, 3] float32.
+  ``points.offsets`` [F + 1] int64, ``points.size`` [F, 2] int64 (the image size ``W, H``
+  the keypoints are pixels of: the view's camera scaled to it), ``points.uv`` [M, 2] uint16
+  (pixels times :data:`POINT_UV_SCALE`), ``points.depth`` [M] float16 (the point's camera-z
+  depth in its view: 0.05 % relative precision, at any scale of scene) and ``points.desc``
+  [M, 64] int8 (unit descriptors times :data:`POINT_DESC_SCALE`); :func:`decode_points`
+  turns them into pixels and world points.
 
 The safetensors metadata header (string to string) holds ``format`` = ``'liteloc-map'``,
 ``version`` (an integer, :data:`FORMAT_VERSION`) and ``meta``, a JSON object with at least
@@ -79,6 +82,8 @@ RETRIEVAL_PREFIX = 'retrieval.'
 POINTS_PREFIX = 'points.'
 #: Scale of the view points' int8 descriptors: a unit descriptor times this, rounded.
 POINT_DESC_SCALE = 127.0
+#: Scale of the view points' uint16 pixels: 1/8 pixel steps, images up to 8191 pixels.
+POINT_UV_SCALE = 8.0
 #: The mapping cameras' tensors: name -> (shape after V, dtype).
 VIEW_SHAPES = {'T_cw': ((4, 4), torch.float64), 'K': ((3, 3), torch.float64),
                'size': ((2,), torch.int64)}
@@ -181,7 +186,7 @@ def _check_retrieval(retrieval: Dict[str, Tensor], views: Dict[str, Tensor], dim
 
 #: The view points' tensors: name -> dtype (shapes in the module docstring).
 POINT_DTYPES = {'frames': torch.int64, 'offsets': torch.int64, 'size': torch.int64,
-                'uv': torch.float32, 'desc': torch.int8, 'xyz': torch.float32}
+                'uv': torch.uint16, 'depth': torch.float16, 'desc': torch.int8}
 
 
 def _check_points(points: Dict[str, Tensor], views: Dict[str, Tensor], where: str) -> None:
@@ -201,7 +206,7 @@ def _check_points(points: Dict[str, Tensor], views: Dict[str, Tensor], where: st
     m = points['uv'].shape[0]
     shapes_ok = (fr.dim() == 1 and off.shape == (fr.numel() + 1,)
                  and points['size'].shape == (fr.numel(), 2)
-                 and points['uv'].shape == (m, 2) and points['xyz'].shape == (m, 3)
+                 and points['uv'].shape == (m, 2) and points['depth'].shape == (m,)
                  and points['desc'].dim() == 2 and points['desc'].shape[0] == m)
     if not shapes_ok:
         raise MapFormatError(f'{where}: points tensors have inconsistent shapes')
@@ -210,6 +215,29 @@ def _check_points(points: Dict[str, Tensor], views: Dict[str, Tensor], where: st
         raise MapFormatError(f'{where}: points.frames outside the {v} views')
     if int(off[0]) != 0 or int(off[-1]) != m or bool((off[1:] < off[:-1]).any()):
         raise MapFormatError(f'{where}: points.offsets do not partition the {m} points')
+
+
+def decode_points(points: Dict[str, Tensor], views: Dict[str, Tensor]
+                  ) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Return the view points' pixels and world points, from a map's ``points`` and ``views``.
+
+    :return: ``(uv [M, 2] float64, pixels of each keyframe's stored size, +0.5 centres;
+        xyz [M, 3] float64 world points)``
+    """
+    uv = points['uv'].to(torch.float64).numpy() / POINT_UV_SCALE
+    depth = points['depth'].to(torch.float64).numpy()
+    xyz = np.empty((len(uv), 3))
+    off = points['offsets'].numpy()
+    for j, i in enumerate(points['frames'].tolist()):
+        a, b = int(off[j]), int(off[j + 1])
+        w, h = views['size'][i].tolist()
+        W, H = points['size'][j].tolist()
+        K = views['K'][i].numpy() * np.array([[W / w], [H / h], [1.0]])
+        rays = np.linalg.solve(K, np.c_[uv[a:b], np.ones(b - a)].T).T
+        T_wc = np.linalg.inv(views['T_cw'][i].numpy())
+        xyz[a:b] = (rays * depth[a:b, None]) @ T_wc[:3, :3].T + T_wc[:3, 3]
+    return uv, xyz
 
 
 def _check_backbone(meta: Dict[str, Any], dim: int, where: str) -> None:
@@ -317,6 +345,29 @@ def _read_header(path: Path) -> Dict[str, Any]:
     if 8 + n + end > size:
         raise MapFormatError(f'{path}: truncated ({size} bytes, tensors need {8 + n + end})')
     return header
+
+
+def size_breakdown(path: Union[str, Path]) -> Dict[str, int]:
+    """
+    Return the bytes a map file gives each part, read from its header alone.
+
+    Parts: ``field.<tensor>`` (each field tensor), ``landmark_ids``, ``detector``, ``views``,
+    ``retrieval``, ``points.<tensor>`` (each view point tensor) and ``header`` (with the
+    metadata); they sum to the file's size.
+
+    :raises MapFormatError: when the file is not a readable map
+    """
+    path = Path(path)
+    header = _read_header(path)
+    parts = {'header': path.stat().st_size}
+    for k, v in header.items():
+        if k == '__metadata__':
+            continue
+        name = k if k.startswith(('field.', POINTS_PREFIX)) else k.split('.')[0]
+        a, b = (int(x) for x in v['data_offsets'])
+        parts[name] = parts.get(name, 0) + b - a
+        parts['header'] -= b - a
+    return parts
 
 
 def _check_field(tensors: Dict[str, Tensor], path: Path) -> Tuple[int, int]:

@@ -22,7 +22,7 @@ from liteloc_ros.datasets import load_dataset, read_depth
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField, load_field
 from liteloc_ros.gaussians.rendering import render
-from liteloc_ros.mapfile import load_map
+from liteloc_ros.mapfile import decode_points, load_map
 from liteloc_ros.mapping import descriptors, init_points, pipeline, train, train_views
 from liteloc_ros.mapping.landmarks import visible_projections
 from liteloc_ros.networks.detector import SceneDetector
@@ -122,20 +122,21 @@ def test_view_points_lie_on_the_scene_where_the_mapping_views_see_it(mapped):
     root, out, conf = mapped
     m = load_map(out)
     p = m.points
+    uv, xyz = decode_points(p, m.views)
     frames = load_dataset(root).split('train')
     # every view is a keyframe here (the views are farther apart than the keyframe spacing)
     assert p['frames'].tolist() == list(range(len(frames)))
-    assert int(p['offsets'][-1]) == p['uv'].shape[0] == p['xyz'].shape[0] > 50 * len(frames)
+    assert int(p['offsets'][-1]) == p['uv'].shape[0] == p['depth'].shape[0] > 50 * len(frames)
     assert p['desc'].dtype == torch.int8 and p['size'][0].tolist() == [160, 128]
     errors = []
     for j, i in enumerate(p['frames'].tolist()):
         a, b = int(p['offsets'][j]), int(p['offsets'][j + 1])
         fr = frames[i]
-        X = p['xyz'][a:b].double().numpy() @ fr.T_cw[:3, :3].T + fr.T_cw[:3, 3]
+        X = xyz[a:b] @ fr.T_cw[:3, :3].T + fr.T_cw[:3, 3]
         # the lifted point is where the keypoint's ray meets the scene's true depth
         depth = read_depth(fr)
         s = np.array(depth.shape[::-1]) / p['size'][j].numpy()
-        px = np.floor(p['uv'][a:b].double().numpy() * s).astype(int)
+        px = np.floor(uv[a:b] * s).astype(int)
         z = depth[px[:, 1], px[:, 0]]
         ok = z > 0
         errors.append(np.abs(X[ok, 2] - z[ok]) / z[ok])

@@ -15,9 +15,9 @@
 """Tests of per-view matching's parts: keypoints, matchers, keyframes, lifting, map tensors."""
 
 import cv2
-from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose
-from liteloc_ros.mapfile import load_map, MapFormatError, POINT_DESC_SCALE, save_map, views_of
+from liteloc_ros.mapfile import (decode_points, load_map, MapFormatError, POINT_DESC_SCALE,
+                                 save_map, size_breakdown, views_of)
 from liteloc_ros.mapping.view_points import lift_keypoints, select_keyframes
 from liteloc_ros.networks.features import DescriptorExtractor
 from liteloc_ros.networks.keypoints import detect, SparseFeatures
@@ -127,22 +127,35 @@ def test_keyframes_are_the_views_apart_in_position_or_angle():
 
 
 def _plane_lift(depth: np.ndarray, alpha: np.ndarray, uv: np.ndarray):
-    cam = Camera(40, 30, K)
-    T_cw = make_pose(np.eye(3), [0.1, -0.2, 0.3])
     feats = SparseFeatures(torch.as_tensor(uv, dtype=torch.float64), torch.ones(len(uv)),
                            torch.zeros(len(uv), 64), (40, 30))
     return lift_keypoints(feats, torch.as_tensor(depth, dtype=torch.float32),
-                          torch.as_tensor(alpha, dtype=torch.float32), cam, T_cw, 0.9, 0.05)
+                          torch.as_tensor(alpha, dtype=torch.float32), 0.9, 0.05).numpy()
 
 
-def test_lifted_keypoints_land_on_the_rendered_surface():
+def test_lifted_keypoints_read_the_rendered_depth_at_their_pixel():
     depth, alpha = np.full((30, 40), 2.0), np.ones((30, 40))
-    uv = np.array([[20.5, 15.5], [5.5, 7.5], [33.5, 24.5]])
-    xyz = _plane_lift(depth, alpha, uv).numpy()
-    # back to the camera: depth 2 along the pixel's ray
-    X = xyz + np.array([0.1, -0.2, 0.3])
-    assert np.allclose(X[:, 2], 2.0)
-    assert np.allclose(X[:, :2] / X[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2], uv)
+    depth[7, 5] = 2.01
+    uv = np.array([[20.5, 15.5], [5.5, 7.5], [33.9, 24.1]])
+    assert np.allclose(_plane_lift(depth, alpha, uv), [2.0, 2.01, 2.0])
+
+
+def test_decoded_points_lie_on_their_keyframe_s_rays_at_their_depth():
+    T = np.stack([make_pose(np.eye(3), [0.1, -0.2, 0.3]),
+                  make_pose(cv2.Rodrigues(np.array([0.2, -0.5, 0.1]))[0], [1.0, 0.0, 2.0])])
+    views = views_of(T, [K, K], [(40, 30), (40, 30)])
+    uv = np.array([[20.5, 15.5], [5.5, 7.5], [33.625, 24.125]])
+    depth = np.array([2.0, 1.5, 3.25])
+    points = {'frames': torch.tensor([1, 0]), 'offsets': torch.tensor([0, 1, 3]),
+              # the keypoints of view 0 are pixels of its image scaled to 80 x 60
+              'size': torch.tensor([[40, 30], [80, 60]]),
+              'uv': torch.tensor(uv * 8).to(torch.uint16), 'depth': torch.tensor(depth).half()}
+    got_uv, xyz = decode_points(points, views)
+    assert np.array_equal(got_uv, uv)
+    for rows, view, k in (([0], 1, K), ([1, 2], 0, K * np.array([[2.0], [2.0], [1.0]]))):
+        X = xyz[rows] @ T[view][:3, :3].T + T[view][:3, 3]
+        assert np.allclose(X[:, 2], depth[rows])
+        assert np.allclose(X[:, :2] / X[:, 2:] * k[[0, 1], [0, 1]] + k[:2, 2], uv[rows])
 
 
 def test_lifting_skips_occluding_edges_transparency_and_empty_pixels():
@@ -152,9 +165,9 @@ def test_lifting_skips_occluding_edges_transparency_and_empty_pixels():
     depth[25:, :] = 0.0                        # nothing rendered
     uv = np.array([[19.5, 10.5], [20.5, 10.5], [2.5, 10.5], [10.5, 27.5], [10.5, 10.5],
                    [30.5, 10.5]])
-    xyz = _plane_lift(depth, alpha, uv).numpy()
-    assert np.isnan(xyz[:4]).all()
-    assert np.isfinite(xyz[4:]).all()
+    z = _plane_lift(depth, alpha, uv)
+    assert np.isnan(z[:4]).all()
+    assert np.allclose(z[4:], [2.0, 3.0])
 
 
 def _points(offsets, frames=(0, 1)):
@@ -163,9 +176,9 @@ def _points(offsets, frames=(0, 1)):
     return {'frames': torch.tensor(frames, dtype=torch.int64),
             'offsets': torch.tensor(offsets, dtype=torch.int64),
             'size': torch.tensor([[40, 30]] * len(frames), dtype=torch.int64),
-            'uv': torch.rand(m, 2, generator=g) * 30,
+            'uv': (torch.rand(m, 2, generator=g) * 240).to(torch.uint16),
             'desc': torch.randint(-127, 128, (m, 64), generator=g, dtype=torch.int8),
-            'xyz': torch.randn(m, 3, generator=g)}
+            'depth': (1 + torch.rand(m, generator=g)).half()}
 
 
 def test_view_points_round_trip_and_old_maps_have_none(tmp_path):
@@ -178,15 +191,21 @@ def test_view_points_round_trip_and_old_maps_have_none(tmp_path):
     for k, v in m.points.items():
         assert torch.equal(r.points[k], v)
     assert POINT_DESC_SCALE == 127.0
+    # the size breakdown names each part and sums to the file
+    sizes = size_breakdown(tmp_path / 'new.liteloc')
+    assert sum(sizes.values()) == (tmp_path / 'new.liteloc').stat().st_size
+    assert sizes['points.desc'] == 12 * 64 and sizes['points.depth'] == 12 * 2
+    assert sizes['points.uv'] == 12 * 4 and sizes['field.features'] == 200 * 16 * 4
+    assert {'landmark_ids', 'detector', 'views', 'header'} <= set(sizes)
 
 
 @pytest.mark.parametrize('bad,match', [
-    (lambda p: p.pop('xyz'), 'must hold'),
+    (lambda p: p.pop('depth'), 'must hold'),
     (lambda p: p.update(desc=p['desc'].float()), 'points.desc'),
     (lambda p: p.update(offsets=torch.tensor([0, 9, 7])), 'partition'),
     (lambda p: p.update(offsets=torch.tensor([1, 7, 12])), 'partition'),
     (lambda p: p.update(frames=torch.tensor([0, 3])), 'outside'),
-    (lambda p: p.update(xyz=p['xyz'][:5]), 'inconsistent'),
+    (lambda p: p.update(depth=p['depth'][:5]), 'inconsistent'),
 ])
 def test_bad_view_points_raise_clear_errors(tmp_path, bad, match):
     m = make_map()

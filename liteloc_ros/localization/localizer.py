@@ -131,7 +131,7 @@ class Localizer:
                               self.landmark_xyz)
         if not self.views.can_retrieve:
             logger.info('the map has no global descriptors of its views: no retrieval starts')
-        self.view_matcher = ViewMatcher(m.points, self.views)
+        self.view_matcher = ViewMatcher(m.points, m.views, self.views)
         if not self.view_matcher.available:
             logger.info('the map has no view points: no per-view matching starts')
         logger.info('localizer ready: %d Gaussians, %d landmarks, %s backbone, device %s',

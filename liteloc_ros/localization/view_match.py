@@ -39,7 +39,7 @@ from .sparse import SparseStage
 from .starts import Start
 from .views import MapViews
 from ..camera import Camera
-from ..mapfile import POINT_DESC_SCALE
+from ..mapfile import decode_points, POINT_DESC_SCALE
 from ..networks.keypoints import SparseFeatures
 from ..networks.matchers import get_matcher, Matcher
 from ..retrieval import vlad
@@ -71,10 +71,12 @@ class ViewMatcher:
     they change (the node changes its configuration at run time).
 
     :param points: the map's ``points`` (:mod:`liteloc_ros.mapfile`; empty: none)
+    :param view_tensors: the map's ``views`` (the keyframes' cameras and poses)
     :param views: the map's mapping views (their global descriptors retrieve the keyframes)
     """
 
-    def __init__(self, points: Dict[str, torch.Tensor], views: MapViews):
+    def __init__(self, points: Dict[str, torch.Tensor], view_tensors: Dict[str, torch.Tensor],
+                 views: MapViews):
         self.frames = points['frames'].numpy() if points else np.zeros(0, np.int64)
         self.available = bool(len(self.frames) and views.can_retrieve)
         self._matcher: Tuple[Optional[tuple], Optional[Matcher]] = (None, None)
@@ -82,9 +84,9 @@ class ViewMatcher:
             return
         self.offsets = points['offsets'].numpy()
         self.size = points['size'].numpy()
-        self.uv = points['uv'].double()
+        uv, self.xyz = decode_points(points, view_tensors)
+        self.uv = torch.from_numpy(uv)
         self.desc = F.normalize(points['desc'].float() / POINT_DESC_SCALE, dim=1)
-        self.xyz = points['xyz'].double().numpy()
         self.centres = views.centres
         self.vectors = views.vectors[torch.as_tensor(self.frames)]
 

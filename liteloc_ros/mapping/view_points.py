@@ -20,16 +20,17 @@ bank of landmarks finds too few true correspondences; a learned matcher between 
 one retrieved view at a time holds there (``docs/decisions/localization.md``). This stage keeps
 what that matcher needs of a subset of the training views, the keyframes (a view is a
 keyframe unless an earlier keyframe lies within ``keyframe_m`` and ``keyframe_deg`` of it):
-XFeat's keypoints at the descriptor input size, their 64-D descriptors (int8) and their 3D
-points, the field's median depth rendered at the keypoint back-projected, kept where the render
-is opaque and the depth smooth (not on an occluding edge). Needs the ``xfeat`` backbone; other
+XFeat's keypoints at the descriptor input size, their 64-D descriptors (int8) and their
+depth, the field's median depth rendered at the keypoint (a world point with the view's pose),
+kept where the render is opaque and the depth smooth (not on an occluding edge). Needs the ``xfeat`` backbone; other
 backbones get no view points (the localizer then has no per-view starts).
 
-Output ``view_points.safetensors`` (:func:`load`): ``frames`` [F] int64 (indices into the
-training frames, the map's ``views``), ``offsets`` [F + 1] int64, ``size`` [F, 2] int64 (the
-input ``W, H`` the keypoints are pixels of), and per keypoint ``uv`` [M, 2] float32 (+0.5
-pixel centres), ``desc`` [M, 64] int8 (unit descriptors times 127) and ``xyz`` [M, 3] float32
-(world).
+Output ``view_points.safetensors`` (:func:`load`), the map's ``points`` tensors
+(:mod:`liteloc_ros.mapfile`, :func:`~liteloc_ros.mapfile.decode_points`): ``frames`` [F]
+int64 (indices into the training frames, the map's ``views``), ``offsets`` [F + 1] int64,
+``size`` [F, 2] int64 (the input ``W, H`` the keypoints are pixels of), and per keypoint ``uv``
+[M, 2] uint16 (+0.5 pixel centres, in 1/8 pixels), ``depth`` [M] float16 (camera z, metres)
+and ``desc`` [M, 64] int8 (unit descriptors times 127).
 """
 
 from dataclasses import dataclass
@@ -47,13 +48,12 @@ from tqdm import tqdm
 from ._stage import as_dataset, reuse_output
 from .descriptors import DescriptorCache
 from .train import summary
-from ..camera import Camera
 from ..datasets import Dataset, read_image
 from ..gaussians import EPS2D
 from ..gaussians.gaussian_field import GaussianField, load_field
 from ..gaussians.rendering import render
 from ..geometry import camera_center, rotation_angle_deg
-from ..mapfile import POINT_DESC_SCALE
+from ..mapfile import POINT_DESC_SCALE, POINT_UV_SCALE
 from ..networks.features import DescriptorExtractor
 from ..networks.keypoints import SparseFeatures
 
@@ -103,15 +103,14 @@ def select_keyframes(T_cws: Sequence[np.ndarray], max_m: float, max_deg: float) 
 
 
 def lift_keypoints(feats: SparseFeatures, depth: torch.Tensor, alpha: torch.Tensor,
-                   camera: Camera, T_cw: np.ndarray, min_alpha: float,
-                   max_depth_step: float) -> torch.Tensor:
+                   min_alpha: float, max_depth_step: float) -> torch.Tensor:
     """
-    World points of keypoints from a rendered depth map, NaN where the depth is not trusted.
+    Read the depth of keypoints from a rendered depth map, NaN where it is not trusted.
 
-    :param feats: keypoints, pixels of ``camera``
-    :param depth: rendered depth [H, W] of ``camera`` at ``T_cw``
+    :param feats: keypoints, pixels of the rendered image
+    :param depth: rendered depth [H, W]
     :param alpha: rendered alpha [H, W]
-    :return: world points [K, 3] float64 (rows of NaN where rejected)
+    :return: camera-z depths [K] float64 (NaN where rejected)
     """
     H, W = depth.shape
     col = feats.uv[:, 0].floor().long().clamp(0, W - 1)
@@ -121,13 +120,7 @@ def lift_keypoints(feats: SparseFeatures, depth: torch.Tensor, alpha: torch.Tens
     lo, hi = patch.min(dim=1).values, patch.max(dim=1).values
     z = d[row, col]
     ok = (alpha[row, col] > min_alpha) & (lo > 0) & ((hi - lo) <= max_depth_step * z)
-    K = torch.as_tensor(camera.K, dtype=torch.float64)
-    x = (feats.uv[:, 0] - K[0, 2]) / K[0, 0] * z
-    y = (feats.uv[:, 1] - K[1, 2]) / K[1, 1] * z
-    T = torch.as_tensor(np.linalg.inv(T_cw), dtype=torch.float64)
-    xyz = torch.stack([x, y, z], dim=1) @ T[:3, :3].T + T[:3, 3]
-    xyz[~ok] = float('nan')
-    return xyz
+    return torch.where(ok, z, torch.full_like(z, float('nan')))
 
 
 def main(conf: ViewPointsConf, dataset: Union[Dataset, PathLike], descriptors: PathLike,
@@ -158,18 +151,18 @@ def main(conf: ViewPointsConf, dataset: Union[Dataset, PathLike], descriptors: P
     ext = DescriptorExtractor('xfeat', None, int(backbone['long_side']))
     field = load_field(field_path)
     train_scale = _train_scale(field_path)
-    parts: Dict[str, List[torch.Tensor]] = {'uv': [], 'desc': [], 'xyz': [], 'size': []}
+    parts: Dict[str, List[torch.Tensor]] = {'uv': [], 'desc': [], 'depth': [], 'size': []}
     for i in tqdm(keys, desc='view points', unit='view', disable=len(keys) < 20):
-        feats, xyz = _describe_and_lift(conf, ext, field, train_scale, frames[i])
-        ok = torch.isfinite(xyz).all(dim=1)
-        parts['uv'].append(feats.uv[ok].float())
+        feats, z = _describe_and_lift(conf, ext, field, train_scale, frames[i])
+        ok = torch.isfinite(z)
+        parts['uv'].append(torch.round(feats.uv[ok] * POINT_UV_SCALE).to(torch.uint16))
         parts['desc'].append(torch.round(feats.desc[ok].float() * POINT_DESC_SCALE).to(torch.int8))
-        parts['xyz'].append(xyz[ok].float())
+        parts['depth'].append(z[ok].half())
         parts['size'].append(torch.tensor(feats.size, dtype=torch.int64))
     counts = torch.tensor([0] + [len(u) for u in parts['uv']], dtype=torch.int64)
     tensors = {'frames': torch.tensor(keys, dtype=torch.int64),
                'offsets': torch.cumsum(counts, 0), 'size': torch.stack(parts['size']),
-               **{k: torch.cat(parts[k]).contiguous() for k in ('uv', 'desc', 'xyz')}}
+               **{k: torch.cat(parts[k]).contiguous() for k in ('uv', 'desc', 'depth')}}
     Path(export_dir).mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(out))
     logger.info('view points: %d of %d views, %d points (%.0f per view), %.1f s -> %s',
@@ -180,7 +173,7 @@ def main(conf: ViewPointsConf, dataset: Union[Dataset, PathLike], descriptors: P
 
 def _describe_and_lift(conf: ViewPointsConf, ext: DescriptorExtractor, field: GaussianField,
                        train_scale: int, frame) -> tuple:
-    """One keyframe's keypoints and their world points (NaN where not lifted)."""
+    """Detect one keyframe's keypoints and read their depth (NaN where not lifted)."""
     image = frame.camera.undistort_image(read_image(frame.image_path))
     with torch.inference_mode():
         desc, (W, H), feats = ext.describe_sparse(image, conf.max_keypoints)
@@ -188,9 +181,9 @@ def _describe_and_lift(conf: ViewPointsConf, ext: DescriptorExtractor, field: Ga
         k = W / (desc.shape[2] * train_scale)
         view = render(field, cam.K, frame.T_cw, W, H, backend=conf.backend,
                       eps2d=EPS2D * k * k, median_depth=True)
-        xyz = lift_keypoints(feats, view.median_depth, view.alpha, cam, frame.T_cw,
-                             conf.min_alpha, conf.max_depth_step)
-    return feats, xyz
+        z = lift_keypoints(feats, view.median_depth, view.alpha, conf.min_alpha,
+                           conf.max_depth_step)
+    return feats, z
 
 
 def _train_scale(field_path: PathLike) -> int:
