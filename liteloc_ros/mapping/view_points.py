@@ -22,8 +22,9 @@ what that matcher needs of a subset of the training views, the keyframes (a view
 keyframe unless an earlier keyframe lies within ``keyframe_m`` and ``keyframe_deg`` of it):
 XFeat's keypoints at the descriptor input size, their 64-D descriptors (int8) and their
 depth, the field's median depth rendered at the keypoint (a world point with the view's pose),
-kept where the render is opaque and the depth smooth (not on an occluding edge). Needs the ``xfeat`` backbone; other
-backbones get no view points (the localizer then has no per-view starts).
+kept where the render is opaque and the depth smooth (not on an occluding edge). Needs the
+``xfeat`` backbone; other backbones get no view points (the localizer then has no per-view
+starts).
 
 Output ``view_points.safetensors`` (:func:`load`), the map's ``points`` tensors
 (:mod:`liteloc_ros.mapfile`, :func:`~liteloc_ros.mapfile.decode_points`): ``frames`` [F]
