@@ -169,13 +169,8 @@ def run(work_dir: Path, conf: DemoConf = CONFS['demo'], force: bool = False,
     return summary
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """
-    Run ``liteloc-demo``.
-
-    :param argv: arguments after the program name (default ``sys.argv[1:]``).
-    :return: exit status (0 when every frame was replayed and the node stopped cleanly).
-    """
+def build_parser() -> argparse.ArgumentParser:
+    """Build the ``liteloc-demo`` argument parser."""
     parser = argparse.ArgumentParser(prog='liteloc-demo', description=__doc__.split('\n\n')[0])
     parser.add_argument('--work-dir', type=Path, default=Path('liteloc_demo'),
                         help='where the scene, map, bag and results go (default ./liteloc_demo)')
@@ -183,7 +178,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--force', action='store_true', help='redo every step')
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                         help='extra node parameter (repeatable)')
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """
+    Run ``liteloc-demo``.
+
+    :param argv: arguments after the program name (default ``sys.argv[1:]``).
+    :return: exit status (0 when every frame was replayed and the node stopped cleanly).
+    """
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format='[%(levelname)s] %(name)s: %(message)s')
     t0 = time.monotonic()
     try:
