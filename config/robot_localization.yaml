@@ -23,7 +23,7 @@ ekf_filter_node_map:
     # The visual poses arrive late (stamped with the image, after the localization's latency):
     # keep enough history to fuse them at their stamp.
     smooth_lagged_data: true
-    history_length: 3.0              # s, above the pose latency's 95th percentile
+    history_length: 3.0              # s, above the pose latency p95 (up to 2.0 s on 2 CPU cores)
     # The odom-frame EKF's output, fused as velocities.
     odom0: /odometry/filtered
     odom0_config: [false, false, false,
