@@ -59,6 +59,8 @@ RCLPY_TOPICS = {'/parameter_events', '/rosout'}
 RCLPY_SERVICES = {'describe_parameters', 'get_parameter_types', 'get_parameters',
                   'get_type_description', 'list_parameters', 'set_parameters',
                   'set_parameters_atomically'}
+#: rclpy declares these on every node.
+RCLPY_PARAMETERS = {'use_sim_time', 'start_type_description_service'}
 #: the topics and services the node keeps absolute; every other name is relative.
 ABSOLUTE = {'/tf', '/tf_static', '/diagnostics'}
 
@@ -198,11 +200,11 @@ def _local_name(name: str) -> str:
 
 
 @pytest.mark.ros
-def test_every_topic_and_service_of_the_node_is_on_the_node_page(scripted):
-    """Two configured nodes between them create every topic and service the node has."""
+def test_every_topic_service_and_declared_parameter_is_on_the_node_page(scripted):
+    """Two configured nodes between them create every topic, service and parameter it has."""
     text = (DOCS / 'node.md').read_text()
     named = set(re.findall(r'`([~/\w][\w/~]*)`', text))
-    seen_topics, seen_services = set(), set()
+    seen_topics, seen_services, declared = set(), set(), set()
     for overrides in ({'base_frame': 'base_link', 'publish_tf': True, 'imu_topic': 'imu/data'},
                       {'image_transport': 'compressed'}):
         _, _, node = scripted(image_pub=overrides.get('image_transport', 'raw'), **overrides)
@@ -210,6 +212,7 @@ def test_every_topic_and_service_of_the_node_is_on_the_node_page(scripted):
         seen_topics |= {p.topic_name for p in node.publishers}
         seen_topics |= {s.topic_name for s in node.subscriptions}
         seen_services |= {s.srv_name for s in node.services}
+        declared |= set(node._parameters) - RCLPY_PARAMETERS
     topics = {_local_name(t) for t in seen_topics - RCLPY_TOPICS}
     services = {_local_name(s) for s in seen_services}
     services = {s for s in services if s.split('/')[-1] not in RCLPY_SERVICES}
@@ -217,6 +220,8 @@ def test_every_topic_and_service_of_the_node_is_on_the_node_page(scripted):
     assert not topics - named, f'topics missing from docs/node.md: {sorted(topics - named)}'
     assert not services - named, (
         f'services missing from docs/node.md: {sorted(services - named)}')
+    missing = declared - set(_node_parameter_rows())
+    assert not missing, f'declared parameters missing from docs/node.md: {sorted(missing)}'
 
 
 @pytest.mark.parametrize('name', ['robot_localization.yaml', 'nav2_localization.yaml'])
