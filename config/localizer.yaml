@@ -81,9 +81,9 @@
     # configure): it localizes views far in angle from every mapping view.
     per_view_matching: true
     # [runtime] When an image fails, try it again turned about the optical axis, every 45
-    # degrees (the two turns with the most sparse inliers: a camera mounted or held on its
-    # side); with a prior, a tracked pose or imu_topic the image is turned upright by its roll
-    # in any case (and with imu_topic not searched).
+    # degrees (the two turns with the most per-view matches, or sparse inliers: a camera
+    # mounted or held on its side); with a prior, a tracked pose or imu_topic the image is
+    # turned upright by its roll in any case (and with imu_topic not searched).
     roll_search: true
     # [configure] sensor_msgs/Imu (empty: none): without a prior or a track its gravity gives
     # the image's roll (orientation when reported, else the accelerometer at about 1 g); the

@@ -498,6 +498,20 @@ def test_per_view_matching_start_localizes_when_the_sparse_stage_finds_none(synt
     assert not res.success and res.attempts == [] and res.times['view_matching'] == 0
 
 
+def test_turns_are_ranked_by_their_per_view_matches(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    loc = Localizer(path)
+    # the image of a camera rolled 90 deg: the turn that makes it upright matches the
+    # retrieved keyframes best, by far
+    rolled = turn_image(read_image(fr.image_path), fr.camera, 90.0)
+    scores = {a: loc.view_matcher.turn_score(loc.describe(rolled, fr.camera, a), loc.config.views)
+              for a in (0.0, 90.0, -90.0, 180.0)}
+    best = max(scores, key=scores.get)
+    assert best == -90.0, scores
+    assert scores[best] > 2 * max(v for a, v in scores.items() if a != best), scores
+
+
 def _median_residual_px(res):
     """Median reprojection residual of a result's inliers at its pose (working pixels)."""
     X = res.inliers_xyz @ res.T_cw[:3, :3].T + res.T_cw[:3, 3]

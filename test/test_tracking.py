@@ -118,7 +118,8 @@ class FakeLocalizer(Localizer):
             return LocalizationResult(False, 'no pose', None, None, 'none')
         return self._result(self.truth, 'dense')
 
-    def localize_turned(self, image_rgb, camera, prior, tried, start_time=None, beat=0):
+    def localize_turned(self, image_rgb, camera, prior, tried, start_time=None, beat=0,
+                        upright=None):
         self.calls.append(('turned', tried))
         if not self.turned_ok:
             return None

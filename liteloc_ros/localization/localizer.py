@@ -57,7 +57,7 @@ import itertools
 import logging
 from pathlib import Path
 import time
-from typing import Dict, Iterator, Optional, Tuple
+from typing import Dict, Iterator, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -179,7 +179,7 @@ class Localizer:
         result = self.localize_features(query, prior_T_cw, t0, retrieve=not turns)
         if not result.success and turns:
             turned = self.localize_turned(image_rgb, camera, prior_T_cw, turn, t0,
-                                          beat=result.sparse_inliers)
+                                          beat=result.sparse_inliers, upright=query)
             if turned is not None:
                 result = turned
             elif self.config.retrieval.enabled and self.views.can_retrieve:
@@ -189,33 +189,33 @@ class Localizer:
 
     def localize_turned(self, image_rgb: np.ndarray, camera: Camera,
                         prior: Optional[np.ndarray], tried: float,
-                        start_time: Optional[float] = None,
-                        beat: int = 0) -> Optional[LocalizationResult]:
+                        start_time: Optional[float] = None, beat: int = 0,
+                        upright: Optional[QueryFeatures] = None
+                        ) -> Optional[LocalizationResult]:
         """
         Localize the image turned by each ``roll.hypotheses`` angle but ``tried``.
 
-        The ``roll.max_tries`` turns whose sparse stage finds the most inliers, more than
-        ``beat`` (a cheap ranking that puts the upright one first), are tried in that order
-        until one localizes (:meth:`localize` after an upright failure; a tracker when
-        relocalizing).
+        The ``roll.max_tries`` turns with the most evidence, more than the turn tried (a cheap
+        ranking that puts the upright one first), are tried in that order until one localizes
+        (:meth:`localize` after an upright failure; a tracker when relocalizing). The evidence
+        is the per-view matches to the retrieved keyframes (:meth:`ViewMatcher.turn_score`)
+        where per-view matching runs, else the sparse stage's inliers (too few to tell on far
+        views, where the landmarks' matches are mostly wrong).
 
         :param prior: validated world-to-camera prior, or None
         :param tried: the turn (degrees) already tried
         :param start_time: ``time.perf_counter()`` the query started at (default: now)
         :param beat: the sparse inliers of the turn tried: a turn with no more is not the
             image's upright (the query failed for another reason) and is not localized
+        :param upright: the query of the turn tried, whose per-view evidence a turn must beat
+            (without it, any turn's does)
         :return: the first successful result (its ``turn_deg`` says which), None when none
         """
         t0 = time.perf_counter() if start_time is None else start_time
         angles = [a for a in self.config.roll.hypotheses
                   if abs((a - tried + 180.0) % 360.0 - 180.0) >= 1.0]
         queries = [self.describe(image_rgb, camera, a) for a in angles]
-        scores = []
-        for q in queries:
-            px = pixel_scale(q.camera)
-            with torch.inference_mode():
-                scores.append(self.sparse.run(q.desc, q.camera, px,
-                                              {k: 0.0 for k in TIME_KEYS})[2])
+        scores, beat = self._turn_scores(queries, beat, upright)
         for i in np.argsort(-np.asarray(scores), kind='stable')[:self.config.roll.max_tries]:
             if scores[i] <= beat:
                 break
@@ -223,6 +223,20 @@ class Localizer:
             if result.success:
                 return result
         return None
+
+    def _turn_scores(self, queries: List[QueryFeatures], beat: int,
+                     upright: Optional[QueryFeatures]) -> Tuple[List[int], int]:
+        """Return the evidence of each turned query and the one to beat (localize_turned)."""
+        views = self.config.views
+        if views.enabled and self.view_matcher.available:
+            return ([self.view_matcher.turn_score(q, views) for q in queries],
+                    0 if upright is None else self.view_matcher.turn_score(upright, views))
+        scores = []
+        for q in queries:
+            with torch.inference_mode():
+                scores.append(self.sparse.run(q.desc, q.camera, pixel_scale(q.camera),
+                                              {k: 0.0 for k in TIME_KEYS})[2])
+        return scores, beat
 
     def upright_turn(self, T_cw: Optional[np.ndarray]) -> Optional[float]:
         """

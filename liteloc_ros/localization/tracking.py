@@ -207,7 +207,7 @@ class Tracker:
                 self.localizer.config.roll.hypotheses:
             turned = self.localizer.localize_turned(image_rgb, camera, prior_T_cw,
                                                     query.turn_deg, t0,
-                                                    beat=result.sparse_inliers)
+                                                    beat=result.sparse_inliers, upright=query)
             if turned is not None:
                 turned.mode, turned.fallback_reason = result.mode, result.fallback_reason
                 self._remember(stamp_s, turned, turned.turn_deg)

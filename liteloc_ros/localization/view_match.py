@@ -41,7 +41,7 @@ from .views import MapViews
 from ..camera import Camera
 from ..mapfile import decode_points, POINT_DESC_SCALE
 from ..networks.keypoints import SparseFeatures
-from ..networks.matchers import get_matcher, Matcher
+from ..networks.matchers import get_matcher, Matcher, MutualNearestMatcher
 from ..retrieval import vlad
 
 logger = logging.getLogger(__name__)
@@ -80,6 +80,7 @@ class ViewMatcher:
         self.frames = points['frames'].numpy() if points else np.zeros(0, np.int64)
         self.available = bool(len(self.frames) and views.can_retrieve)
         self._matcher: Tuple[Optional[tuple], Optional[Matcher]] = (None, None)
+        self._mnn = MutualNearestMatcher()
         if not self.available:
             return
         self.offsets = points['offsets'].numpy()
@@ -101,6 +102,22 @@ class ViewMatcher:
         """Return the ``k`` keyframes (view point indices) most like the query's VLAD."""
         sim = self.vectors @ q_vector.to(self.vectors.device)
         return torch.topk(sim, min(k, len(sim))).indices.cpu().numpy()
+
+    def turn_score(self, query: QueryFeatures, config: ViewsConf) -> int:
+        """
+        Count a query's mutual nearest-neighbour matches (ratio test) to its keyframes.
+
+        The descriptors are not invariant to a turn of the image: the turn that makes a query
+        upright matches its retrieved keyframes far better than the others, also where the
+        landmarks' matches are too few to tell (far views). Milliseconds a turn.
+        """
+        if query.keypoints is None:
+            return 0
+        keys = self.retrieve(vlad(query.desc, self.centres), config.top_k)
+        mnn = self._mnn if self._mnn.ratio == config.ratio else \
+            get_matcher('mnn', ratio=config.ratio)
+        self._mnn = mnn
+        return int(sum(len(mnn(query.keypoints, self.keyframe(int(j)))[0]) for j in keys))
 
     def keyframe(self, j: int) -> SparseFeatures:
         """Return the keypoints of keyframe ``j`` as matcher input."""
