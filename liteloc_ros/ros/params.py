@@ -198,8 +198,9 @@ PARAMETERS: Tuple[ParamSpec, ...] = (
     ParamSpec('roll_search', True,
               'When an image fails, try it again turned about the optical axis, every 45 '
               'degrees (the two turns with the most per-view matches, or sparse inliers: a '
-              'camera mounted or held on its side); with a prior, a tracked pose or imu_topic the image is turned '
-              'upright by its roll in any case (and with imu_topic not searched).',
+              'camera mounted or held on its side); with a prior, a tracked pose or imu_topic '
+              'the image is turned upright by its roll in any case (and with imu_topic not '
+              'searched).',
               when='runtime'),
     ParamSpec('imu_topic', '',
               'Input sensor_msgs/Imu (optional, empty: none): without a prior or a track, '
