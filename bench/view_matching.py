@@ -67,7 +67,7 @@ def view_matches(loc: Localizer, q, matcher: str) -> Matches:
     cfg = with_overrides(loc.config, {'views.matcher': matcher}).views
     vm = loc.view_matcher
     keys = vm.retrieve(vlad(q.desc, vm.centres), cfg.top_k)
-    pooled = vm.match(q.keypoints, q.camera, keys, cfg)
+    pooled = vm.match(q.keypoints.get(), q.camera, keys, cfg)
     return pooled.p2d, pooled.p3d, q.camera
 
 

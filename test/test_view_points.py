@@ -48,7 +48,9 @@ def xfeat():
 
 def test_keypoints_equal_the_wheel_s_detect_and_compute(xfeat):
     image = _texture(256, 320)
-    desc, size, ours = xfeat.describe_sparse(image, 512)
+    desc, size, lazy = xfeat.describe_sparse(image, 512)
+    ours = lazy.get()
+    assert lazy.get() is ours                          # detected once
     assert size == (320, 256) and ours.size == size and 100 < len(ours) <= 512
     assert desc.shape == (64, 32, 40)
     wheel = XFeat(weights=xfeat.net.state_dict(), top_k=512)
@@ -68,8 +70,8 @@ def test_keypoints_equal_the_wheel_s_detect_and_compute(xfeat):
 
 def test_subpixel_keypoints_stay_within_their_pixel(xfeat):
     image = _texture(256, 320, seed=1)
-    _, _, pix = xfeat.describe_sparse(image, 256)
-    _, _, sub = xfeat.describe_sparse(image, 256, subpixel=True)
+    pix = xfeat.describe_sparse(image, 256)[2].get()
+    sub = xfeat.describe_sparse(image, 256, subpixel=True)[2].get()
     step = (sub.uv - pix.uv).abs()
     assert float(step.max()) <= 1.0 and float(step.mean()) > 0.01
     assert torch.equal(sub.desc, pix.desc)
@@ -84,7 +86,7 @@ def _shifted_pair(xfeat, dx: int, dy: int):
     big = _texture(300, 380, seed=2)
     a = big[10:266, 20:340]
     b = big[10 + dy:266 + dy, 20 + dx:340 + dx]
-    return xfeat.describe_sparse(a, 512)[2], xfeat.describe_sparse(b, 512)[2]
+    return xfeat.describe_sparse(a, 512)[2].get(), xfeat.describe_sparse(b, 512)[2].get()
 
 
 @pytest.mark.parametrize('name,options', [('mnn', {'ratio': 0.9}),

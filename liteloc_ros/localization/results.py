@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
-from ..networks.keypoints import SparseFeatures
+from ..networks.features import LazyKeypoints
 
 if TYPE_CHECKING:  # only for annotations: the dense stage imports this module
     from .dense_view import DenseView
@@ -190,12 +190,12 @@ class QueryFeatures:
         described (:mod:`liteloc_ros.localization.upright`): its poses are those of the
         turned camera until :class:`~liteloc_ros.localization.localizer.Localizer` turns them
         back
-    :param keypoints: the working image's XFeat keypoints, for per-view matching (None when
-        the map has no view points)
+    :param keypoints: the working image's XFeat keypoints, for per-view matching, detected on
+        first use (None when the map has no view points or per-view matching is off)
     """
 
     camera: Camera
     desc: torch.Tensor
     seconds: float
     turn_deg: float = 0.0
-    keypoints: Optional[SparseFeatures] = None
+    keypoints: Optional[LazyKeypoints] = None

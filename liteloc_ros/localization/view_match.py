@@ -117,7 +117,8 @@ class ViewMatcher:
         mnn = self._mnn if self._mnn.ratio == config.ratio else \
             get_matcher('mnn', ratio=config.ratio)
         self._mnn = mnn
-        return int(sum(len(mnn(query.keypoints, self.keyframe(int(j)))[0]) for j in keys))
+        kp = query.keypoints.get()
+        return int(sum(len(mnn(kp, self.keyframe(int(j)))[0]) for j in keys))
 
     def keyframe(self, j: int) -> SparseFeatures:
         """Return the keypoints of keyframe ``j`` as matcher input."""
@@ -176,7 +177,7 @@ def matched_starts(matcher: ViewMatcher, sparse: SparseStage, query: QueryFeatur
         return
     with Timer(times, 'view_matching'):
         keys = matcher.retrieve(vlad(query.desc, matcher.centres), cfg.top_k)
-        pooled = matcher.match(query.keypoints, query.camera, keys, cfg)
+        pooled = matcher.match(query.keypoints.get(), query.camera, keys, cfg)
     logger.debug('per-view matches %s to keyframes %s', pooled.per_view, keys.tolist())
     gates = replace(sparse.config.sparse, threshold_px=cfg.threshold_px,
                     min_inliers=cfg.min_inliers, min_inlier_ratio=cfg.min_inlier_ratio)

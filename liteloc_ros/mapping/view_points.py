@@ -177,7 +177,8 @@ def _describe_and_lift(conf: ViewPointsConf, ext: DescriptorExtractor, field: Ga
     """Detect one keyframe's keypoints and read their depth (NaN where not lifted)."""
     image = frame.camera.undistort_image(read_image(frame.image_path))
     with torch.inference_mode():
-        desc, (W, H), feats = ext.describe_sparse(image, conf.max_keypoints)
+        desc, (W, H), keypoints = ext.describe_sparse(image, conf.max_keypoints)
+        feats = keypoints.get()
         cam = frame.camera.undistorted().scaled(W, H)
         k = W / (desc.shape[2] * train_scale)
         view = render(field, cam.K, frame.T_cw, W, H, backend=conf.backend,

@@ -107,21 +107,6 @@ def xfeat_descriptors(net: XFeatModel, x: torch.Tensor) -> torch.Tensor:
     return _xfeat_branch(net, net.norm(x))
 
 
-def xfeat_heads(net: XFeatModel, x: torch.Tensor
-                ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """
-    Compute XFeat's three outputs, ``net(x)``, for grayscale input.
-
-    :param net: the XFeat model
-    :param x: grayscale images ``[B, 1, H, W]``
-    :return: raw descriptors ``[B, 64, H/8, W/8]``, keypoint logits ``[B, 65, H/8, W/8]``
-        and reliability ``[B, 1, H/8, W/8]``
-    """
-    x = net.norm(x)
-    feats = _xfeat_branch(net, x)
-    return feats, net.keypoint_head(net._unfold2d(x, ws=8)), net.heatmap_head(feats)
-
-
 def _xfeat_branch(net: XFeatModel, x: torch.Tensor) -> torch.Tensor:
     """Run XFeat's backbone and pyramid fusion on an instance-normalised grey input."""
     x2 = net.block2(net.block1(x) + net.skip1(x))
@@ -168,6 +153,34 @@ def _load_state_dict(net: nn.Module, path: Union[str, Path], device: torch.devic
     except RuntimeError as e:
         raise ValueError(
             f'{backbone} weights file {path} does not fit the {backbone} network: {e}') from e
+
+
+class LazyKeypoints:
+    """
+    XFeat's keypoints of one described image, detected on first :meth:`get`.
+
+    The keypoint and reliability heads and the detection cost about as much again as the
+    descriptors, and most queries (those whose first sparse start is confirmed) never need
+    them; the descriptor pass's input and features are kept to run the heads later.
+    """
+
+    def __init__(self, ext: 'DescriptorExtractor', x: torch.Tensor, raw: torch.Tensor,
+                 desc: torch.Tensor, top_k: int, subpixel: bool):
+        self._args = (ext, x, raw, desc, top_k, subpixel)
+        self._feats: Optional[SparseFeatures] = None
+
+    @torch.inference_mode()
+    def get(self) -> SparseFeatures:
+        """Return the keypoints (detected once)."""
+        if self._feats is None:
+            ext, x, raw, desc, top_k, subpixel = self._args
+            with torch.autocast(ext.device.type, dtype=torch.bfloat16, enabled=ext.bf16):
+                logits = ext.net.keypoint_head(ext.net._unfold2d(x, ws=8))
+                rel = ext.net.heatmap_head(raw)
+            self._feats = detect(desc, logits[0].float(), rel[0].float(), top_k,
+                                 subpixel=subpixel)
+            self._args = None
+        return self._feats
 
 
 class DescriptorExtractor:
@@ -299,25 +312,25 @@ class DescriptorExtractor:
 
     @torch.inference_mode()
     def describe_sparse(self, image: np.ndarray, top_k: int, subpixel: bool = False
-                        ) -> Tuple[torch.Tensor, Tuple[int, int], SparseFeatures]:
+                        ) -> Tuple[torch.Tensor, Tuple[int, int], 'LazyKeypoints']:
         """
-        Descriptor map and XFeat keypoints of one image, from one network pass.
+        Descriptor map of one image, and its XFeat keypoints from the same pass when asked.
 
         :param image: as :meth:`describe`
         :param top_k: most keypoints kept (:func:`.keypoints.detect`)
         :param subpixel: refine keypoint positions within their pixel
-        :return: ``(descriptors [D, H'/8, W'/8], (W', H'), keypoints)``; keypoint positions
-            are pixels of the ``W' x H'`` input
+        :return: ``(descriptors [D, H'/8, W'/8], (W', H'), keypoints)``; ``keypoints.get()``
+            detects them (pixels of the ``W' x H'`` input) on first use
         :raises ValueError: for a backbone other than ``'xfeat'`` (only XFeat has the heads)
         """
         if self.name != 'xfeat':
             raise ValueError(f'keypoints need the xfeat backbone, not {self.name!r}')
         x, size = self._prepare(image)
+        x = self.net.norm(x)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            raw, logits, rel = xfeat_heads(self.net, x)
+            raw = _xfeat_branch(self.net, x)
         desc = F.normalize(raw[0].float(), dim=0).contiguous()
-        return desc, size, detect(desc, logits[0].float(), rel[0].float(), top_k,
-                                  subpixel=subpixel)
+        return desc, size, LazyKeypoints(self, x, raw, desc, top_k, subpixel)
 
     def __call__(self, image: np.ndarray) -> torch.Tensor:
         """Descriptor map ``[D, H'/8, W'/8]`` of an image (see :meth:`describe`)."""
