@@ -80,8 +80,8 @@ class ViewPointsConf:
 
     enabled: bool = True
     max_keypoints: int = 1024
-    keyframe_m: float = 0.05
-    keyframe_deg: float = 5.0
+    keyframe_m: float = 0.1
+    keyframe_deg: float = 10.0
     min_alpha: float = 0.9
     max_depth_step: float = 0.05
     backend: str = 'auto'
