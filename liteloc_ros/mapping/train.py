@@ -51,7 +51,7 @@ state are written to ``checkpoint.safetensors`` and the step, losses and timings
 ``(seed, step)``, so a resumed run takes the same random decisions. Output:
 ``field.safetensors`` (the field's tensors, :func:`liteloc_ros.gaussians.save_field`) and
 ``train.json`` (summary; ``losses`` rows are step, smoothed feature loss, depth loss and grey
-loss).
+loss; ``view_fit`` scores the output field on every mapping view, :func:`view_fit`).
 """
 
 import argparse
@@ -384,6 +384,36 @@ def validation_score(field: GaussianField, views: List[View], backend: str = 'au
     return total / max(n, 1)
 
 
+@torch.no_grad()
+def view_fit(field: GaussianField, views: List[View], held: int = 0, backend: str = 'auto',
+             scale: int = 1) -> List[Dict]:
+    """
+    Score the field on every mapping view, one record a view (the map report's fit per view).
+
+    :param field: the trained field
+    :param views: every training view, held-out ones included, in the dataset's order
+    :param held: every ``held``-th view was held out of the optimisation (0: none was)
+    :param backend: renderer backend
+    :param scale: render scale, the one the field trained at
+    :return: ``[{'name', 'cosine', 'opaque', 'held_out'}]``: the mean cosine of rendered
+        features and descriptors over the opaque cells (rendered alpha > 0.5; 0 when none
+        is) and the fraction of cells that are opaque
+    """
+    out = []
+    for i, v in enumerate(tqdm(views, desc='view fit', unit='view', disable=len(views) < 50)):
+        cam, desc, _ = v.at_scale(scale)
+        r = render(field, cam.K, v.T_cw, cam.width, cam.height, backend=backend)
+        m = r.alpha > 0.5
+        cos = 0.0
+        if bool(m.any()):
+            desc = torch.nn.functional.normalize(desc.float(), dim=-1)
+            cos = float((r.features[m].float() * desc[m]).sum(-1).mean())
+        out.append({'name': v.name, 'cosine': round(cos, 4),
+                    'opaque': round(float(m.float().mean()), 4),
+                    'held_out': bool(held and i % held == 0)})
+    return out
+
+
 def _save_checkpoint(trainer: Trainer, out_dir: Path, record: Dict) -> None:
     tmp = out_dir / 'checkpoint.tmp'
     save_file(trainer.state_tensors(), str(tmp))
@@ -475,6 +505,7 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
     trainer = Trainer(conf, field, extent)
     held = conf.validation_stride if conf.validation_every > 0 else 0
     val_views = views[::held] if held else []
+    all_views = views
     if held:
         views = [v for i, v in enumerate(views) if i % held]
     record = {'losses': [], 'train_s': 0.0, 'validation': [], 'best_step': None}
@@ -498,7 +529,8 @@ def main(conf: TrainConf, dataset: Union[Dataset, PathLike], descriptors: PathLi
                'losses': record['losses'], 'validation': record['validation'],
                'selected_step': record['best_step'] if val_views else conf.steps,
                'train_scale': conf.fine_scale if conf.fine_steps else 1,
-               'conf': asdict(conf)}
+               'conf': asdict(conf),
+               'view_fit': view_fit(final, all_views, held, conf.backend, trainer.scale)}
     save_field(final, out, meta={'num': str(final.num)})
     (out_dir / 'train.json').write_text(json.dumps(summary, indent=1))
     for p in (ckpt, out_dir / 'checkpoint.json', best_path):
