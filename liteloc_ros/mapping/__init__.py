@@ -21,6 +21,8 @@ Offline mapping, one stage a module (hloc style), chained by :mod:`.pipeline` (`
 4. :mod:`.landmarks`: landmark sampling (scored Gaussians around random anchors).
 5. :mod:`.train_detector`: self-supervised scene-specific detector.
 
+After the map file is written, :mod:`.report` draws its report beside it (reading the map only).
+
 Every stage has ``main(conf, ..., overwrite=False) -> Path``, logs its configuration, reuses
 its output unless ``overwrite`` and runs as ``python -m liteloc_ros.mapping.<stage>``.
 """

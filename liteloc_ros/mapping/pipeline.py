@@ -37,7 +37,10 @@ through :mod:`.sfm` first (pycolmap SfM, optionally aligned to ``--positions``);
 COLMAP model in ``<work>/sfm`` is then mapped like any dataset, and the map's metadata records
 its frame (``frame``) and the SfM run (``sfm``). ``--transform "s x y z qx qy qz qw" --map IN``
 rewrites an existing map in a new frame (:mod:`.transform`). Bad input ends with one line
-naming the file, topic or frame and exit status 2.
+naming the file, topic or frame and exit status 2. Every map gets a report beside it
+(:mod:`.report`: a top view of the Gaussians, landmarks and mapping cameras with the places
+they leave uncovered, and a JSON + markdown summary); ``--report MAP`` draws it for a map that
+exists.
 
 Examples::
 
@@ -46,6 +49,7 @@ Examples::
     liteloc-map --images photos/ --positions gps.txt --out /maps/yard.liteloc
     liteloc-map --video walk.mp4 --fps 2 --out /maps/office.liteloc
     liteloc-map --transform "1 2.0 -1.5 0 0 0 0.7071068 0.7071068" --map a.liteloc --out b.liteloc
+    liteloc-map --report /maps/redkitchen.liteloc
 """
 
 import argparse
@@ -60,7 +64,7 @@ from typing import Any, Dict, List, Mapping, Optional, Union
 
 import torch
 
-from . import (descriptors, global_descriptors, init_points, landmarks, sfm, train,
+from . import (descriptors, global_descriptors, init_points, landmarks, report, sfm, train,
                train_detector, transform)
 from .descriptors import DescriptorConf
 from .global_descriptors import GlobalDescriptorConf
@@ -251,6 +255,7 @@ def main(conf: MapConf, dataset_path: Union[PathLike, Dataset], out_path: PathLi
     logger.info('map %s: %d Gaussians, %d landmarks, %.1f MB, phases %s, peak RSS %.0f MiB',
                 out_path, field.num, m.landmark_ids.numel(), out_path.stat().st_size / 1e6,
                 {k: round(v, 1) for k, v in times.items()}, peak_rss_mb())
+    report.main(report.ReportConf(), out_path)
     return out_path
 
 
@@ -293,8 +298,11 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument('--video', type=Path, help='video without poses (SfM of its frames)')
     source.add_argument('--transform', metavar='"S X Y Z QX QY QZ QW"',
                         help='rewrite the map --map in a new frame by this similarity')
+    source.add_argument('--report', type=Path, metavar='MAP',
+                        help='draw the report of an existing map (into --out, a folder; '
+                        'default beside the map)')
     p.add_argument('--format', default='auto', choices=('auto',) + FORMATS)
-    p.add_argument('--out', type=Path, required=True, help='map file to write')
+    p.add_argument('--out', type=Path, default=None, help='map file to write')
     p.add_argument('--conf', default=None, choices=sorted(confs),
                    help='preset (default: indoor for 7scenes and video, outdoor otherwise)')
     p.add_argument('--backbone', default=None, choices=['xfeat', 'superpoint'])
@@ -332,8 +340,10 @@ def _check_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None
                 '--export-sfm': args.export_sfm is not None,
                 '--matching': args.matching != 'auto'}
     if sum(x is not None for x in (args.dataset, args.bag, args.images, args.video,
-                                   args.transform)) != 1:
-        p.error('give one of --dataset, --bag, --images, --video or --transform')
+                                   args.transform, args.report)) != 1:
+        p.error('give one of --dataset, --bag, --images, --video, --transform or --report')
+    if args.out is None and args.report is None:
+        p.error('the following arguments are required: --out')
     if not unposed and any(sfm_only.values()):
         p.error(f'{", ".join(k for k, v in sfm_only.items() if v)} only go with --images or '
                 '--video')
@@ -384,6 +394,9 @@ def cli(argv: Optional[List[str]] = None) -> int:
     try:
         if args.transform is not None:
             transform.main(args.transform, args.map, args.out, overwrite=args.overwrite)
+            return 0
+        if args.report is not None:
+            report.main(report.ReportConf(), args.report, args.out)
             return 0
         name = args.conf
         if name is None:
