@@ -47,8 +47,8 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
                        '--split', 'train', '--out', str(tmp_path / 'r.json'),
                        '--dense-iters', '2', '--no-condense', '--plots', str(tmp_path / 'p'),
                        '--limit', '3', '--device', 'cpu', '--threads', '1', '--tracking',
-                       '--fps', '15', '--conf', 'fine'])
-    assert rc == 0
+                       '--fps', '15', '--conf', 'fine', '--no-warm-up'])
+    assert rc == 0 and seen['warm_up'] is False
     assert str(seen['map_path']) == 'm.liteloc' and str(seen['dataset']) == 'd'
     assert seen['dataset_format'] == 'colmap' and seen['split'] == 'train'
     assert seen['out'] == tmp_path / 'r.json' and seen['plots'] == tmp_path / 'p'
@@ -57,7 +57,7 @@ def test_every_cli_flag_reaches_main(monkeypatch, tmp_path):
     assert seen['tracking'] is True and seen['fps'] == 15.0
     evaluate.cli(['--map', 'm', '--dataset', 'd'])
     assert seen['condense'] is True and seen['dense_iters'] is None and seen['limit'] is None
-    assert seen['tracking'] is False and seen['fps'] == 30.0
+    assert seen['tracking'] is False and seen['fps'] == 30.0 and seen['warm_up'] is True
     assert seen['dataset_format'] == 'auto' and seen['split'] == 'test' and seen['out'] is None
     assert seen['config'] == evaluate.LocalizerConfig()
     evaluate.cli(['--map', 'm', '--dataset', 'd', '--set', 'dense.require=false',
@@ -111,6 +111,11 @@ class _FakeLocalizer:
     def __init__(self, map_path, config):
         self.config, self.frames, self.calls = config, {}, 0
 
+    def warm_up(self, camera=None):
+        assert self.calls == 0, 'warm-up after a timed query'
+        _FakeLocalizer.warmed = camera.size
+        return 0.5
+
     def localize(self, image, camera, prior_T_cw=None, up=None):
         self.calls += 1
         gt = _FakeLocalizer.gt.pop(0)
@@ -129,6 +134,7 @@ def test_main_writes_json_and_plots(monkeypatch, tmp_path):
     s = evaluate.main('fake.liteloc', root, out=out, plots=tmp_path / 'plots', limit=3,
                       dense_iters=1, condense=False, progress=False)
     assert s['queries'] == 3 and s['successes'] == 2
+    assert s['warm_up_s'] == 0.5 and _FakeLocalizer.warmed == (64, 48)   # before them
     assert s['recall']['2cm2deg'] == pytest.approx(2 / 3)
     doc = json.loads(out.read_text())
     assert doc['config']['dense']['iters'] == 1

@@ -31,6 +31,12 @@ number at the end of the frame name (7-Scenes' ``frame-000120``; else the frame'
 the split). Records then say whether each frame was tracked (``mode``) and why not
 (``fallback_reason``).
 
+Before the first timed query the localizer warms up on the split's camera
+(:func:`warm_up_for`, as the node does before it subscribes): the per-query times are those of
+a running localizer, never of a first call that loads or compiles (numba kernels not in the
+cache, thread pools, first allocations); the summary's ``warm_up_s`` says how long that took
+(``--no-warm-up``: none, the first query pays it).
+
 Example::
 
     liteloc-eval --map maps/redkitchen.liteloc --dataset /data/7scenes/redkitchen \
@@ -58,7 +64,7 @@ from .covariance import consistency, pose_error_vector
 from .localizer import Localizer
 from .plots import error_cdf, trajectory_top_view
 from .results import TIME_KEYS
-from .tracking import Tracker
+from .tracking import Tracker, warm_up as warm_up_tracker
 from ..datasets import DatasetError, FORMATS, load_dataset, read_image
 from ..geometry import camera_center, pose_error, recall
 from ..mapfile import MapFormatError
@@ -280,7 +286,7 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
          dataset_format: str = 'auto', split: str = 'test', dense_iters: Optional[int] = None,
          condense: bool = True, plots: Optional[PathLike] = None, limit: Optional[int] = None,
          config: Optional[LocalizerConfig] = None, progress: bool = True,
-         tracking: bool = False, fps: float = 30.0) -> Dict[str, Any]:
+         tracking: bool = False, fps: float = 30.0, warm_up: bool = True) -> Dict[str, Any]:
     """
     Evaluate a map on a dataset split.
 
@@ -298,6 +304,7 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
     :param progress: show a progress bar
     :param tracking: localize the split in order with a tracker (:func:`evaluate_frames`)
     :param fps: frame rate of the source video, for the tracker's stamps
+    :param warm_up: warm the localizer up before the first timed query (:func:`warm_up_for`)
     :return: the summary dictionary
     """
     cfg = config if config is not None else LocalizerConfig()
@@ -316,10 +323,11 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
     logger.info('evaluating %s on %d %s frames of %s (%s)', map_path, len(frames), split,
                 dataset, cfg)
     localizer = Localizer(map_path, cfg)
+    warm_s = warm_up_for(localizer, frames[0].camera, tracking) if warm_up else None
     records = evaluate_frames(localizer, frames, progress=progress, tracking=tracking, fps=fps)
     summary = summarize(records)
     summary.update({'map': str(map_path), 'dataset': str(dataset), 'split': split,
-                    'format': ds.format, 'tracking': bool(tracking)})
+                    'format': ds.format, 'tracking': bool(tracking), 'warm_up_s': warm_s})
     logger.info('median %.2f cm / %.3f deg, recall %s', summary['median_t_cm'] or math.inf,
                 summary['median_r_deg'] or math.inf, summary['recall'])
     logger.info('covariance: %s', format_covariance_report(summary['covariance']))
@@ -335,6 +343,22 @@ def main(map_path: PathLike, dataset: PathLike, out: Optional[PathLike] = None,
         write_plots(records, plots, title=f'map {Path(str(map_path)).name}, {split} split of '
                     f'{Path(str(dataset)).name}')
     return summary
+
+
+def warm_up_for(localizer: Localizer, camera: Any, tracking: bool = False) -> float:
+    """
+    Warm a localizer up for a camera before timed queries: every stage runs once.
+
+    :param localizer: the localizer
+    :param camera: camera of the queries to come (their image size)
+    :param tracking: also the tracked path (:func:`.tracking.warm_up`, the node's warm-up)
+    :return: seconds it took
+    """
+    t = localizer.warm_up(camera)
+    if tracking:
+        t += warm_up_tracker(Tracker(localizer), camera)
+    logger.info('warm-up (%dx%d) in %.2f s', camera.width, camera.height, t)
+    return t
 
 
 class _DefaultsHelpFormatter(argparse.HelpFormatter):
@@ -379,6 +403,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--set', nargs='+', default=[], metavar='PATH=VALUE',
                    help='override any field of the preset, e.g. dense.require=false '
                    '(values are JSON)')
+    p.add_argument('--no-warm-up', action='store_true',
+                   help='no warm-up before the first timed query (it then pays for it)')
     p.add_argument('--verbose', '-v', action='store_true', help='debug logging')
     return p
 
@@ -405,7 +431,8 @@ def cli(argv: Optional[Sequence[str]] = None) -> int:
         summary = main(args.map, args.dataset, out=args.out, dataset_format=args.format,
                        split=args.split, dense_iters=args.dense_iters,
                        condense=not args.no_condense, plots=args.plots, limit=args.limit,
-                       config=config, tracking=args.tracking, fps=args.fps)
+                       config=config, tracking=args.tracking, fps=args.fps,
+                       warm_up=not args.no_warm_up)
     except (DatasetError, MapFormatError, FileNotFoundError) as e:
         # one line, as liteloc-map and the node say it: a bad input is not a crash
         print(f'liteloc-eval: error: {e}', file=sys.stderr)
