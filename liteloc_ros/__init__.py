@@ -21,6 +21,7 @@ ROS messages. Entry point of the library: ``from liteloc_ros.localization import
 """
 
 import os
+import sys
 
 # torch's OpenMP workers spin after each parallel region and starve the numba rasterizer's
 # threads (docs/decisions/localization.md). It must be set before torch is first imported, so
@@ -48,5 +49,13 @@ if _isa not in CPU_ISA_CHOICES:
 if _isa == 'avx2':
     for _key, _value in PORTABLE_ENV.items():
         os.environ.setdefault(_key, _value)
+
+#: numba's on-disk cache of the compiled kernels, inside the virtual environment (where
+#: ``scripts/install.sh`` fills it: :mod:`liteloc_ros.precompile`), so the first run after an
+#: install compiles nothing. Outside a venv, or where the user set ``NUMBA_CACHE_DIR``, numba
+#: decides; a folder that cannot be written makes numba fall back to its own.
+NUMBA_CACHE_SUBDIR = os.path.join('var', 'liteloc', 'numba-cache')
+if sys.prefix != sys.base_prefix:
+    os.environ.setdefault('NUMBA_CACHE_DIR', os.path.join(sys.prefix, NUMBA_CACHE_SUBDIR))
 
 __version__ = '0.1.0'

@@ -18,7 +18,8 @@
 #   2. the pinned requirements (torch alone first, so nothing pulls a CUDA build);
 #   3. the interface packages, built with rosidl into the venv prefix: liteloc_msgs (msg/, srv/)
 #      and, only where `import tf2_msgs` fails, a tf2_msgs stand-in (interfaces/tf2_msgs);
-#   4. liteloc_ros itself, editable (`pip install -e .`), with its console scripts.
+#   4. liteloc_ros itself, editable (`pip install -e .`), with its console scripts;
+#   5. its numba kernels, compiled once into the venv (python -m liteloc_ros.precompile).
 # Idempotent: every step records a stamp of its inputs and is skipped when they did not change.
 #
 # Usage: scripts/install.sh [--msgs-only] [--force] [--system-ros]
@@ -44,7 +45,7 @@ for arg in "$@"; do
     --msgs-only) MSGS_ONLY=1 ;;
     --force) FORCE=1 ;;
     --system-ros) SYSTEM_ROS=1 ;;
-    -h|--help) sed -n '16,33p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '16,34p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "install.sh: unknown argument '$arg'" >&2; exit 2 ;;
   esac
 done
@@ -259,5 +260,28 @@ else
     [[ -x "$VENV/bin/$exe" ]] || { echo "install.sh: $VENV/bin/$exe missing" >&2; exit 1; }
   done
   stamp_write package "$PKG_HASH"
+fi
+
+# --- 5. the numba kernels, compiled once into the venv ----------------------------------------
+# liteloc_ros/__init__.py points NUMBA_CACHE_DIR at $VENV/var/liteloc/numba-cache (unless set);
+# compiling into it here is what spares the user's first run (the node's first warm-up,
+# liteloc-eval's first query) the compile. Redone when a kernel source changes (contents or
+# modification time: numba's own key), or numba, the interpreter, NUMBA_CACHE_DIR or
+# LITELOC_CPU_ISA do; a failure only warns (the first run then compiles, as without this step).
+KERNEL_CACHE="${NUMBA_CACHE_DIR:-$VENV/var/liteloc/numba-cache}"
+KERNELS=("$REPO/liteloc_ros/gaussians/_backend_numba.py" "$REPO/liteloc_ros/localization/_kernels.py")
+KERNEL_HASH="$( { inputs_hash "$VENV" "${KERNELS[@]}"; stat -c '%n %Y' "${KERNELS[@]}"
+  "$VPY" -c 'import numba, sys; print(numba.__version__, sys.version)'
+  echo "$KERNEL_CACHE ${LITELOC_CPU_ISA:-native}"; } | sha256sum | cut -d' ' -f1)"
+if stamp_ok kernels "$KERNEL_HASH" && [[ -d "$KERNEL_CACHE" ]]; then
+  log "numba kernels up to date ($KERNEL_CACHE)"
+else
+  log "compiling the numba kernels into $KERNEL_CACHE (once: a minute or two on two cores)"
+  mkdir -p "$VENV/var"
+  if "$VPY" -m liteloc_ros.precompile --quiet > "$VENV/var/precompile.json"; then
+    stamp_write kernels "$KERNEL_HASH"
+  else
+    log "warning: compiling the kernels failed; the first run will compile them instead"
+  fi
 fi
 log "done: activate with 'source $VENV/bin/activate' (nothing else to source)"
