@@ -1,0 +1,101 @@
+# Copyright 2026 The liteloc_ros Authors
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The node's first warm-up after an install, with and without the install-time compile.
+
+Each run is a fresh process (what a user's start is) doing the node's warm-up on a real map
+(``Worker._warm_up``: :func:`liteloc_ros.localization.tracking.warm_up` at 640x480) and timing
+it, with ``NUMBA_CACHE_DIR`` a folder of this benchmark's:
+
+1. ``cold``: an empty cache, as the first start after an install without
+   :mod:`liteloc_ros.precompile` (numba compiles every kernel);
+2. ``warm``: the same cache again, as every later start;
+3. ``install``: a new empty cache filled by ``python -m liteloc_ros.precompile`` (what
+   ``scripts/install.sh`` runs), then ``after_install``: the first start on it.
+
+``after_install`` should read as ``warm``; ``new_cache_files`` counts the kernels the start
+still had to compile (0: the install compiled all it needs). Prints JSON::
+
+    PYTHONPATH=$PWD python bench/first_start.py --map liteloc_demo/map.liteloc --json out.json
+"""
+
+import argparse
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any, Dict, List
+
+CHILD = """
+import json, sys, time
+t0 = time.perf_counter()
+from liteloc_ros.localization import Localizer, Tracker
+from liteloc_ros.localization.tracking import warm_up
+from liteloc_ros.localization.warm_up import WARM_UP_CAMERA
+loc = Localizer(sys.argv[1])
+t1 = time.perf_counter()
+w = warm_up(Tracker(loc), WARM_UP_CAMERA)
+print(json.dumps({'import_and_load_s': t1 - t0, 'warm_up_s': w}))
+"""
+
+
+def _files(folder: Path) -> int:
+    """Files under ``folder`` (the cache's index and machine-code files)."""
+    return sum(len(f) for _, _, f in os.walk(folder))
+
+
+def _run(args: List[str], cache: Path) -> Dict[str, Any]:
+    """Run a Python child with ``NUMBA_CACHE_DIR=cache``; its last stdout line as JSON."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    before = _files(cache)
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, *args], env=env, capture_output=True, text=True,
+                         check=True).stdout
+    rec = {'process_s': round(time.perf_counter() - t0, 3),
+           'new_cache_files': _files(cache) - before}
+    text = out.strip()
+    rec.update(json.loads(text[text.index('{'):]) if '{' in text else {})
+    return rec
+
+
+def main() -> None:
+    """Run the four starts and print (and optionally write) the JSON record."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--map', type=Path, required=True, help='a real map file')
+    p.add_argument('--json', type=Path, default=None, help='also write the record here')
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        a, b = Path(tmp) / 'a', Path(tmp) / 'b'
+        child = ['-c', CHILD, str(args.map)]
+        runs = {'cold': _run(child, a), 'warm': _run(child, a)}
+        install = _run(['-m', 'liteloc_ros.precompile', '--quiet'], b)
+        runs['install'] = {k: install[k] for k in ('process_s', 'new_cache_files', 'total_s',
+                                                   'seconds')}
+        runs['after_install'] = _run(child, b)
+    rec = {'map': str(args.map), 'cpus': os.cpu_count(),
+           'load_avg_1min': round(os.getloadavg()[0], 2), 'runs': runs,
+           'note': 'warm_up_s is the node warm-up (tracking.warm_up, 640x480) in a fresh '
+                   'process; new_cache_files: kernels that process compiled'}
+    text = json.dumps(rec, indent=1)
+    print(text)
+    if args.json is not None:
+        args.json.write_text(text + '\n')
+
+
+if __name__ == '__main__':
+    main()
