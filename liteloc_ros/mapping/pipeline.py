@@ -394,6 +394,7 @@ def cli(argv: Optional[List[str]] = None) -> int:
     try:
         if args.transform is not None:
             transform.main(args.transform, args.map, args.out, overwrite=args.overwrite)
+            report.main(report.ReportConf(), args.out)
             return 0
         if args.report is not None:
             report.main(report.ReportConf(), args.report, args.out)
