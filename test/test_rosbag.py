@@ -14,6 +14,7 @@
 
 """``liteloc-map --bag``: the synthetic scene written as a robot bag and read back."""
 
+import json
 import logging
 
 import cv2
@@ -237,6 +238,10 @@ def test_map_from_bag_end_to_end(scene, bag, tmp_path):
     assert b['pose_source']['kind'] == 'tf' and len(b['kept']) == 16
     assert b['depth_topic'] == DEPTH_TOPIC and b['frames_with_depth'] == 16
     assert m.meta['dataset']['train_frames'] == 16 and m.field.num > 0
+    r = json.loads((tmp_path / 'bag_report.json').read_text())       # the map's report
+    assert r['frames']['source'] == 'rosbag' and r['frames']['kept'] == 16
+    assert r['frames']['dropped'] == b['dropped'] and r['frames']['input'] == b['images']
+    assert (tmp_path / 'bag_report.png').stat().st_size > 0
 
 
 class _FlatCache:

@@ -14,6 +14,7 @@
 
 """Tests of the SfM stage and of ``liteloc-map --images / --video`` on a synthetic scene."""
 
+import json
 import shutil
 
 import cv2
@@ -232,3 +233,7 @@ def test_cli_images_with_positions_writes_a_metric_map(photos, aligned, tmp_path
     assert m.meta['dataset']['format'] == 'colmap' and m.meta['dataset']['train_frames'] == N
     lo, hi = np.array(m.meta['bounds']['p01']), np.array(m.meta['bounds']['p99'])
     assert np.all(lo > -3.0) and np.all(hi < 3.0)                # the 5 m room, in metres
+    r = json.loads((tmp_path / 'yard_report.json').read_text())      # the map's report
+    assert r['frames']['source'] == 'images' and r['frames']['kept'] == N
+    assert r['frames']['input'] == m.meta['sfm']['num_images']
+    assert (tmp_path / 'yard_report.png').stat().st_size > 0

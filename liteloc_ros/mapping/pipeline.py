@@ -302,7 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help='draw the report of an existing map (into --out, a folder; '
                         'default beside the map)')
     p.add_argument('--format', default='auto', choices=('auto',) + FORMATS)
-    p.add_argument('--out', type=Path, default=None, help='map file to write')
+    p.add_argument('--out', type=Path, default=None,
+                   help='map file to write (with --report: the folder of the report)')
     p.add_argument('--conf', default=None, choices=sorted(confs),
                    help='preset (default: indoor for 7scenes and video, outdoor otherwise)')
     p.add_argument('--backbone', default=None, choices=['xfeat', 'superpoint'])

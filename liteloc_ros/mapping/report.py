@@ -67,6 +67,7 @@ class ReportConf:
     :param angle_deg: a mapping view covers the headings within this angle of its own
     :param headings: headings tested per cell (evenly spaced over 360 degrees)
     :param max_points: Gaussians drawn at most (a seeded subsample beyond)
+    :param max_arrows: viewing directions drawn at most (evenly spaced along the views)
     :param worst_views: views named in the summary as the worst fitted
     :param dpi: resolution of the PNG
     """
@@ -76,11 +77,12 @@ class ReportConf:
     angle_deg: float = 30.0
     headings: int = 36
     max_points: int = 20000
+    max_arrows: int = 300
     worst_views: int = 5
     dpi: int = 90
 
     def __post_init__(self):
-        if self.cells < 2 or self.headings < 1 or self.max_points < 1 or self.dpi < 10:
+        if min(self.cells - 1, self.headings, self.max_points, self.max_arrows, self.dpi - 9) < 1:
             raise ValueError(f'bad report settings: {self}')
         if self.near_m < 0 or not 0 < self.angle_deg <= 180:
             raise ValueError(f'near_m must be >= 0 and angle_deg in (0, 180]: {self}')
@@ -170,10 +172,10 @@ def coverage_grid(means2: np.ndarray, cams: np.ndarray, dirs: np.ndarray,
     hv = np.stack([np.cos(h), np.sin(h)], 1)
     has_dir = np.linalg.norm(dirs, axis=1) > 0
     sees = (dirs @ hv.T >= math.cos(math.radians(conf.angle_deg))) & has_dir[:, None]
-    for s in range(0, len(centres), 4096):
-        d = np.linalg.norm(centres[s:s + 4096, None] - cams[None], axis=-1)
-        dist[s:s + 4096] = d.min(1)
-        covered[s:s + 4096] = (d <= near).astype(np.float64) @ sees.astype(np.float64)
+    for s in range(0, len(centres), 1024):      # [1024, V] at a time: bounded memory
+        d = np.linalg.norm(centres[s:s + 1024, None] - cams[None], axis=-1)
+        dist[s:s + 1024] = d.min(1)
+        covered[s:s + 1024] = (d <= near).astype(np.float64) @ sees.astype(np.float64)
     out['distance'] = dist.reshape(ny, nx)
     out['heading'] = (covered > 0).mean(1).reshape(ny, nx)
     return out
@@ -277,15 +279,16 @@ def _pyplot():
 
 
 def _panel(ax, grid: Dict[str, Any], image: Optional[np.ndarray], cmap: str, vmax: float,
-           label: str, cams: np.ndarray, dirs: np.ndarray, fig) -> None:
-    """One top view: a shaded floor, the cameras and their headings."""
+           label: str, cams: np.ndarray, dirs: np.ndarray, fig, max_arrows: int) -> None:
+    """Draw one top view: a shaded floor, the cameras' path and (some of) their headings."""
     if image is not None:
         im = ax.imshow(image, origin='lower', extent=grid['extent'], cmap=cmap, vmin=0,
                        vmax=vmax, interpolation='nearest', alpha=0.75)
         fig.colorbar(im, ax=ax, shrink=0.8, label=label)
     if len(cams):
         ax.plot(cams[:, 0], cams[:, 1], '-', color='tab:blue', lw=0.6, alpha=0.5)
-        ax.quiver(cams[:, 0], cams[:, 1], dirs[:, 0], dirs[:, 1], color='deepskyblue',
+        k = np.unique(np.linspace(0, len(cams) - 1, min(len(cams), max_arrows)).astype(int))
+        ax.quiver(cams[k, 0], cams[k, 1], dirs[k, 0], dirs[k, 1], color='deepskyblue',
                   edgecolor='k', linewidth=0.4, angles='xy', scale_units='xy',
                   scale=1 / (3 * grid['cell_m']), width=0.005, label='mapping cameras')
     ax.set_xlim(grid['extent'][:2])
@@ -314,7 +317,7 @@ def draw(path: Path, m: mapfile.LiteLocMap, grid: Dict[str, Any], up: Tuple[int,
     near = grid['near_m']
     d = grid['distance']
     _panel(axes[0], grid, d, 'magma_r', max(2 * near, 1e-6),
-           'distance to the nearest mapping camera (m)', cams, dirs, fig)
+           'distance to the nearest mapping camera (m)', cams, dirs, fig, conf.max_arrows)
     axes[0].scatter(pts[:, 0], pts[:, 1], s=0.3, c='0.35', alpha=0.4, lw=0,
                     label=f'Gaussians ({summary["gaussians"]:,})', rasterized=True)
     axes[0].scatter(lm[:, 0], lm[:, 1], s=2, c='tab:red', lw=0,
@@ -322,7 +325,8 @@ def draw(path: Path, m: mapfile.LiteLocMap, grid: Dict[str, Any], up: Tuple[int,
     axes[0].legend(loc='upper right', fontsize=7, markerscale=4)
     axes[0].set_title(f'{Path(summary["map"]).name}: {summary["views"] or 0} mapping views')
     _panel(axes[1], grid, d if d is None else grid['heading'], 'magma', 1.0,
-           f'headings seen within {near:.2g} m and {conf.angle_deg:g} deg', cams, dirs, fig)
+           f'headings seen within {near:.2g} m and {conf.angle_deg:g} deg', cams, dirs, fig,
+           conf.max_arrows)
     axes[1].set_title('viewing directions covered (dark: a query there is far from every '
                       'mapping view)', fontsize=9)
     for ax in axes:
