@@ -26,9 +26,13 @@ it, with ``NUMBA_CACHE_DIR`` a folder of this benchmark's:
    ``scripts/install.sh`` runs), then ``after_install``: the first start on it.
 
 ``after_install`` should read as ``warm``; ``new_cache_files`` counts the kernels the start
-still had to compile (0: the install compiled all it needs). Prints JSON::
+still had to compile (0: the install compiled all it needs). With ``--dataset``, two
+``liteloc-eval --limit 4`` runs on the installed cache follow: without the warm-up
+(``--no-warm-up``: the first query pays for the first calls) and with it (the default); each
+gives its per-query seconds. Prints JSON::
 
-    PYTHONPATH=$PWD python bench/first_start.py --map liteloc_demo/map.liteloc --json out.json
+    PYTHONPATH=$PWD python bench/first_start.py --map liteloc_demo/map.liteloc \
+        --dataset liteloc_demo/scene --json out.json
 """
 
 import argparse
@@ -60,7 +64,7 @@ def _files(folder: Path) -> int:
 
 
 def _run(args: List[str], cache: Path) -> Dict[str, Any]:
-    """Run a Python child with ``NUMBA_CACHE_DIR=cache``; its last stdout line as JSON."""
+    """Run a Python child with ``NUMBA_CACHE_DIR=cache``; the JSON it printed, timed."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
     before = _files(cache)
     t0 = time.perf_counter()
@@ -73,10 +77,26 @@ def _run(args: List[str], cache: Path) -> Dict[str, Any]:
     return rec
 
 
+def _eval(map_path: Path, dataset: Path, cache: Path, warm_up: bool) -> Dict[str, Any]:
+    """Run ``liteloc-eval --limit 4`` in a fresh process: warm-up and per-query seconds."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / 'eval.json'
+        args = ['-m', 'liteloc_ros.localization.evaluate', '--map', str(map_path), '--dataset',
+                str(dataset), '--limit', '4', '--out', str(out)] + ([] if warm_up else
+                                                                    ['--no-warm-up'])
+        rec = _run(args, cache)
+        doc = json.loads(out.read_text())
+    return {'process_s': rec['process_s'], 'new_cache_files': rec['new_cache_files'],
+            'warm_up_s': doc['summary'].get('warm_up_s'),
+            'query_s': [round(q['times']['total'], 3) for q in doc['queries']]}
+
+
 def main() -> None:
     """Run the four starts and print (and optionally write) the JSON record."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--map', type=Path, required=True, help='a real map file')
+    p.add_argument('--dataset', type=Path, default=None,
+                   help="the map's dataset: also time liteloc-eval's first queries")
     p.add_argument('--json', type=Path, default=None, help='also write the record here')
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -87,6 +107,9 @@ def main() -> None:
         runs['install'] = {k: install[k] for k in ('process_s', 'new_cache_files', 'total_s',
                                                    'seconds')}
         runs['after_install'] = _run(child, b)
+        if args.dataset is not None:
+            runs['eval_no_warm_up'] = _eval(args.map, args.dataset, b, False)
+            runs['eval'] = _eval(args.map, args.dataset, b, True)
     rec = {'map': str(args.map), 'cpus': os.cpu_count(),
            'load_avg_1min': round(os.getloadavg()[0], 2), 'runs': runs,
            'note': 'warm_up_s is the node warm-up (tracking.warm_up, 640x480) in a fresh '
