@@ -38,8 +38,9 @@ import threading
 import time
 from typing import Dict, List, Optional
 
-from liteloc_ros.ros.bag import _node_command, replay_eval, stop_node
+from liteloc_ros.ros.bag import replay_eval
 from liteloc_ros.ros.environment import ros_environment
+from liteloc_ros.ros.node_eval import node_command, stop_node
 from rosbags.rosbag2 import Reader
 
 logger = logging.getLogger('soak')
@@ -93,7 +94,7 @@ def soak(map_path: Path, bag: Path, duration: float, rate: float, period: float,
         bag_s = reader.duration * 1e-9
     loops = int(math.ceil(duration / max(bag_s / rate, 1e-3))) + 1
     start_wall = time.time_ns()
-    proc = subprocess.Popen(_node_command(map_path, params), env=ros_environment())
+    proc = subprocess.Popen(node_command(map_path, params), env=ros_environment())
     sampler = RssSampler(proc.pid, period)
     sampler.start()
     try:

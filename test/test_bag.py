@@ -24,6 +24,7 @@ from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import invert_pose, quat_to_rotmat
 from liteloc_ros.localization.results import LocalizationResult
 from liteloc_ros.ros import bag as bagtool
+from liteloc_ros.ros import node_eval
 from liteloc_ros.ros.convert import compressed_to_rgb
 from liteloc_ros.ros.node import LocalizerNode
 import numpy as np
@@ -177,7 +178,7 @@ def test_replay_eval_attached_to_a_running_node(scene, tmp_path, monkeypatch):
     assert len(failed) == 2 and failed[0]['reason'] == 'scripted failure'
     assert failed[0]['t_err_cm'] is None
     assert (tmp_path / 'plots' / 'error_cdf.png').is_file()
-    assert 'median error 1.00 cm' in bagtool.format_summary(summary)
+    assert 'median error 1.00 cm' in node_eval.format_summary(summary)
 
 
 @pytest.mark.parametrize('codec', ['jpeg', 'png'])
@@ -239,11 +240,11 @@ def test_replay_eval_compressed_base_frame_attached(scene, tmp_path, monkeypatch
     assert summary['median_t_cm'] == pytest.approx(1.0, abs=1e-6)
     cov = summary['covariance']
     assert cov['queries'] == N_TEST and cov['position']['coverage_95'] == 1.0
-    assert 'covariance:' in bagtool.format_summary(summary)
+    assert 'covariance:' in node_eval.format_summary(summary)
 
 
 def test_process_cpu_s_reads_this_process_and_none_for_a_missing_one():
     busy = sum(i * i for i in range(200_000))          # burn a little CPU first
-    used = bagtool.process_cpu_s(os.getpid())
+    used = node_eval.process_cpu_s(os.getpid())
     assert busy > 0 and used is not None and used > 0
-    assert bagtool.process_cpu_s(2 ** 22 + 12345) is None
+    assert node_eval.process_cpu_s(2 ** 22 + 12345) is None

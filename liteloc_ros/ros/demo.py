@@ -34,7 +34,8 @@ import shutil
 import time
 from typing import Any, Dict, Optional, Sequence
 
-from .bag import format_summary, from_dataset, replay_eval
+from .bag import from_dataset, replay_eval
+from .node_eval import format_summary
 from ..datasets.synthetic import generate_scene
 from ..mapping import pipeline
 

@@ -72,11 +72,12 @@ from sensor_msgs.msg import CameraInfo, CompressedImage
 from tf2_msgs.msg import TFMessage
 from tqdm import tqdm
 
-# bag imports this module for its CLI: only the module is bound here, its names are looked
-# up at call time, so either module may be imported first
-from . import bag
 from .convert import camera_to_info, make_header, rgb_to_compressed, TIME_FIELDS
 from .environment import ros_environment, use_shm_profile
+from .node_eval import (CAMERA_INFO_TOPIC, COMPRESSED_TOPIC, format_summary, FrameRecord,
+                        json_frame, node_command, param_values, POSE_TOPIC, process_cpu_s,
+                        Recorder, score, scoring_frame, SETTLE_S, STATUS_TOPIC, stop_node,
+                        summarize, wait_until)
 from .transforms import strip_frame, transform_stamped, transform_to_matrix
 from ..datasets import load_dataset, read_image
 from ..geometry import interpolate_pose, invert_pose, make_pose, rotation_angle_deg, so3_exp
@@ -239,15 +240,15 @@ class _LiveClient:
         self.context = Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = node = rclpy.create_node('liteloc_live_client', context=self.context)
-        self.recorder = bag._Recorder()
+        self.recorder = Recorder()
         self.nav2 = nav2
-        self.image_pub = node.create_publisher(CompressedImage, bag.COMPRESSED_TOPIC, 10)
-        self.info_pub = node.create_publisher(CameraInfo, bag.CAMERA_INFO_TOPIC, 10)
+        self.image_pub = node.create_publisher(CompressedImage, COMPRESSED_TOPIC, 10)
+        self.info_pub = node.create_publisher(CameraInfo, CAMERA_INFO_TOPIC, 10)
         latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        node.create_subscription(LocalizationStatus, bag.STATUS_TOPIC,
+        node.create_subscription(LocalizationStatus, STATUS_TOPIC,
                                  self.recorder.on_status, QoSProfile(depth=100))
-        node.create_subscription(PoseWithCovarianceStamped, bag.POSE_TOPIC,
+        node.create_subscription(PoseWithCovarianceStamped, POSE_TOPIC,
                                  self.recorder.on_pose, latched)
         self.lock = threading.Lock()
         self.map_odom: Optional[np.ndarray] = None
@@ -294,8 +295,8 @@ class _LiveClient:
         n = self.node
         ok = (self.image_pub.get_subscription_count() > 0
               and self.info_pub.get_subscription_count() > 0
-              and n.count_publishers(bag.STATUS_TOPIC) > 0
-              and n.count_publishers(bag.POSE_TOPIC) > 0)
+              and n.count_publishers(STATUS_TOPIC) > 0
+              and n.count_publishers(POSE_TOPIC) > 0)
         # our own /tf publisher and subscription count as well: the node adds one of each
         return ok and (not self.nav2 or (n.count_publishers(TF_TOPIC) > 1
                                          and n.count_subscribers(TF_STATIC_TOPIC) > 0))
@@ -360,7 +361,7 @@ class _OdometryStreamer(threading.Thread):
 class _Session:
     """What one live run collected, before scoring."""
 
-    sent: List['bag.FrameRecord'] = field(default_factory=list)
+    sent: List[FrameRecord] = field(default_factory=list)
     index: Dict[int, int] = field(default_factory=dict)     # image stamp -> item index
     play_s: float = 0.0
     node_cpu: Optional[float] = None
@@ -389,7 +390,7 @@ def _play(client: _LiveClient, items: List[_Item], plan: List[Tuple[int, int]],
         item.info.header, item.image.header = header, header
         client.info_pub.publish(item.info)
         client.image_pub.publish(item.image)
-        session.sent.append(bag.FrameRecord(item.name, loop, stamp))
+        session.sent.append(FrameRecord(item.name, loop, stamp))
         session.index[stamp] = i
 
 
@@ -399,12 +400,12 @@ def _stream(client: _LiveClient, items: List[_Item], plan: List[Tuple[int, int]]
             drain_timeout: float) -> _Session:
     """Wait for the node, pre-roll the odometry, play, drain; the node's CPU over the play."""
     t0 = time.monotonic()
-    bag._wait(client.matched, startup_timeout, 'the localizer node to subscribe', proc)
+    wait_until(client.matched, startup_timeout, 'the localizer node to subscribe', proc)
     session = _Session()
     period = 1.0 / rate
     # the settle time (discovery of the node's side) doubles as the odometry's pre-roll
-    start_mono = time.monotonic() + bag.SETTLE_S
-    start_ns = time.time_ns() + int(bag.SETTLE_S * 1e9)
+    start_mono = time.monotonic() + SETTLE_S
+    start_ns = time.time_ns() + int(SETTLE_S * 1e9)
     logger.info('node ready after %.1f s; streaming %d images at %g Hz', time.monotonic() - t0,
                 len(plan), rate)
     if odom is not None:
@@ -416,19 +417,19 @@ def _stream(client: _LiveClient, items: List[_Item], plan: List[Tuple[int, int]]
                                              odom_rate, (times[0], times[-1]))
         session.odometry.start()
     try:
-        cpu_start = None if proc is None else bag.process_cpu_s(proc.pid)
-        own_start = bag.process_cpu_s(os.getpid())
+        cpu_start = None if proc is None else process_cpu_s(proc.pid)
+        own_start = process_cpu_s(os.getpid())
         _play(client, items, plan, start_mono, period, session, proc)
         if session.sent:
             last = session.sent[-1].stamp_ns
             try:
-                bag._wait(lambda: last in client.recorder.status, drain_timeout,
-                          'the status of the last image', proc)
+                wait_until(lambda: last in client.recorder.status, drain_timeout,
+                           'the status of the last image', proc)
             except (TimeoutError, RuntimeError) as e:
                 logger.warning('%s', e)
         session.play_s = time.monotonic() - start_mono
-        cpu_end = None if proc is None else bag.process_cpu_s(proc.pid)
-        own_end = bag.process_cpu_s(os.getpid())
+        cpu_end = None if proc is None else process_cpu_s(proc.pid)
+        own_end = process_cpu_s(os.getpid())
         if session.play_s > 0:
             if cpu_start is not None and cpu_end is not None:
                 session.node_cpu = (cpu_end - cpu_start) / session.play_s
@@ -467,7 +468,7 @@ def _nav2_summary(session: _Session) -> Dict[str, Any]:
     }
 
 
-def _stage_times(processed: List['bag.FrameRecord']) -> Dict[str, Dict[str, float]]:
+def _stage_times(processed: List[FrameRecord]) -> Dict[str, Dict[str, float]]:
     """Median and maximum of each stage time over the frames the localizer ran on."""
     out = {}
     for key in TIME_FIELDS:
@@ -482,8 +483,8 @@ def _summarize(session: _Session, items: List[_Item], client: _LiveClient,
     """Score the images (``replay-eval``'s records and summary) and add the live numbers."""
     sent = session.sent
     gt = {i: item.T_cw for i, item in enumerate(items)}
-    bag._score(sent, gt, session.index, client.recorder, T_base_cam)
-    summary = bag.summarize(sent)
+    score(sent, gt, session.index, client.recorder, T_base_cam)
+    summary = summarize(sent)
     with client.recorder.lock:
         counts = [m.frames_dropped for m, _ in client.recorder.status.values()]
         pose_times = [t for s, (_, t) in client.recorder.pose.items() if s in session.index]
@@ -547,7 +548,7 @@ def live_eval(dataset: Path, map_path: Optional[Path] = None, *, config: str = '
     :param out: write the summary with the per-image records here as JSON.
     :param startup_timeout: seconds to wait for the node to load its map and subscribe.
     :param drain_timeout: seconds to wait for the last image's status after it was sent.
-    :return: :func:`liteloc_ros.ros.bag.summarize` of the images plus ``poses``,
+    :return: :func:`.node_eval.summarize` of the images plus ``poses``,
         ``answered``, ``processed``, ``frames_dropped_by_node``, ``tracked_fraction``,
         ``first_pose_s``, ``stage_times`` (``{stage: {median, max}}``, seconds),
         ``play_s``, ``poses_per_s``, ``node_cpu_cores``, ``client_cpu_cores`` (this process,
@@ -558,7 +559,7 @@ def live_eval(dataset: Path, map_path: Optional[Path] = None, *, config: str = '
     nav2 = config == 'nav2'
     params = list(CONFIGS[config]) + list(node_params)
     mount = camera_mount()
-    T_base_cam = mount[0] @ mount[1] if nav2 else bag._scoring_frame(bag._param_values(params))
+    T_base_cam = mount[0] @ mount[1] if nav2 else scoring_frame(param_values(params))
     items = _load_items(Path(dataset), split, stride, limit, jpeg_quality)
     plan = schedule(len(items), len(items) if duration is None
                     else max(1, int(round(duration * rate))))
@@ -568,14 +569,14 @@ def live_eval(dataset: Path, map_path: Optional[Path] = None, *, config: str = '
         if nav2:
             client.publish_mount(*mount)
         if not attach:
-            cmd = bag._node_command(Path(map_path), params)
+            cmd = node_command(Path(map_path), params)
             logger.info('starting the node: %s', ' '.join(cmd))
             proc = subprocess.Popen(cmd, env=ros_environment())
         session = _stream(client, items, plan, rate,
                           (odom_rate, drift, T_base_cam) if nav2 else None, proc,
                           startup_timeout, drain_timeout)
     finally:
-        rc = None if proc is None else bag.stop_node(proc)
+        rc = None if proc is None else stop_node(proc)
         client.close()
     session.node_rc = rc
     summary = _summarize(session, items, client, T_base_cam, attach)
@@ -584,10 +585,10 @@ def live_eval(dataset: Path, map_path: Optional[Path] = None, *, config: str = '
         'config': config, 'rate': rate, 'stride': stride, 'split': split, 'limit': limit,
         'duration': duration, 'odom_rate': odom_rate, 'drift': list(drift),
         'jpeg_quality': jpeg_quality, 'node_params': params, 'attach': attach,
-        'frames_selected': len(items), 'image_topic': bag.COMPRESSED_TOPIC,
+        'frames_selected': len(items), 'image_topic': COMPRESSED_TOPIC,
         'scored_frame': 'base' if T_base_cam is not None else 'camera',
         'mount': {'xyz': list(MOUNT_XYZ), 'rpy_deg': list(MOUNT_RPY_DEG)} if nav2 else None}
-    summary['frames'] = [bag._json_frame(r) for r in session.sent]
+    summary['frames'] = [json_frame(r) for r in session.sent]
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(summary, indent=1))
@@ -599,7 +600,7 @@ def format_live_summary(summary: Dict[str, Any]) -> str:
     """Format a :func:`live_eval` summary: ``replay-eval``'s lines plus the Nav2 pose."""
     def num(value: Optional[float], fmt: str = '.2f') -> str:
         return 'n/a' if value is None else format(value, fmt)
-    lines = [bag.format_summary(summary),
+    lines = [format_summary(summary),
              f"answered {summary['answered']} of {summary['frames_sent']} images, tracked "
              f"{num(summary['tracked_fraction'])} of those processed, first pose after "
              f"{num(summary['first_pose_s'])} s"]
