@@ -34,7 +34,7 @@ summary adds ``liteloc-eval``'s covariance report (coverage of the 95 % ellipsoi
 """
 
 import argparse
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 import importlib
 import json
 import logging
@@ -48,6 +48,7 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence
 
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from liteloc_msgs.msg import LocalizationStatus
+import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -210,6 +211,188 @@ class _Player:
         rclpy.try_shutdown(context=self.context)
 
 
+@dataclass
+class _BagContents:
+    """
+    What ``replay-eval`` reads of a bag before it plays it.
+
+    :param connections: the connections to play (all but the ground truth's).
+    :param gt: ground truth, image stamp (ns) -> ``T_cw``.
+    :param start: time of the bag's first message (ns).
+    :param duration: the bag's duration (ns).
+    :param image_topic: the image topic played (raw or compressed).
+    :param names: frame names stored by :func:`from_dataset` (empty for other bags).
+    """
+
+    connections: List[Any]
+    gt: Dict[int, np.ndarray]
+    start: int
+    duration: int
+    image_topic: str
+    names: List[str]
+
+
+def _read_bag(bag: Path) -> _BagContents:
+    """
+    Read what ``replay-eval`` needs of a bag before playing it: connections, ground truth.
+
+    :param bag: the bag to play.
+    :return: its contents.
+    :raises ValueError: when it has neither image topic.
+    """
+    names = bag_frame_names(bag)
+    with Reader(bag) as reader:
+        connections = [c for c in reader.connections if c.topic != GROUND_TRUTH_TOPIC]
+        gt_conns = [c for c in reader.connections if c.topic == GROUND_TRUTH_TOPIC]
+        gt = {stamp_to_ns(m.header.stamp): pose_from_msg(m) for m in
+              (deserialize_message(d, PoseStamped) for _, _, d in reader.messages(gt_conns))}
+        bag_start, bag_duration = reader.start_time, reader.duration
+    topics = [c.topic for c in connections]
+    image_topic = next((t for t in (IMAGE_TOPIC, COMPRESSED_TOPIC) if t in topics), None)
+    if image_topic is None:
+        raise ValueError(f'{bag} has no {IMAGE_TOPIC} or {COMPRESSED_TOPIC} topic')
+    return _BagContents(connections, gt, bag_start, bag_duration, image_topic, names)
+
+
+@dataclass
+class _Playback:
+    """
+    What one replay sent, before scoring.
+
+    :param sent: one record per image sent.
+    :param orig_stamp: the stamp an image was sent with -> its stamp in the bag.
+    :param timed_out: the timeout stopped the playback.
+    :param play_s: seconds from the first message to the last image's status (or the drain
+        timeout).
+    :param node_cpu: the started node's CPU use over ``play_s`` (cores), ``None`` when unknown.
+    """
+
+    sent: List[FrameRecord] = field(default_factory=list)
+    orig_stamp: Dict[int, int] = field(default_factory=dict)
+    timed_out: bool = False
+    play_s: float = 0.0
+    node_cpu: Optional[float] = None
+
+
+def _play_loop(player: _Player, bag: Path, contents: _BagContents, k: int, start: float,
+               rate: float, deadline: float, playback: _Playback) -> None:
+    """
+    Play the bag once at its timing (times ``1 / rate``), restamping with the send time.
+
+    :param player: publishes the messages.
+    :param bag: the bag.
+    :param contents: :func:`_read_bag` of it.
+    :param k: the loop, from 0.
+    :param start: monotonic time of this loop's first message.
+    :param rate: playback speed.
+    :param deadline: monotonic time to stop at (``playback.timed_out`` then).
+    :param playback: receives the images' records and original stamps.
+    """
+    new_stamps: Dict[int, int] = {}
+    n_image = 0
+    names = contents.names
+    with Reader(bag) as reader:
+        for conn, t_bag, data in reader.messages(contents.connections):
+            target = start + (t_bag - contents.start) * 1e-9 / rate
+            if target > deadline:
+                playback.timed_out = True
+                return
+            delay = target - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            if conn.msgtype in HEADER_FIRST:
+                orig = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
+                orig_ns = orig[0] * 1_000_000_000 + orig[1]
+                stamp = new_stamps.setdefault(orig_ns, time.time_ns())
+                data = _restamp(bytes(data), stamp)
+                if conn.topic == contents.image_topic:
+                    name = names[n_image] if n_image < len(names) else f'frame-{n_image}'
+                    playback.sent.append(FrameRecord(name, k, stamp))
+                    playback.orig_stamp[stamp] = orig_ns
+                    n_image += 1
+            player.publishers[conn.topic].publish(bytes(data))
+
+
+def _play(player: _Player, proc: Optional[subprocess.Popen], bag: Path,
+          contents: _BagContents, rate: float, loop: int, timeout: Optional[float],
+          startup_timeout: float, drain_timeout: float) -> _Playback:
+    """
+    Wait for the node, play the bag ``loop`` times, wait for the last image's status.
+
+    :param player: publishes the messages and records the answers.
+    :param proc: the started node (``None``: attached to a running one).
+    :param bag: the bag.
+    :param contents: :func:`_read_bag` of it.
+    :param rate: playback speed.
+    :param loop: how many times to play it.
+    :param timeout: stop playing after this many seconds (``None``: play everything).
+    :param startup_timeout: seconds to wait for the node to subscribe.
+    :param drain_timeout: seconds to wait for the last image's status.
+    :return: what was sent, with the play time and the node's CPU use.
+    """
+    t0 = time.monotonic()
+    topics = [c.topic for c in contents.connections]
+    wait_topics = [t for t in (contents.image_topic, CAMERA_INFO_TOPIC) if t in topics]
+    wait_until(lambda: player.matched(wait_topics), startup_timeout,
+               'the localizer node to subscribe', proc)
+    # discovery is per direction: give the node's side (its readers of our images, our
+    # readers of its volatile status) time to match too, or the first messages are lost
+    time.sleep(SETTLE_S)
+    logger.info('node ready after %.1f s; playing %s (%d loop(s) at %gx)',
+                time.monotonic() - t0, bag, loop, rate)
+    deadline = math.inf if timeout is None else time.monotonic() + timeout
+    n_images = next(c.msgcount for c in contents.connections
+                    if c.topic == contents.image_topic)
+    period_ns = contents.duration / max(n_images - 1, 1)     # gap between two loops
+    playback = _Playback()
+    play_start = time.monotonic()
+    cpu_start = None if proc is None else process_cpu_s(proc.pid)
+    for k in range(loop):
+        loop_offset = k * (contents.duration + period_ns) / rate * 1e-9
+        _play_loop(player, bag, contents, k, play_start + loop_offset, rate, deadline, playback)
+        if playback.timed_out:
+            break
+    if playback.sent:
+        last = playback.sent[-1].stamp_ns
+        try:
+            wait_until(lambda: last in player.recorder.status, drain_timeout,
+                       'the status of the last frame', proc)
+        except TimeoutError as e:
+            logger.warning('%s', e)
+    playback.play_s = time.monotonic() - play_start
+    cpu_end = None if proc is None else process_cpu_s(proc.pid)
+    if cpu_start is not None and cpu_end is not None and playback.play_s > 0:
+        playback.node_cpu = (cpu_end - cpu_start) / playback.play_s
+    return playback
+
+
+def _replay_summary(playback: _Playback, recorder: Recorder, attach: bool,
+                    node_rc: Optional[int]) -> Dict[str, Any]:
+    """
+    Summarize a scored playback: :func:`.node_eval.summarize` plus the node's numbers.
+
+    :param playback: the scored playback.
+    :param recorder: the node's answers.
+    :param attach: the node was already running (its drop count did not start at 0).
+    :param node_rc: the started node's exit status (``None``: attached).
+    :return: the summary, without ``conf`` and ``frames``.
+    """
+    summary = summarize(playback.sent)
+    counts = [m.frames_dropped for m, _ in recorder.status.values()]
+    # the node's own count (its latest-only slot) vs images that never reached it; a node we
+    # attached to may have dropped frames before this replay
+    baseline = min(counts, default=0) if attach else 0
+    summary['frames_dropped_by_node'] = max(counts, default=0) - baseline
+    summary['node_exit_status'] = node_rc
+    # sustained output rate and the node's CPU use (cores busy) while the bag played
+    play_s = playback.play_s
+    summary['play_s'] = play_s
+    summary['poses_per_s'] = summary['successes'] / play_s if play_s > 0 else None
+    summary['node_cpu_cores'] = playback.node_cpu
+    summary['timed_out'] = playback.timed_out
+    return summary
+
+
 def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
                 out: Optional[Path] = None, plots: Optional[Path] = None, attach: bool = False,
                 loop: int = 1, timeout: Optional[float] = None,
@@ -244,103 +427,30 @@ def replay_eval(bag: Path, map_path: Optional[Path] = None, rate: float = 1.0,
     use_shm_profile()
     params = param_values(node_params)
     T_base_cam = scoring_frame(params)
-    names = bag_frame_names(bag)
-    with Reader(bag) as reader:
-        connections = [c for c in reader.connections if c.topic != GROUND_TRUTH_TOPIC]
-        gt_conns = [c for c in reader.connections if c.topic == GROUND_TRUTH_TOPIC]
-        gt = {stamp_to_ns(m.header.stamp): pose_from_msg(m) for m in
-              (deserialize_message(d, PoseStamped) for _, _, d in reader.messages(gt_conns))}
-        bag_start, bag_duration = reader.start_time, reader.duration
-    topics = [c.topic for c in connections]
-    image_topic = next((t for t in (IMAGE_TOPIC, COMPRESSED_TOPIC) if t in topics), None)
-    if image_topic is None:
-        raise ValueError(f'{bag} has no {IMAGE_TOPIC} or {COMPRESSED_TOPIC} topic')
+    contents = _read_bag(bag)
     node_params = list(node_params)
-    if image_topic == COMPRESSED_TOPIC and 'image_transport' not in params:
+    if contents.image_topic == COMPRESSED_TOPIC and 'image_transport' not in params:
         node_params.append('image_transport:=compressed')
-    player = _Player(connections, pose_topic, status_topic)
+    player = _Player(contents.connections, pose_topic, status_topic)
     proc = None
-    sent: List[FrameRecord] = []
-    orig_stamp: Dict[int, int] = {}
     node_rc = None
-    timed_out = False
-    play_s, node_cpu = 0.0, None
     try:
         if not attach:
             cmd = node_command(Path(map_path), node_params)
             logger.info('starting the node: %s', ' '.join(cmd))
             proc = subprocess.Popen(cmd, env=ros_environment())
-        t0 = time.monotonic()
-        wait_topics = [t for t in (image_topic, CAMERA_INFO_TOPIC) if t in topics]
-        wait_until(lambda: player.matched(wait_topics), startup_timeout,
-                   'the localizer node to subscribe', proc)
-        # discovery is per direction: give the node's side (its readers of our images, our
-        # readers of its volatile status) time to match too, or the first messages are lost
-        time.sleep(SETTLE_S)
-        logger.info('node ready after %.1f s; playing %s (%d loop(s) at %gx)',
-                    time.monotonic() - t0, bag, loop, rate)
-        deadline = math.inf if timeout is None else time.monotonic() + timeout
-        n_images = next(c.msgcount for c in connections if c.topic == image_topic)
-        period_ns = bag_duration / max(n_images - 1, 1)     # gap between two loops
-        play_start = time.monotonic()
-        cpu_start = None if proc is None else process_cpu_s(proc.pid)
-        for k in range(loop):
-            loop_offset = k * (bag_duration + period_ns) / rate * 1e-9
-            new_stamps: Dict[int, int] = {}
-            n_image = 0
-            with Reader(bag) as reader:
-                for conn, t_bag, data in reader.messages(connections):
-                    target = play_start + loop_offset + (t_bag - bag_start) * 1e-9 / rate
-                    if target > deadline:
-                        timed_out = True
-                        break
-                    delay = target - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    if conn.msgtype in HEADER_FIRST:
-                        orig = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
-                        orig_ns = orig[0] * 1_000_000_000 + orig[1]
-                        stamp = new_stamps.setdefault(orig_ns, time.time_ns())
-                        data = _restamp(bytes(data), stamp)
-                        if conn.topic == image_topic:
-                            name = names[n_image] if n_image < len(names) else f'frame-{n_image}'
-                            sent.append(FrameRecord(name, k, stamp))
-                            orig_stamp[stamp] = orig_ns
-                            n_image += 1
-                    player.publishers[conn.topic].publish(bytes(data))
-            if timed_out:
-                break
-        if sent:
-            last = sent[-1].stamp_ns
-            try:
-                wait_until(lambda: last in player.recorder.status, drain_timeout,
-                           'the status of the last frame', proc)
-            except TimeoutError as e:
-                logger.warning('%s', e)
-        play_s = time.monotonic() - play_start
-        cpu_end = None if proc is None else process_cpu_s(proc.pid)
-        if cpu_start is not None and cpu_end is not None and play_s > 0:
-            node_cpu = (cpu_end - cpu_start) / play_s
+        playback = _play(player, proc, bag, contents, rate, loop, timeout, startup_timeout,
+                         drain_timeout)
     finally:
         if proc is not None:
             node_rc = stop_node(proc)
         player.close()
-    score(sent, gt, orig_stamp, player.recorder, T_base_cam)
-    summary = summarize(sent)
-    counts = [m.frames_dropped for m, _ in player.recorder.status.values()]
-    # the node's own count (its latest-only slot) vs images that never reached it; a node we
-    # attached to may have dropped frames before this replay
-    baseline = min(counts, default=0) if attach else 0
-    summary['frames_dropped_by_node'] = max(counts, default=0) - baseline
-    summary['node_exit_status'] = node_rc
-    # sustained output rate and the node's CPU use (cores busy) while the bag played
-    summary['play_s'] = play_s
-    summary['poses_per_s'] = summary['successes'] / play_s if play_s > 0 else None
-    summary['node_cpu_cores'] = node_cpu
-    summary['timed_out'] = timed_out
+    sent = playback.sent
+    score(sent, contents.gt, playback.orig_stamp, player.recorder, T_base_cam)
+    summary = _replay_summary(playback, player.recorder, attach, node_rc)
     summary['conf'] = {'bag': str(bag), 'map': None if map_path is None else str(map_path),
                        'rate': rate, 'loop': loop, 'attach': attach,
-                       'node_params': list(node_params), 'image_topic': image_topic,
+                       'node_params': list(node_params), 'image_topic': contents.image_topic,
                        'scored_frame': 'base' if T_base_cam is not None else 'camera'}
     summary['frames'] = [json_frame(r) for r in sent]
     if out is not None:
