@@ -267,33 +267,90 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
     if cols.numel() == 0:
         return CoarseMatches(empty, empty, torch.zeros(0, device=q.device))
     r = r_all[cols].T.contiguous()                             # [D, Nr]
-    nq, nr = q.shape[0], r.shape[1]
     bf16 = use_bf16(precision, q.device)
-    blk_buf = q.new_empty(min(chunk, nq), nr)
+    blk_buf = q.new_empty(min(chunk, q.shape[0]), r.shape[1])
+    blk_b = blk_buf.bfloat16() if bf16 else None
     # bf16 path: the products give S / T - 1 / T, at most ~0 (an extra dimension), where bf16's
     # rounding is finest for the largest scores, the ones that dominate the sums
     shift = float(torch.tensor(1.0 / temperature).bfloat16()) if bf16 else 0.0   # exact
+    half_lr, half_lc = _coarse_log_sums(q, r, shift, chunk, blk_buf, blk_b)
+    best_col, best_val, mutual = _coarse_mutual(q, r, half_lr, half_lc, chunk, blk_buf, blk_b)
+    qi = torch.nonzero(mutual, as_tuple=False).reshape(-1)
+    cj = best_col[qi]
     if bf16:
-        blk_b = blk_buf.bfloat16()
+        qi, cj, conf = _fp32_confidences(q, r, qi, cj, half_lr, half_lc)
+    else:
+        conf = torch.exp(2.0 * best_val[qi])
+    keep = conf >= min_confidence
+    return CoarseMatches(qi[keep], cols[cj[keep]], conf[keep])
+
+
+def _block_product(a: Tensor, b: Tensor, out: Tensor, out_bf16: Optional[Tensor]) -> Tensor:
+    """
+    Compute ``a @ b`` into ``out``, through its bfloat16 buffer ``out_bf16`` on the bf16 path.
+
+    :param a: rows of the left factor [n, K] (bfloat16 with ``out_bf16``)
+    :param b: the right factor [K, m] (bfloat16 with ``out_bf16``)
+    :param out: float32 block [n, m]
+    :param out_bf16: bfloat16 buffer of at least n rows, or ``None`` (float32 product)
+    :return: ``out``
+    """
+    if out_bf16 is None:
+        torch.mm(a, b, out=out)
+    else:
+        torch.mm(a, b, out=out_bf16[:out.shape[0]])
+        out.copy_(out_bf16[:out.shape[0]])
+    return out
+
+
+def _coarse_log_sums(q: Tensor, r: Tensor, shift: float, chunk: int, blk_buf: Tensor,
+                     blk_b: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
+    """
+    First pass of :func:`coarse_match`: halves of the log row and column sums of ``exp(S / T)``.
+
+    :param q: query rows scaled by ``1 / T`` [Nq, D]
+    :param r: valid rendered columns [D, Nr]
+    :param shift: what the bf16 products leave out of ``S / T`` (0 for float32)
+    :param chunk: query rows per block
+    :param blk_buf: float32 block buffer [chunk, Nr]
+    :param blk_b: its bfloat16 twin (bf16 path) or ``None``
+    :return: ``log(Z_r) / 2`` [Nq] and ``log(Z_c) / 2`` [Nr]
+    """
+    nq, nr = q.shape[0], r.shape[1]
+    q_b, r_b = q, r
+    if blk_b is not None:
         q_b = torch.cat([q, q.new_full((nq, 1), -shift)], 1).bfloat16()
         r_b = torch.cat([r, r.new_ones(1, nr)], 0).bfloat16()
     z_row = q.new_empty(nq)
     z_col = q.new_zeros(nr)
     for a in range(0, nq, chunk):
-        blk = blk_buf[:min(chunk, nq - a)]
-        if bf16:
-            torch.mm(q_b[a:a + chunk], r_b, out=blk_b[:blk.shape[0]])
-            blk.copy_(blk_b[:blk.shape[0]])
-        else:
-            torch.mm(q[a:a + chunk], r, out=blk)               # S / T
-        blk.exp_()
+        blk = _block_product(q_b[a:a + chunk], r_b, blk_buf[:min(chunk, nq - a)], blk_b)
+        blk.exp_()                                             # exp(S / T)
         z_row[a:a + chunk] = blk.sum(1)
         z_col += blk.sum(0)
-    half_lr = 0.5 * (torch.log(z_row) + shift)                 # [Nq]
-    half_lc = 0.5 * (torch.log(z_col) + shift)                 # [Nr]
-    # The second product, with the two log terms folded in as extra dimensions, is
-    # B = S/T - lr/2 - lc/2 = log(P) / 2: its row argmax and column max are the MNN test.
-    if bf16:        # each log term as a bf16 pair hi + lo
+    return 0.5 * (torch.log(z_row) + shift), 0.5 * (torch.log(z_col) + shift)
+
+
+def _coarse_mutual(q: Tensor, r: Tensor, half_lr: Tensor, half_lc: Tensor, chunk: int,
+                   blk_buf: Tensor, blk_b: Optional[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+    """
+    Second pass of :func:`coarse_match`: each row's best column and the mutual test.
+
+    The product, with the two log terms folded in as extra dimensions, is
+    ``B = S/T - lr/2 - lc/2 = log(P) / 2``: its row argmax and column max are the MNN test.
+
+    :param q: query rows scaled by ``1 / T`` [Nq, D]
+    :param r: valid rendered columns [D, Nr]
+    :param half_lr: ``log(Z_r) / 2`` [Nq]
+    :param half_lc: ``log(Z_c) / 2`` [Nr]
+    :param chunk: query rows per block
+    :param blk_buf: float32 block buffer [chunk, Nr]
+    :param blk_b: its bfloat16 twin (bf16 path) or ``None``
+    :return: best column of each row [Nq], its value of ``B`` [Nq], whether it is its
+        column's maximum too [Nq]
+    """
+    nq, nr = q.shape[0], r.shape[1]
+    if blk_b is not None:        # each log term as a bf16 pair hi + lo
         lr_hi, lc_hi = half_lr.bfloat16().float(), half_lc.bfloat16().float()
         lr_terms = torch.stack([lr_hi, half_lr - lr_hi], 1)
         lc_terms = torch.stack([lc_hi, half_lc - lc_hi], 0)
@@ -301,37 +358,42 @@ def coarse_match(query: Tensor, rendered: Tensor, rendered_valid: Optional[Tenso
         lr_terms, lc_terms = half_lr[:, None], half_lc[None]
     qa = torch.cat([q, -lr_terms, q.new_ones(nq, lc_terms.shape[0])], 1)
     ra = torch.cat([r, r.new_ones(lr_terms.shape[1], nr), -lc_terms], 0).contiguous()
-    if bf16:
+    if blk_b is not None:
         qa, ra = qa.bfloat16(), ra.bfloat16()
     col_max = torch.full_like(half_lc, -float('inf'))
     best_col, best_val = [], []
     for a in range(0, nq, chunk):
-        blk = blk_buf[:min(chunk, nq - a)]
-        if bf16:
-            torch.mm(qa[a:a + chunk], ra, out=blk_b[:blk.shape[0]])
-            blk.copy_(blk_b[:blk.shape[0]])
-        else:
-            torch.mm(qa[a:a + chunk], ra, out=blk)
+        blk = _block_product(qa[a:a + chunk], ra, blk_buf[:min(chunk, nq - a)], blk_b)
         val, idx = torch.max(blk, dim=1)                       # best column of each row
         best_col.append(idx)
         best_val.append(val)
         torch.maximum(col_max, torch.amax(blk, dim=0), out=col_max)
     best_col = torch.cat(best_col)
     best_val = torch.cat(best_val)
-    mutual = best_val >= col_max[best_col]
-    qi = torch.nonzero(mutual, as_tuple=False).reshape(-1)
-    cj = best_col[qi]
-    if bf16:        # log P = 2 S / T - log Z_r - log Z_c, in float32
-        s = torch.einsum('md,dm->m', q[qi], r[:, cj])
-        conf = torch.exp(2.0 * (s - half_lr[qi] - half_lc[cj]))
-        # bf16 rounding ties rows at a column's maximum: the float32 confidence decides
-        top = torch.full_like(half_lc, -1.0).scatter_reduce(0, cj, conf, 'amax')
-        one = conf >= top[cj]
-        qi, cj, conf = qi[one], cj[one], conf[one]
-    else:
-        conf = torch.exp(2.0 * best_val[qi])
-    keep = conf >= min_confidence
-    return CoarseMatches(qi[keep], cols[cj[keep]], conf[keep])
+    return best_col, best_val, best_val >= col_max[best_col]
+
+
+def _fp32_confidences(q: Tensor, r: Tensor, qi: Tensor, cj: Tensor, half_lr: Tensor,
+                      half_lc: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """
+    Confidences of the bf16 path's mutual pairs, recomputed in float32 (:func:`coarse_match`).
+
+    ``log P = 2 S / T - log Z_r - log Z_c``; where bf16 rounding ties rows at a column's
+    maximum, the float32 confidence decides (the larger one stays).
+
+    :param q: query rows scaled by ``1 / T`` [Nq, D]
+    :param r: valid rendered columns [D, Nr]
+    :param qi: query rows of the pairs [M]
+    :param cj: their columns [M]
+    :param half_lr: ``log(Z_r) / 2`` [Nq]
+    :param half_lc: ``log(Z_c) / 2`` [Nr]
+    :return: the rows, columns and confidences of the pairs kept
+    """
+    s = torch.einsum('md,dm->m', q[qi], r[:, cj])
+    conf = torch.exp(2.0 * (s - half_lr[qi] - half_lc[cj]))
+    top = torch.full_like(half_lc, -1.0).scatter_reduce(0, cj, conf, 'amax')
+    one = conf >= top[cj]
+    return qi[one], cj[one], conf[one]
 
 
 def _shift_grid(x: Tensor, dy: int, dx: int, fill: float) -> Tensor:
