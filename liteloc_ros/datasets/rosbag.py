@@ -47,7 +47,7 @@ any dataset. Bad input raises :class:`BagError` with one line naming the topic, 
 """
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
 import logging
 from pathlib import Path
@@ -394,8 +394,34 @@ def read_bag(conf: BagConf, out_dir: Path) -> Tuple[Dataset, Dict[str, Any]]:
         reader.close()
 
 
-def _read(reader: AnyReader, conf: BagConf, bag: Path,
-          out_dir: Path) -> Tuple[Dataset, Dict[str, Any]]:
+@dataclass
+class _Topics:
+    """
+    The topics :func:`read_bag` reads, each with its connections (``*_conns``).
+
+    :param image: the image topic (``<topic>/compressed`` where the raw one is absent).
+    :param info: its ``CameraInfo`` topic.
+    :param depth_info: the depth images' ``CameraInfo`` topic (``None`` without depth).
+    """
+
+    image: str
+    image_conns: list
+    info: str
+    info_conns: list
+    tf_conns: list
+    pose_conns: list
+    depth_conns: list
+    depth_info: Optional[str]
+    depth_info_conns: list
+
+    def connections(self) -> list:
+        """Return every connection of the first pass."""
+        return (self.image_conns + self.info_conns + self.tf_conns + self.pose_conns
+                + self.depth_conns + self.depth_info_conns)
+
+
+def _topics(reader: AnyReader, conf: BagConf) -> _Topics:
+    """Find the topics of ``conf`` in the bag; BagError for a missing or mistyped one."""
     image_topic, image_conns = _image_connections(reader, conf.image_topic)
     info_topic = conf.camera_info_topic or sibling_topic(image_topic, 'camera_info')
     info_conns = _connections(reader, info_topic, (CAMERA_INFO,), 'CameraInfo')
@@ -409,117 +435,189 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
         depth_info_topic = sibling_topic(conf.depth_topic, 'camera_info')
         depth_info_conns = _connections(reader, depth_info_topic, (CAMERA_INFO,),
                                         'depth CameraInfo')
-    tum = read_tum(Path(conf.poses_tum)) if conf.poses_tum is not None else None
+    return _Topics(image_topic, image_conns, info_topic, info_conns, tf_conns, pose_conns,
+                   depth_conns, depth_info_topic, depth_info_conns)
 
-    tf = TfBuffer()
-    tf_samples: Dict[str, List[int]] = {}
-    tf_parent: Dict[str, str] = {}
-    bad_tf = 0
-    stream: List[Tuple[int, np.ndarray]] = []
-    odom_child = stream_frame = first_size = None
-    images: List[_Image] = []
-    depth_stamps: List[Tuple[int, str]] = []
-    camera = depth_camera = None
-    conns = image_conns + info_conns + tf_conns + pose_conns + depth_conns + depth_info_conns
+
+@dataclass
+class _Scan:
+    """
+    What the first pass over the bag collects (the images' stamps, not their pixels).
+
+    :param tf: the bag's transforms.
+    :param tf_samples: the stamps of each dynamic child frame.
+    :param tf_parent: the parent of each dynamic child frame.
+    :param bad_tf: how many transforms were skipped as bad.
+    :param stream: the pose topic's samples ``(stamp, T)``.
+    :param odom_child: the ``child_frame_id`` of the pose topic's first Odometry.
+    :param stream_frame: the ``frame_id`` of the pose topic's first message.
+    :param first_size: the first image's size ``(width, height)``.
+    :param images: one per image message.
+    :param depth_stamps: ``(stamp, frame_id)`` per depth image.
+    :param camera: the first ``CameraInfo`` of the colour camera.
+    :param depth_camera: the first ``CameraInfo`` of the depth camera.
+    """
+
+    tf: TfBuffer = field(default_factory=TfBuffer)
+    tf_samples: Dict[str, List[int]] = field(default_factory=dict)
+    tf_parent: Dict[str, str] = field(default_factory=dict)
+    bad_tf: int = 0
+    stream: List[Tuple[int, np.ndarray]] = field(default_factory=list)
+    odom_child: Optional[str] = None
+    stream_frame: Optional[str] = None
+    first_size: Optional[Tuple[int, int]] = None
+    images: List[_Image] = field(default_factory=list)
+    depth_stamps: List[Tuple[int, str]] = field(default_factory=list)
+    camera: Optional[Camera] = None
+    depth_camera: Optional[Camera] = None
+
+    def add_image(self, msg: Any, msgtype: str, topic: str, need_sharpness: bool) -> None:
+        """Keep an image's stamp and frame, decoding it for its size and sharpness if needed."""
+        score = 0.0
+        if need_sharpness or not self.images:
+            try:
+                rgb = _decode_rgb(msg, msgtype)
+            except ValueError as e:
+                raise BagError(f"image topic '{topic}': {e}") from None
+            self.first_size = self.first_size or (rgb.shape[1], rgb.shape[0])
+            score = sharpness(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+        self.images.append(_Image(_stamp_ns(msg.header), _frame(msg.header.frame_id), score))
+
+    def add_transforms(self, msg: Any, topic: str) -> None:
+        """Add a ``TFMessage``'s transforms (bad ones are counted and skipped)."""
+        static = TF_TOPICS[topic]
+        for ts in msg.transforms:
+            parent, child = _frame(ts.header.frame_id), _frame(ts.child_frame_id)
+            tr, q = ts.transform.translation, ts.transform.rotation
+            stamp = _stamp_ns(ts.header)
+            try:
+                T = rigid((tr.x, tr.y, tr.z), (q.x, q.y, q.z, q.w),
+                          f"{topic} '{parent}' -> '{child}'")
+            except BagError as e:
+                self.bad_tf += 1
+                if self.bad_tf == 1:
+                    logger.warning('skipping bad transforms, first: %s', e)
+                continue
+            try:
+                self.tf.add(parent, child, stamp, T, static=static)
+            except ValueError as e:
+                raise BagError(f'{topic}: {e}') from None
+            if not static:
+                self.tf_samples.setdefault(child, []).append(stamp)
+                self.tf_parent[child] = parent
+
+    def add_pose(self, msg: Any, msgtype: str, topic: str) -> None:
+        """Add a sample of the pose topic (any of :data:`POSE_TYPES`)."""
+        pose = msg.pose.pose if msgtype != POSE_TYPES[0] else msg.pose
+        if msgtype == POSE_TYPES[2] and self.odom_child is None:
+            self.odom_child = _frame(msg.child_frame_id)
+        if self.stream_frame is None:
+            self.stream_frame = _frame(msg.header.frame_id)
+        p, q = pose.position, pose.orientation
+        self.stream.append((_stamp_ns(msg.header),
+                            rigid((p.x, p.y, p.z), (q.x, q.y, q.z, q.w),
+                                  f"pose topic '{topic}' at {_stamp_ns(msg.header)} ns")))
+
+
+def _scan(reader: AnyReader, conf: BagConf, topics: _Topics) -> _Scan:
+    """First pass: read everything but the pixels of images past the first (unless blur)."""
+    scan = _Scan()
+    conns = topics.connections()
     total = sum(c.msgcount for c in conns)
     need_sharpness = conf.blur_threshold > 0
     for conn, _, raw in tqdm(reader.messages(connections=conns), total=total,
                              desc='read bag', unit='msg'):
         topic = conn.topic
-        if topic == image_topic:
-            msg = reader.deserialize(raw, conn.msgtype)
-            score = 0.0
-            if need_sharpness or not images:
-                try:
-                    rgb = _decode_rgb(msg, conn.msgtype)
-                except ValueError as e:
-                    raise BagError(f"image topic '{image_topic}': {e}") from None
-                first_size = first_size or (rgb.shape[1], rgb.shape[0])
-                score = sharpness(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
-            images.append(_Image(_stamp_ns(msg.header), _frame(msg.header.frame_id), score))
-        elif topic == info_topic and camera is None:
-            camera = _camera(reader.deserialize(raw, conn.msgtype), info_topic)
+        if topic == topics.image:
+            scan.add_image(reader.deserialize(raw, conn.msgtype), conn.msgtype, topic,
+                           need_sharpness)
+        elif topic == topics.info and scan.camera is None:
+            scan.camera = _camera(reader.deserialize(raw, conn.msgtype), topics.info)
         elif topic in TF_TOPICS:
-            static = TF_TOPICS[topic]
-            for ts in reader.deserialize(raw, conn.msgtype).transforms:
-                parent, child = _frame(ts.header.frame_id), _frame(ts.child_frame_id)
-                tr, q = ts.transform.translation, ts.transform.rotation
-                stamp = _stamp_ns(ts.header)
-                try:
-                    T = rigid((tr.x, tr.y, tr.z), (q.x, q.y, q.z, q.w),
-                              f"{topic} '{parent}' -> '{child}'")
-                except BagError as e:
-                    bad_tf += 1
-                    if bad_tf == 1:
-                        logger.warning('skipping bad transforms, first: %s', e)
-                    continue
-                try:
-                    tf.add(parent, child, stamp, T, static=static)
-                except ValueError as e:
-                    raise BagError(f'{topic}: {e}') from None
-                if not static:
-                    tf_samples.setdefault(child, []).append(stamp)
-                    tf_parent[child] = parent
+            scan.add_transforms(reader.deserialize(raw, conn.msgtype), topic)
         elif conf.pose_topic is not None and topic == conf.pose_topic:
-            msg = reader.deserialize(raw, conn.msgtype)
-            pose = msg.pose.pose if conn.msgtype != POSE_TYPES[0] else msg.pose
-            if conn.msgtype == POSE_TYPES[2] and odom_child is None:
-                odom_child = _frame(msg.child_frame_id)
-            if stream_frame is None:
-                stream_frame = _frame(msg.header.frame_id)
-            p, q = pose.position, pose.orientation
-            stream.append((_stamp_ns(msg.header),
-                           rigid((p.x, p.y, p.z), (q.x, q.y, q.z, q.w),
-                                 f"pose topic '{topic}' at {_stamp_ns(msg.header)} ns")))
+            scan.add_pose(reader.deserialize(raw, conn.msgtype), conn.msgtype, topic)
         elif conf.depth_topic is not None and topic == conf.depth_topic:
             msg = reader.deserialize(raw, conn.msgtype)
-            depth_stamps.append((_stamp_ns(msg.header), _frame(msg.header.frame_id)))
-        elif topic == depth_info_topic and depth_camera is None:
-            depth_camera = _camera(reader.deserialize(raw, conn.msgtype), depth_info_topic)
+            scan.depth_stamps.append((_stamp_ns(msg.header), _frame(msg.header.frame_id)))
+        elif topic == topics.depth_info and scan.depth_camera is None:
+            scan.depth_camera = _camera(reader.deserialize(raw, conn.msgtype), topics.depth_info)
+    return scan
 
-    if not images:
+
+def _check_scan(scan: _Scan, topics: _Topics, conf: BagConf) -> str:
+    """
+    Check that the first pass found what mapping needs.
+
+    :return: the camera frame (``conf.camera_frame``, else the images' ``frame_id``).
+    :raises BagError: naming what is missing or inconsistent.
+    """
+    image_topic, info_topic = topics.image, topics.info
+    if not scan.images:
         raise BagError(f"image topic '{image_topic}' has no messages")
+    camera = scan.camera
     if camera is None:
         raise BagError(f"no CameraInfo message on '{info_topic}'")
-    if first_size != camera.size:
-        raise BagError(f"image topic '{image_topic}': images are {first_size[0]}x"
-                       f"{first_size[1]}, CameraInfo on '{info_topic}' says "
+    if scan.first_size != camera.size:
+        raise BagError(f"image topic '{image_topic}': images are {scan.first_size[0]}x"
+                       f"{scan.first_size[1]}, CameraInfo on '{info_topic}' says "
                        f'{camera.width}x{camera.height}')
-    if conf.depth_topic is not None and depth_camera is None:
-        raise BagError(f"no CameraInfo message on '{depth_info_topic}' (for depth topic "
+    if conf.depth_topic is not None and scan.depth_camera is None:
+        raise BagError(f"no CameraInfo message on '{topics.depth_info}' (for depth topic "
                        f"'{conf.depth_topic}')")
-    if conf.pose_topic is not None and not stream:
+    if conf.pose_topic is not None and not scan.stream:
         raise BagError(f"pose topic '{conf.pose_topic}' has no messages")
-    cam_frame = _frame(conf.camera_frame) if conf.camera_frame else images[0].frame_id
+    cam_frame = _frame(conf.camera_frame) if conf.camera_frame else scan.images[0].frame_id
     if not cam_frame:
         raise BagError(f"images on '{image_topic}' have an empty frame_id; give --camera-frame")
+    return cam_frame
+
+
+def _pose_source(scan: _Scan, topics: _Topics, conf: BagConf,
+                 tum: Optional[List[Tuple[int, np.ndarray]]],
+                 cam_frame: str) -> Tuple[_Poses, Dict[str, Any]]:
+    """
+    Choose where the images' poses come from: a TUM file, the pose topic, or TF alone.
+
+    :return: the poses, and the source as the metadata reports it (kind, frames, TF chain).
+    """
     if tum is not None:
         stream, source = tum, {'kind': 'tum', 'file': str(Path(conf.poses_tum).resolve())}
     elif conf.pose_topic is not None:
-        source = {'kind': 'topic', 'topic': conf.pose_topic, 'frame_id': stream_frame}
+        stream = scan.stream
+        source = {'kind': 'topic', 'topic': conf.pose_topic, 'frame_id': scan.stream_frame}
     else:
-        source = {'kind': 'tf', 'topics': sorted({c.topic for c in tf_conns})}
+        source = {'kind': 'tf', 'topics': sorted({c.topic for c in topics.tf_conns})}
         stream = None
     pose_frame = None
     if stream is not None:
-        pose_frame = _frame(conf.pose_frame or odom_child or cam_frame)
+        pose_frame = _frame(conf.pose_frame or scan.odom_child or cam_frame)
         source['pose_frame'] = pose_frame
     tolerance_ns = int(round(conf.pose_tolerance * 1e9))
-    tf_stamps = {c: np.array(sorted(s), dtype=np.int64) for c, s in tf_samples.items()}
-    poses = _Poses(tf, tf_stamps, tf_parent, _frame(conf.map_frame), tolerance_ns, stream,
-                   pose_frame, stream_frame if tum is None else None,
+    tf_stamps = {c: np.array(sorted(s), dtype=np.int64) for c, s in scan.tf_samples.items()}
+    poses = _Poses(scan.tf, tf_stamps, scan.tf_parent, _frame(conf.map_frame), tolerance_ns,
+                   stream, pose_frame, scan.stream_frame if tum is None else None,
                    f"pose topic '{conf.pose_topic}'")
-    chain = poses.chain(cam_frame)
-    source['tf_chain'] = chain
+    source['tf_chain'] = poses.chain(cam_frame)
+    return poses, source
 
-    T_map_cam = [poses.at(cam_frame, chain, im.stamp) for im in images]
+
+def _select(images: List[_Image], T_map_cam: List[Optional[np.ndarray]], conf: BagConf,
+            image_topic: str, what: str, bag: Path) -> Tuple[List[int], Dict[str, int], float]:
+    """
+    Apply the rules (a pose, sharpness, keyframe distance / angle) and log what they dropped.
+
+    :param images: the first pass' images.
+    :param T_map_cam: their poses (``None``: no pose within the tolerance).
+    :param what: where the poses come from, for the error without any.
+    :return: the indices kept, the counts dropped per rule, the median sharpness (0 unused).
+    """
     posed = [i for i, T in enumerate(T_map_cam) if T is not None]
     if not posed:
-        what = ('TF ' + ' -> '.join(chain) if stream is None
-                else f"{source['kind']} poses of '{pose_frame}'")
         raise BagError(f"no image on '{image_topic}' has a pose within {conf.pose_tolerance:g} s "
                        f'({what}; images span {images[0].stamp * 1e-9:.3f} to '
                        f'{images[-1].stamp * 1e-9:.3f} s)')
+    need_sharpness = conf.blur_threshold > 0
     median = float(np.median([im.sharpness for im in images])) if need_sharpness else 0.0
     sharp = [i for i in posed if images[i].sharpness >= conf.blur_threshold * median]
     if not sharp:
@@ -534,17 +632,34 @@ def _read(reader: AnyReader, conf: BagConf, bag: Path,
                 '/ angle %g deg; kept %d', bag, len(images), image_topic, dropped['no_pose'],
                 conf.pose_tolerance, dropped['blurred'], conf.blur_threshold, median,
                 dropped['keyframe'], conf.keyframe_distance, conf.keyframe_angle, len(kept))
+    return kept, dropped, median
 
-    depth_for = _match_depth(depth_stamps, [images[i].stamp for i in kept], tolerance_ns)
-    frames = _write_frames(reader, image_conns + depth_conns, image_topic, conf, out_dir,
-                           images, kept, T_map_cam, camera, depth_camera, depth_for,
-                           depth_stamps, poses)
+
+def _read(reader: AnyReader, conf: BagConf, bag: Path,
+          out_dir: Path) -> Tuple[Dataset, Dict[str, Any]]:
+    """Read the bag in two passes (:func:`_scan`, :func:`_write_frames`); see :func:`read_bag`."""
+    topics = _topics(reader, conf)
+    tum = read_tum(Path(conf.poses_tum)) if conf.poses_tum is not None else None
+    scan = _scan(reader, conf, topics)
+    cam_frame = _check_scan(scan, topics, conf)
+    poses, source = _pose_source(scan, topics, conf, tum, cam_frame)
+    chain = source['tf_chain']
+    images = scan.images
+    T_map_cam = [poses.at(cam_frame, chain, im.stamp) for im in images]
+    what = ('TF ' + ' -> '.join(chain) if poses.stream is None
+            else f"{source['kind']} poses of '{poses.pose_frame}'")
+    kept, dropped, median = _select(images, T_map_cam, conf, topics.image, what, bag)
+    depth_for = _match_depth(scan.depth_stamps, [images[i].stamp for i in kept],
+                             poses.tolerance_ns)
+    frames = _write_frames(reader, topics.image_conns + topics.depth_conns, topics.image, conf,
+                           out_dir, images, kept, T_map_cam, scan.camera, scan.depth_camera,
+                           depth_for, scan.depth_stamps, poses)
     meta = {
         'bag': str(bag.resolve()),
-        'image_topic': image_topic,
-        'camera_info_topic': info_topic,
+        'image_topic': topics.image,
+        'camera_info_topic': topics.info,
         'depth_topic': conf.depth_topic,
-        'depth_camera_info_topic': depth_info_topic,
+        'depth_camera_info_topic': topics.depth_info,
         'map_frame': _frame(conf.map_frame),
         'camera_frame': cam_frame,
         'pose_source': source,
@@ -588,6 +703,24 @@ def _is_identity(T: np.ndarray) -> bool:
     return bool(np.allclose(T, np.eye(4), atol=1e-9))
 
 
+def _write_image(msg: Any, msgtype: str, stem: Path) -> Path:
+    """
+    Write an image message: a compressed payload as recorded, a raw image as PNG.
+
+    :param msg: ``Image`` or ``CompressedImage``.
+    :param msgtype: its type.
+    :param stem: the path without its extension.
+    :return: the path written.
+    """
+    if msgtype == COMPRESSED:
+        path = stem.with_name(stem.name + ('.png' if 'png' in msg.format.lower() else '.jpg'))
+        path.write_bytes(bytes(msg.data))      # the recorded payload, not re-encoded
+    else:
+        path = stem.with_name(stem.name + '.png')
+        cv2.imwrite(str(path), cv2.cvtColor(image_to_rgb(msg), cv2.COLOR_RGB2BGR))
+    return path
+
+
 def _write_frames(reader: AnyReader, conns: list, image_topic: str, conf: BagConf,
                   out_dir: Path, images: List[_Image], kept: List[int],
                   T_map_cam: List[Optional[np.ndarray]], camera: Camera,
@@ -618,16 +751,7 @@ def _write_frames(reader: AnyReader, conns: list, image_topic: str, conf: BagCon
             if _stamp_ns(msg.header) != images[index].stamp:
                 raise BagError(f"image topic '{image_topic}': the bag's message order changed "
                                'between two reads')
-            name = f'frame-{index:06d}'
-            if conn.msgtype == COMPRESSED:
-                ext = '.png' if 'png' in msg.format.lower() else '.jpg'
-                path = image_dir / (name + ext)
-                path.write_bytes(bytes(msg.data))      # the recorded payload, not re-encoded
-            else:
-                path = image_dir / (name + '.png')
-                rgb = image_to_rgb(msg)
-                cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            image_paths[k] = path
+            image_paths[k] = _write_image(msg, conn.msgtype, image_dir / f'frame-{index:06d}')
         else:
             index, n_depth = n_depth, n_depth + 1
             if index not in want_depth:
