@@ -31,7 +31,7 @@ translation growing with time), as a SLAM correction does.
 """
 
 from pathlib import Path
-from typing import Callable, Iterable, List, Optional, Sequence
+from typing import Callable, Iterable, List, Optional, Sequence, Set, Tuple
 
 import cv2
 import numpy as np
@@ -126,6 +126,77 @@ def image_stamps(n: int, rate: float, start_ns: int) -> List[int]:
     return [start_ns + int(round(i * 1e9 / rate)) for i in range(n)]
 
 
+def _write_tf_samples(bag: _Bag, stamp: int, quarter: int, s: float,
+                      T_map_odom: Tuple[np.ndarray, np.ndarray],
+                      T_odom_base: Tuple[np.ndarray, np.ndarray], dropped: Set[str],
+                      odometry: bool) -> None:
+    """
+    Write the two ``/tf`` samples (and ``/odom`` messages) a quarter period around an image.
+
+    :param bag: the bag being written.
+    :param stamp: the image's stamp.
+    :param quarter: a quarter of the image period (ns).
+    :param s: the interpolation parameter a quarter period after the image, towards the
+        neighbour (negative when the neighbour is the previous image).
+    :param T_map_odom: ``map -> odom`` at the image and at its neighbour.
+    :param T_odom_base: ``odom -> base_link`` at the image and at its neighbour.
+    :param dropped: child frames whose edge is left out.
+    :param odometry: also write ``nav_msgs/Odometry`` on ``/odom``.
+    """
+    for sign in (-1, 1):
+        t = stamp + sign * quarter
+        M = interpolate_pose(T_map_odom[0], T_map_odom[1], sign * s)
+        B = interpolate_pose(T_odom_base[0], T_odom_base[1], sign * s)
+        edges = [bag.transform('map', 'odom', t, M), bag.transform('odom', 'base_link', t, B)]
+        bag.tf('/tf', t, [e for e in edges if e.child_frame_id not in dropped])
+        if odometry:
+            bag.write('/odom', 'nav_msgs/msg/Odometry', t, bag.odometry(t, B))
+
+
+def _write_images(bag: _Bag, frame: Frame, stamp: int, blurred: bool, codec: str,
+                  jpeg_quality: int, depth_frame: Optional[str]) -> None:
+    """
+    Write one frame's compressed image and CameraInfo, and its depth image with its own.
+
+    :param bag: the bag being written.
+    :param frame: the frame.
+    :param stamp: its stamp.
+    :param blurred: blur the image first (sigma 3 px).
+    :param codec: ``'jpeg'`` or ``'png'``.
+    :param jpeg_quality: JPEG quality.
+    :param depth_frame: ``frame_id`` of the depth image, ``None`` for no depth.
+    """
+    rgb = read_image(frame.image_path)
+    if blurred:
+        rgb = cv2.GaussianBlur(rgb, (0, 0), 3.0)
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if codec == 'jpeg' else []
+    ok, buf = cv2.imencode('.jpg' if codec == 'jpeg' else '.png',
+                           cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
+    if not ok:
+        raise ValueError(f'{frame.image_path}: cannot encode as {codec}')
+    t = bag.ts.types
+    bag.write(IMAGE_TOPIC + '/compressed', 'sensor_msgs/msg/CompressedImage', stamp,
+              t['sensor_msgs/msg/CompressedImage'](
+                  header=bag.header(stamp, 'camera_optical_frame'),
+                  format=f'rgb8; {codec} compressed bgr8', data=buf.reshape(-1)))
+    bag.write('/camera/camera_info', 'sensor_msgs/msg/CameraInfo', stamp,
+              bag.camera_info(frame, stamp, 'camera_optical_frame'))
+    if depth_frame is None:
+        return
+    d = read_depth(frame)
+    if d is None:
+        raise ValueError(f'frame {frame.name} has no depth image')
+    mm = np.clip(np.round(d * 1000.0), 0, 65535).astype('<u2')
+    bag.write(DEPTH_TOPIC, 'sensor_msgs/msg/Image', stamp,
+              t['sensor_msgs/msg/Image'](
+                  header=bag.header(stamp, depth_frame),
+                  height=mm.shape[0], width=mm.shape[1], encoding='16UC1',
+                  is_bigendian=0, step=mm.shape[1] * 2,
+                  data=mm.view(np.uint8).reshape(-1)))
+    bag.write('/camera/depth/camera_info', 'sensor_msgs/msg/CameraInfo', stamp,
+              bag.camera_info(frame, stamp, depth_frame))
+
+
 def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
                     start_ns: int = 1_700_000_000_000_000_000, storage: str = 'mcap',
                     depth: bool = False, codec: str = 'jpeg', jpeg_quality: int = 95,
@@ -181,44 +252,10 @@ def write_robot_bag(frames: Sequence[Frame], out: Path, rate: float = 10.0,
                if depth_frame != 'camera_optical_frame' else []))
         for i, frame in (progress(items) if progress else items):
             j = i + 1 if i + 1 < len(frames) else i - 1     # the neighbour fixing the geodesic
-            s = 0.25 if j > i else -0.25
             if i not in gaps:
-                for sign in (-1, 1):
-                    stamp = stamps[i] + sign * quarter
-                    M = interpolate_pose(T_map_odom[i], T_map_odom[j], sign * s)
-                    B = interpolate_pose(T_odom_base[i], T_odom_base[j], sign * s)
-                    edges = [bag.transform('map', 'odom', stamp, M),
-                             bag.transform('odom', 'base_link', stamp, B)]
-                    bag.tf('/tf', stamp, [e for e in edges if e.child_frame_id not in dropped])
-                    if odometry:
-                        bag.write('/odom', 'nav_msgs/msg/Odometry', stamp, bag.odometry(stamp, B))
-            stamp = stamps[i]
-            rgb = read_image(frame.image_path)
-            if i in blurred:
-                rgb = cv2.GaussianBlur(rgb, (0, 0), 3.0)
-            params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if codec == 'jpeg' else []
-            ok, buf = cv2.imencode('.jpg' if codec == 'jpeg' else '.png',
-                                   cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
-            if not ok:
-                raise ValueError(f'{frame.image_path}: cannot encode as {codec}')
-            t = bag.ts.types
-            bag.write(IMAGE_TOPIC + '/compressed', 'sensor_msgs/msg/CompressedImage', stamp,
-                      t['sensor_msgs/msg/CompressedImage'](
-                          header=bag.header(stamp, 'camera_optical_frame'),
-                          format=f'rgb8; {codec} compressed bgr8', data=buf.reshape(-1)))
-            bag.write('/camera/camera_info', 'sensor_msgs/msg/CameraInfo', stamp,
-                      bag.camera_info(frame, stamp, 'camera_optical_frame'))
-            if depth:
-                d = read_depth(frame)
-                if d is None:
-                    raise ValueError(f'frame {frame.name} has no depth image')
-                mm = np.clip(np.round(d * 1000.0), 0, 65535).astype('<u2')
-                bag.write(DEPTH_TOPIC, 'sensor_msgs/msg/Image', stamp,
-                          t['sensor_msgs/msg/Image'](
-                              header=bag.header(stamp, depth_frame),
-                              height=mm.shape[0], width=mm.shape[1], encoding='16UC1',
-                              is_bigendian=0, step=mm.shape[1] * 2,
-                              data=mm.view(np.uint8).reshape(-1)))
-                bag.write('/camera/depth/camera_info', 'sensor_msgs/msg/CameraInfo', stamp,
-                          bag.camera_info(frame, stamp, depth_frame))
+                _write_tf_samples(bag, stamps[i], quarter, 0.25 if j > i else -0.25,
+                                  (T_map_odom[i], T_map_odom[j]),
+                                  (T_odom_base[i], T_odom_base[j]), dropped, odometry)
+            _write_images(bag, frame, stamps[i], i in blurred, codec, jpeg_quality,
+                          depth_frame if depth else None)
     return Path(out)
