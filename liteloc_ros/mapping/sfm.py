@@ -417,6 +417,54 @@ def _link_images(image_dir: Path, out: Path) -> None:
     os.symlink(image_dir.resolve(), link, target_is_directory=True)
 
 
+def _models(conf: SfMConf, image_dir: Path, names: List[str], out: Path, mode: str,
+            overwrite: bool) -> Tuple[List['pycolmap.Reconstruction'], float]:
+    """
+    Reconstruct the images, or read the models of a previous run on the same inputs.
+
+    :param conf: settings.
+    :param image_dir: the images.
+    :param names: their names.
+    :param out: the output folder (``raw/`` and ``database.db`` in it).
+    :param mode: the matching mode.
+    :param overwrite: reconstruct even when ``raw/`` matches the inputs.
+    :return: the models, by their mapper index, and the seconds the reconstruction took.
+    """
+    raw, db = out / 'raw', out / 'database.db'
+    key = {'conf': asdict(conf), 'images': str(image_dir.resolve()), 'names': names,
+           'mode': mode}
+    key_file = raw / 'inputs.json'
+    t = time.perf_counter()
+    done = json.loads(key_file.read_text()) if key_file.is_file() and not overwrite else {}
+    if done.get('key') == key:
+        logger.info('sfm: reusing %s', raw)
+        models = [pycolmap.Reconstruction(str(d)) for d in sorted(raw.iterdir()) if d.is_dir()]
+        return models, done['sfm_s']
+    logger.info('sfm: %d images in %s, %s matching, %s camera', len(names), image_dir, mode,
+                'one shared' if conf.single_camera else 'per-image')
+    with _colmap_log():
+        found = _reconstruct(conf, image_dir, names, raw, db, mode)
+    models = [found[k] for k in sorted(found)]
+    sfm_s = time.perf_counter() - t
+    key_file.write_text(json.dumps({'key': key, 'sfm_s': sfm_s}))
+    return models, sfm_s
+
+
+def _write_model(rec: 'pycolmap.Reconstruction', image_dir: Path, out: Path,
+                 export_dir: Optional[PathLike]) -> None:
+    """Write the final model as ``sparse/0`` (binary) beside an ``images`` link, and export it."""
+    model = out / 'sparse' / '0'
+    if model.parent.exists():
+        shutil.rmtree(model.parent)
+    model.mkdir(parents=True)
+    rec.write_binary(str(model))
+    _link_images(image_dir, out)
+    if export_dir is not None:
+        Path(export_dir).mkdir(parents=True, exist_ok=True)
+        rec.write_text(str(export_dir))
+        logger.info('sfm: wrote the COLMAP text model to %s', export_dir)
+
+
 def main(conf: SfMConf, image_dir: PathLike, out_dir: PathLike, ordered: bool = False,
          positions: Optional[PathLike] = None, positions_error: float = 0.5,
          up: Optional[str] = None, export_dir: Optional[PathLike] = None,
@@ -447,25 +495,9 @@ def main(conf: SfMConf, image_dir: PathLike, out_dir: PathLike, ordered: bool = 
     targets = read_positions(positions) if positions is not None else None
     logger.info('sfm conf: %s', asdict(conf))
     out.mkdir(parents=True, exist_ok=True)
-    raw, db = out / 'raw', out / 'database.db'
+    db = out / 'database.db'
     mode = _matching_mode(conf, len(names), ordered)
-    key = {'conf': asdict(conf), 'images': str(image_dir.resolve()), 'names': names,
-           'mode': mode}
-    key_file = raw / 'inputs.json'
-    t = time.perf_counter()
-    done = json.loads(key_file.read_text()) if key_file.is_file() and not overwrite else {}
-    if done.get('key') == key:
-        logger.info('sfm: reusing %s', raw)
-        models = [pycolmap.Reconstruction(str(d)) for d in sorted(raw.iterdir()) if d.is_dir()]
-        sfm_s = done['sfm_s']
-    else:
-        logger.info('sfm: %d images in %s, %s matching, %s camera', len(names), image_dir, mode,
-                    'one shared' if conf.single_camera else 'per-image')
-        with _colmap_log():
-            found = _reconstruct(conf, image_dir, names, raw, db, mode)
-        models = [found[k] for k in sorted(found)]
-        sfm_s = time.perf_counter() - t
-        key_file.write_text(json.dumps({'key': key, 'sfm_s': sfm_s}))
+    models, sfm_s = _models(conf, image_dir, names, out, mode, overwrite)
     counts = [m.num_reg_images() for m in models]
     best = int(np.argmax(counts)) if counts else -1
     n_reg = counts[best] if counts else 0
@@ -488,16 +520,7 @@ def main(conf: SfMConf, image_dir: PathLike, out_dir: PathLike, ordered: bool = 
     else:
         sim = Sim3.identity()
     rec.transform(_to_pycolmap(sim))
-    model = out / 'sparse' / '0'
-    if model.parent.exists():
-        shutil.rmtree(model.parent)
-    model.mkdir(parents=True)
-    rec.write_binary(str(model))
-    _link_images(image_dir, out)
-    if export_dir is not None:
-        Path(export_dir).mkdir(parents=True, exist_ok=True)
-        rec.write_text(str(export_dir))
-        logger.info('sfm: wrote the COLMAP text model to %s', export_dir)
+    _write_model(rec, image_dir, out, export_dir)
     cam = next(iter(rec.cameras.values()))
     summary = {
         'images': str(image_dir.resolve()), 'num_images': len(names), 'num_registered': n_reg,
