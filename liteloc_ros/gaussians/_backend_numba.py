@@ -148,6 +148,106 @@ def _forward_kernel(means2d, conics, opac, colors, isect_ids, offsets, width, he
             last[i, j] = end[p]
 
 
+@numba.njit(inline='always', cache=True)
+def _splat_gaussian(u, v, ca, cb, cc, o, col, z, i0, j0, th, tw, acc, trans, zs, ws, md,
+                    alive, row_alive):  # pragma: no cover - compiled
+    """
+    Blend one Gaussian into a tile's blocks, over the pixels of its alpha >= 1/255 ellipse.
+
+    The inner step of :func:`_forward_splat_kernel`: rows ``i0 .. i0 + th - 1`` and columns
+    ``j0 .. j0 + tw - 1`` of the tile, only rows with unsaturated pixels, each row's exact span
+    plus a little slack (the per-pixel test is the pixel-major kernel's). Updates in place the
+    tile-local channel sums ``acc``, transmittances ``trans``, depth and weight sums ``zs`` and
+    ``ws``, median depths ``md`` and the saturation state ``alive`` / ``row_alive``.
+
+    :return: how many of the tile's pixels this Gaussian saturated.
+    """
+    ft = trans.dtype.type
+    a_min, a_max, t_min, t_med = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(T_MIN), ft(MEDIAN_T)
+    half, one, two = ft(0.5), ft(1.0), ft(2.0)
+    n_ch = acc.shape[1]
+    saturated = 0
+    pmax = ft(np.log(max(o / a_min, ft(1e-30))) + ft(1e-6))
+    det = ca * cc - cb * cb
+    if not (pmax > 0 and det > 0 and ca > 0):
+        return saturated
+    # rows of d^T conic d <= 2 pmax (half height sqrt(2 pmax cov_yy)), with slack
+    ey = np.sqrt(two * pmax * ca / det) * ft(1 + 1e-4) + ft(1e-3)
+    ia = max(int(np.ceil(v - ey - half)), i0)
+    ib = min(int(np.floor(v + ey - half)), i0 + th - 1)
+    inv_a, k1, k2 = one / ca, cb * cb - det, two * ca * pmax
+    for i in range(ia, ib + 1):
+        if row_alive[i - i0] == 0:
+            continue
+        dy = ft(i) + half - v
+        # span of this row: a dx^2 + 2 b dy dx + c dy^2 - 2 pmax <= 0
+        disc = dy * dy * k1 + k2
+        if disc < 0:
+            continue
+        root = np.sqrt(disc) * ft(1 + 1e-4) + ft(1e-3) * ca
+        ja = max(int(np.ceil(u - half + (-cb * dy - root) * inv_a)), j0)
+        jb = min(int(np.floor(u - half + (-cb * dy + root) * inv_a)), j0 + tw - 1)
+        for j in range(ja, jb + 1):
+            p = (i - i0) * tw + (j - j0)
+            if not alive[p]:
+                continue
+            dx = ft(j) + half - u
+            power = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+            if power < 0 or power > pmax:
+                continue
+            a = o * np.exp(-power)
+            if a < a_min:
+                continue
+            a = min(a, a_max)
+            test_t = trans[p] * (one - a)
+            if test_t < t_min:
+                alive[p] = False
+                saturated += 1
+                row_alive[i - i0] -= 1
+                continue
+            w = a * trans[p]
+            row = acc[p]
+            for c in range(n_ch):
+                row[c] += w * col[c]
+            zs[p] += w * z
+            ws[p] += w
+            if test_t < t_med <= trans[p]:
+                md[p] = z
+            trans[p] = test_t
+    return saturated
+
+
+@numba.njit(inline='always', cache=True)
+def _store_splat_tile(acc, zs, ws, md, i0, j0, th, tw, normalise, out, zsum, wsum,
+                      zmed):  # pragma: no cover - compiled
+    """
+    Write a tile's blocks into the images, as :func:`_forward_splat_kernel` describes.
+
+    With ``normalise``: the L2-normalised channel sums, the expected depth (zero where nothing
+    is hit) and the alpha; without: the channel, depth and weight sums.
+    """
+    ft = acc.dtype.type
+    one, zero = ft(1.0), ft(0.0)
+    n_ch = acc.shape[1]
+    for p in range(th * tw):
+        i, j = i0 + p // tw, j0 + p % tw
+        row = acc[p]
+        wsum[i, j] = ws[p]
+        zmed[i, j] = md[p]
+        if normalise:
+            sq = zero
+            for c in range(n_ch):
+                sq += row[c] * row[c]
+            inv = one / max(np.sqrt(sq), ft(1e-12))
+            for c in range(n_ch):
+                out[i, j, c] = row[c] * inv
+            zsum[i, j] = zs[p] / ws[p] if ws[p] > 0 else zero
+        else:
+            for c in range(n_ch):
+                out[i, j, c] = row[c]
+            zsum[i, j] = zs[p]
+
+
 @numba.njit(parallel=True, nogil=True, cache=True, fastmath={'contract'})
 def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids, offsets,
                           width, height, ts, order, normalise, out, zsum, wsum, zmed
@@ -158,23 +258,21 @@ def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids
     Each tile walks its depth-sorted run once and visits, row by row, only the pixels inside a
     Gaussian's alpha >= 1/255 ellipse (its exact span plus a little slack; the per-pixel test
     is the pixel-major kernel's) and only rows with unsaturated pixels, instead of testing
-    every Gaussian of the run at every pixel of the tile. A pixel sees the same Gaussians in
-    the same order; the arithmetic is done in the channels' dtype with fused multiply-adds, so
-    the results agree to that dtype's round-off. A tile stops once all its pixels are
-    saturated. Visible Gaussian ``m`` blends ``colors[rows[m]]`` and ``depths[m]`` (so the
-    field's normalised features are read in place, not gathered per render); ``out`` [H, W, C]
-    receives the channel sums, ``zsum`` and ``wsum`` [H, W] the depth and weight sums, or, with
-    ``normalise``, ``out`` the L2-normalised sums, ``zsum`` the expected depth (zero where
-    nothing is hit) and ``wsum`` the alpha; ``zmed`` [H, W] the depth of the Gaussian at which
-    the transmittance first falls below ``MEDIAN_T`` (zero where it never does). Tiles are
-    processed in the given ``order`` (interleaved, so that the threads' static shares of the
-    image cost about the same).
+    every Gaussian of the run at every pixel of the tile (:func:`_splat_gaussian`). A pixel
+    sees the same Gaussians in the same order; the arithmetic is done in the channels' dtype
+    with fused multiply-adds, so the results agree to that dtype's round-off. A tile stops once
+    all its pixels are saturated. Visible Gaussian ``m`` blends ``colors[rows[m]]`` and
+    ``depths[m]`` (so the field's normalised features are read in place, not gathered per
+    render); ``out`` [H, W, C] receives the channel sums, ``zsum`` and ``wsum`` [H, W] the
+    depth and weight sums, or, with ``normalise``, ``out`` the L2-normalised sums, ``zsum``
+    the expected depth (zero where nothing is hit) and ``wsum`` the alpha; ``zmed`` [H, W] the
+    depth of the Gaussian at which the transmittance first falls below ``MEDIAN_T`` (zero
+    where it never does). Tiles are processed in the given ``order`` (interleaved, so that the
+    threads' static shares of the image cost about the same).
     """
     tiles_x = (width + ts - 1) // ts
     n_ch = colors.shape[1]
     ft = colors.dtype.type
-    a_min, a_max, t_min, t_med = ft(ALPHA_MIN), ft(ALPHA_MAX), ft(T_MIN), ft(MEDIAN_T)
-    half, one, two, zero = ft(0.5), ft(1.0), ft(2.0), ft(0.0)
     for q in numba.prange(order.shape[0]):
         t = order[q]
         s, e = offsets[t], offsets[t + 1]
@@ -190,77 +288,12 @@ def _forward_splat_kernel(means2d, conics, opac, colors, rows, depths, isect_ids
         n_alive = th * tw
         for k in range(s, e):
             g = isect_ids[k]
-            u, v = means2d[g, 0], means2d[g, 1]
-            ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
-            o = opac[g]
-            pmax = ft(np.log(max(o / a_min, ft(1e-30))) + ft(1e-6))
-            det = ca * cc - cb * cb
-            if not (pmax > 0 and det > 0 and ca > 0):
-                continue
-            # rows of d^T conic d <= 2 pmax (half height sqrt(2 pmax cov_yy)), with slack
-            ey = np.sqrt(two * pmax * ca / det) * ft(1 + 1e-4) + ft(1e-3)
-            ia = max(int(np.ceil(v - ey - half)), i0)
-            ib = min(int(np.floor(v + ey - half)), i0 + th - 1)
-            inv_a, k1, k2 = one / ca, cb * cb - det, two * ca * pmax
-            col = colors[rows[g]]
-            z = depths[g]
-            for i in range(ia, ib + 1):
-                if row_alive[i - i0] == 0:
-                    continue
-                dy = ft(i) + half - v
-                # span of this row: a dx^2 + 2 b dy dx + c dy^2 - 2 pmax <= 0
-                disc = dy * dy * k1 + k2
-                if disc < 0:
-                    continue
-                root = np.sqrt(disc) * ft(1 + 1e-4) + ft(1e-3) * ca
-                ja = max(int(np.ceil(u - half + (-cb * dy - root) * inv_a)), j0)
-                jb = min(int(np.floor(u - half + (-cb * dy + root) * inv_a)), j0 + tw - 1)
-                for j in range(ja, jb + 1):
-                    p = (i - i0) * tw + (j - j0)
-                    if not alive[p]:
-                        continue
-                    dx = ft(j) + half - u
-                    power = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if power < 0 or power > pmax:
-                        continue
-                    a = o * np.exp(-power)
-                    if a < a_min:
-                        continue
-                    a = min(a, a_max)
-                    test_t = trans[p] * (one - a)
-                    if test_t < t_min:
-                        alive[p] = False
-                        n_alive -= 1
-                        row_alive[i - i0] -= 1
-                        continue
-                    w = a * trans[p]
-                    row = acc[p]
-                    for c in range(n_ch):
-                        row[c] += w * col[c]
-                    zs[p] += w * z
-                    ws[p] += w
-                    if test_t < t_med <= trans[p]:
-                        md[p] = z
-                    trans[p] = test_t
+            n_alive -= _splat_gaussian(means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
+                                       conics[g, 2], opac[g], colors[rows[g]], depths[g], i0,
+                                       j0, th, tw, acc, trans, zs, ws, md, alive, row_alive)
             if n_alive == 0:
                 break
-        for p in range(th * tw):
-            i, j = i0 + p // tw, j0 + p % tw
-            row = acc[p]
-            wsum[i, j] = ws[p]
-            zmed[i, j] = md[p]
-            if normalise:
-                sq = zero
-                for c in range(n_ch):
-                    sq += row[c] * row[c]
-                inv = one / max(np.sqrt(sq), ft(1e-12))
-                for c in range(n_ch):
-                    out[i, j, c] = row[c] * inv
-                zsum[i, j] = zs[p] / ws[p] if ws[p] > 0 else zero
-            else:
-                for c in range(n_ch):
-                    out[i, j, c] = row[c]
-                zsum[i, j] = zs[p]
+        _store_splat_tile(acc, zs, ws, md, i0, j0, th, tw, normalise, out, zsum, wsum, zmed)
 
 
 @numba.njit(parallel=True, nogil=True, cache=True, fastmath={'contract', 'reassoc'})
