@@ -199,11 +199,131 @@ def local_mnn(s, h, w, radius, min_conf, out_r, out_conf, out_keep):  # pragma: 
             out_keep[qi] = best_kc[out_r[qi]] == bk and out_conf[qi] >= min_conf
 
 
+@numba.njit(inline='always', cache=True)
+def _window_similarity(qf, rf, qi0, qj0, ri0, rj0, big_w, big_h, s, n, rext,
+                       sim):  # pragma: no cover - compiled
+    """
+    Dot products of one query window with one bordered rendered window (:func:`fine_windows`).
+
+    Writes into arrays of the caller: an inlined kernel returning arrays costs their reference
+    counts, which is a few per cent of the whole at a window side of 2.
+
+    :param rext: out: the rendered pixel of each bordered-window cell ``[n n]`` (clamped to the
+        map).
+    :param sim: out: each query window pixel's dot products with them ``[s s, n n]``.
+    """
+    ss = s * s
+    d = qf.shape[1]
+    qpix = np.empty(ss, dtype=np.int64)
+    for a in range(ss):
+        qpix[a] = (qi0 + a // s) * big_w + qj0 + a % s
+    for e in range(n * n):
+        y = min(max(ri0 + e // n, 0), big_h - 1)
+        x = min(max(rj0 + e % n, 0), big_w - 1)
+        rext[e] = y * big_w + x
+    for a in range(ss):
+        for e in range(n * n):
+            acc = np.float32(0.0)
+            for c in range(d):
+                acc += qf[qpix[a], c] * rf[rext[e], c]
+            sim[a, e] = acc
+
+
+@numba.njit(inline='always', cache=True)
+def _window_probabilities(sim, rext, rvalid, s, border, n, inv_t, core,
+                          p):  # pragma: no cover - compiled
+    """
+    Dual-softmax probabilities of a window pair from its similarities (:func:`fine_windows`).
+
+    :param core: out: the bordered-window cell of each core (unbordered) rendered pixel
+        ``[s s]``.
+    :param p: out, zeros on entry: row softmax times column softmax of ``sim / T`` over the
+        core ``[s s, s s]``, zero at invalid rendered pixels.
+    """
+    ss = s * s
+    for b in range(ss):
+        core[b] = (b // s + border) * n + b % s + border
+    # corr[a, b] = sim[a, core[b]] / T, -inf at invalid rendered pixels
+    corr = np.empty((ss, ss))
+    ok = np.empty(ss, dtype=np.bool_)
+    for b in range(ss):
+        ok[b] = rvalid[rext[core[b]]]
+        for a in range(ss):
+            corr[a, b] = sim[a, core[b]] * inv_t if ok[b] else _NINF
+    # softmax over rendered pixels (rows) and over query pixels (columns)
+    row_mx = np.full(ss, _NINF)
+    col_mx = np.full(ss, _NINF)
+    for a in range(ss):
+        for b in range(ss):
+            if corr[a, b] > row_mx[a]:
+                row_mx[a] = corr[a, b]
+            if corr[a, b] > col_mx[b]:
+                col_mx[b] = corr[a, b]
+    row_z = np.zeros(ss)
+    col_z = np.zeros(ss)
+    for a in range(ss):
+        for b in range(ss):
+            if ok[b]:
+                row_z[a] += np.exp(corr[a, b] - row_mx[a])
+                col_z[b] += np.exp(corr[a, b] - col_mx[b])
+    for a in range(ss):
+        for b in range(ss):
+            if ok[b]:
+                p[a, b] = (np.exp(corr[a, b] - row_mx[a]) / row_z[a]
+                           * np.exp(corr[a, b] - col_mx[b]) / col_z[b])
+
+
+@numba.njit(inline='always', cache=True)
+def _window_matches(p, sim, rext, core, n, m, min_conf, subpixel, out_keep, out_r, out_conf,
+                    out_off):  # pragma: no cover - compiled
+    """
+    Mutual nearest neighbours of a window pair's probabilities, into row ``m`` of the outputs.
+
+    The first maximum wins; with ``subpixel``, each kept pair's offset (within +-0.5 pixel)
+    is the parabola vertex through the similarities of its two neighbours on each axis,
+    where the similarity curves down and the neighbours are not clamped copies of it.
+    """
+    ss = p.shape[0]
+    best_r = np.zeros(ss, dtype=np.int64)
+    for b in range(ss):
+        bv = p[0, b]
+        for a in range(1, ss):
+            if p[a, b] > bv:
+                bv, best_r[b] = p[a, b], a
+    for a in range(ss):
+        bc, bv = 0, p[a, 0]
+        for b in range(1, ss):
+            if p[a, b] > bv:
+                bc, bv = b, p[a, b]
+        keep = best_r[bc] == a and bv > 0 and bv >= min_conf
+        out_keep[m, a] = keep
+        if not keep:
+            continue
+        e = core[bc]
+        out_r[m, a] = rext[e]
+        out_conf[m, a] = bv
+        out_off[m, a, 0] = 0.0
+        out_off[m, a, 1] = 0.0
+        if subpixel:
+            s0, p0 = sim[a, e], rext[e]
+            for axis in range(2):
+                step = 1 if axis == 0 else n
+                sm, sp = sim[a, e - step], sim[a, e + step]
+                curv = sm - 2 * s0 + sp
+                if curv < 0 and rext[e - step] != p0 and rext[e + step] != p0:
+                    off = 0.5 * (sm - sp) / min(curv, np.float32(-1e-12))
+                    out_off[m, a, axis] = min(max(off, -0.5), 0.5)
+
+
 @numba.njit(parallel=True, nogil=True, cache=True, fastmath=_FAST)
 def fine_windows(qf, rf, rvalid, q_cells, r_cells, w, s, border, inv_t, min_conf,
                  subpixel, out_keep, out_r, out_conf, out_off):  # pragma: no cover - compiled
     """
     Window dual-softmax + MNN (and sub-pixel offsets) under each coarse match.
+
+    One match per thread: its windows' similarities (:func:`_window_similarity`), their
+    probabilities (:func:`_window_probabilities`) and mutual matches
+    (:func:`_window_matches`).
 
     :param qf: query fine map ``[H W, D]``; :param rf: rendered fine map ``[H W, D]``;
     :param rvalid: rendered pixels that may be matched ``[H W]``;
@@ -216,87 +336,17 @@ def fine_windows(qf, rf, rvalid, q_cells, r_cells, w, s, border, inv_t, min_conf
     big_w = w * s
     big_h = rf.shape[0] // big_w
     n = s + 2 * border
-    ss = s * s
-    d = qf.shape[1]
     for m in numba.prange(q_cells.shape[0]):
         qi0, qj0 = (q_cells[m] // w) * s, (q_cells[m] % w) * s
         ri0, rj0 = (r_cells[m] // w) * s - border, (r_cells[m] % w) * s - border
-        qpix = np.empty(ss, dtype=np.int64)
-        for a in range(ss):
-            qpix[a] = (qi0 + a // s) * big_w + qj0 + a % s
         rext = np.empty(n * n, dtype=np.int64)
-        for e in range(n * n):
-            y = min(max(ri0 + e // n, 0), big_h - 1)
-            x = min(max(rj0 + e % n, 0), big_w - 1)
-            rext[e] = y * big_w + x
-        sim = np.empty((ss, n * n), dtype=np.float32)
-        for a in range(ss):
-            for e in range(n * n):
-                acc = np.float32(0.0)
-                for c in range(d):
-                    acc += qf[qpix[a], c] * rf[rext[e], c]
-                sim[a, e] = acc
-        core = np.empty(ss, dtype=np.int64)
-        for b in range(ss):
-            core[b] = (b // s + border) * n + b % s + border
-        # corr[a, b] = sim[a, core[b]] / T, -inf at invalid rendered pixels
-        corr = np.empty((ss, ss))
-        ok = np.empty(ss, dtype=np.bool_)
-        for b in range(ss):
-            ok[b] = rvalid[rext[core[b]]]
-            for a in range(ss):
-                corr[a, b] = sim[a, core[b]] * inv_t if ok[b] else _NINF
-        # softmax over rendered pixels (rows) and over query pixels (columns)
-        row_mx = np.full(ss, _NINF)
-        col_mx = np.full(ss, _NINF)
-        for a in range(ss):
-            for b in range(ss):
-                if corr[a, b] > row_mx[a]:
-                    row_mx[a] = corr[a, b]
-                if corr[a, b] > col_mx[b]:
-                    col_mx[b] = corr[a, b]
-        row_z = np.zeros(ss)
-        col_z = np.zeros(ss)
-        for a in range(ss):
-            for b in range(ss):
-                if ok[b]:
-                    row_z[a] += np.exp(corr[a, b] - row_mx[a])
-                    col_z[b] += np.exp(corr[a, b] - col_mx[b])
-        p = np.zeros((ss, ss))
-        for a in range(ss):
-            for b in range(ss):
-                if ok[b]:
-                    p[a, b] = (np.exp(corr[a, b] - row_mx[a]) / row_z[a]
-                               * np.exp(corr[a, b] - col_mx[b]) / col_z[b])
-        best_r = np.zeros(ss, dtype=np.int64)
-        for b in range(ss):
-            bv = p[0, b]
-            for a in range(1, ss):
-                if p[a, b] > bv:
-                    bv, best_r[b] = p[a, b], a
-        for a in range(ss):
-            bc, bv = 0, p[a, 0]
-            for b in range(1, ss):
-                if p[a, b] > bv:
-                    bc, bv = b, p[a, b]
-            keep = best_r[bc] == a and bv > 0 and bv >= min_conf
-            out_keep[m, a] = keep
-            if not keep:
-                continue
-            e = core[bc]
-            out_r[m, a] = rext[e]
-            out_conf[m, a] = bv
-            out_off[m, a, 0] = 0.0
-            out_off[m, a, 1] = 0.0
-            if subpixel:
-                s0, p0 = sim[a, e], rext[e]
-                for axis in range(2):
-                    step = 1 if axis == 0 else n
-                    sm, sp = sim[a, e - step], sim[a, e + step]
-                    curv = sm - 2 * s0 + sp
-                    if curv < 0 and rext[e - step] != p0 and rext[e + step] != p0:
-                        off = 0.5 * (sm - sp) / min(curv, np.float32(-1e-12))
-                        out_off[m, a, axis] = min(max(off, -0.5), 0.5)
+        sim = np.empty((s * s, n * n), dtype=np.float32)
+        _window_similarity(qf, rf, qi0, qj0, ri0, rj0, big_w, big_h, s, n, rext, sim)
+        core = np.empty(s * s, dtype=np.int64)
+        p = np.zeros((s * s, s * s))
+        _window_probabilities(sim, rext, rvalid, s, border, n, inv_t, core, p)
+        _window_matches(p, sim, rext, core, n, m, min_conf, subpixel, out_keep, out_r,
+                        out_conf, out_off)
 
 
 @numba.njit(parallel=True, nogil=True, cache=True)
