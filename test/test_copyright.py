@@ -1,21 +1,11 @@
+# SPDX-License-Identifier: Apache-2.0
 # Copyright 2026 The liteloc_ros Authors
-#
-# Licensed under the Apache License, Version 2.0 (the "License");
-# you may not use this file except in compliance with the License.
-# You may obtain a copy of the License at
-#
-#     http://www.apache.org/licenses/LICENSE-2.0
-#
-# Unless required by applicable law or agreed to in writing, software
-# distributed under the License is distributed on an "AS IS" BASIS,
-# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
-# See the License for the specific language governing permissions and
-# limitations under the License.
 
 """
-Every Python file starts with the project's Apache-2.0 header (ament_copyright's rule).
+Every Python file starts with the project's licence header (ament_copyright's rule).
 
-ament_copyright is not on PyPI, so the check is done here: the header of
+The header is the SPDX identifier of Apache-2.0 and the copyright line; the licence's text is
+``LICENSE``. ament_copyright is not on PyPI, so the check is done here: the header of
 ``docs/license_header.txt`` must open every ``.py`` file of the repository except ``setup.py``
 (an optional ``#!`` line may come first).
 """
@@ -61,7 +51,7 @@ def test_has_header_detects_missing_and_altered_headers():
     assert has_header('#!/usr/bin/env python3\n' + HEADER + '\n')
     assert not has_header('"""Doc."""\n' + HEADER + '\n')
     assert not has_header(HEADER.replace('2026', '2025') + '\n')
-    assert not has_header(HEADER.replace('Version 2.0', 'Version 3.0') + '\n')
+    assert not has_header(HEADER.replace('Apache-2.0', 'MIT') + '\n')
 
 
 def test_finds_the_package_and_tests():
