@@ -1,16 +1,5 @@
+# SPDX-License-Identifier: Apache-2.0
 # Copyright 2026 The liteloc_ros Authors
-#
-# Licensed under the Apache License, Version 2.0 (the "License");
-# you may not use this file except in compliance with the License.
-# You may obtain a copy of the License at
-#
-#     http://www.apache.org/licenses/LICENSE-2.0
-#
-# Unless required by applicable law or agreed to in writing, software
-# distributed under the License is distributed on an "AS IS" BASIS,
-# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
-# See the License for the specific language governing permissions and
-# limitations under the License.
 
 """
 Soak test of the ``localizer`` node: a looped bag replay while its RSS is sampled.
@@ -38,8 +27,9 @@ import threading
 import time
 from typing import Dict, List, Optional
 
-from liteloc_ros.ros.bag import _node_command, replay_eval, stop_node
+from liteloc_ros.ros.bag import replay_eval
 from liteloc_ros.ros.environment import ros_environment
+from liteloc_ros.ros.node_eval import node_command, stop_node
 from rosbags.rosbag2 import Reader
 
 logger = logging.getLogger('soak')
@@ -93,7 +83,7 @@ def soak(map_path: Path, bag: Path, duration: float, rate: float, period: float,
         bag_s = reader.duration * 1e-9
     loops = int(math.ceil(duration / max(bag_s / rate, 1e-3))) + 1
     start_wall = time.time_ns()
-    proc = subprocess.Popen(_node_command(map_path, params), env=ros_environment())
+    proc = subprocess.Popen(node_command(map_path, params), env=ros_environment())
     sampler = RssSampler(proc.pid, period)
     sampler.start()
     try:
