@@ -14,6 +14,7 @@
 
 """Tests of robust PnP: exact recovery, outliers, failure modes, every backend."""
 
+import cv2
 from liteloc_ros.camera import Camera
 from liteloc_ros.geometry import make_pose, pose_error, so3_exp
 from liteloc_ros.localization.pnp import BACKENDS, estimate_pose, reprojection_errors
@@ -71,6 +72,17 @@ def test_refine_flag_and_determinism():
     raw = estimate_pose(p2d, p3d, CAMERA, threshold_px=6.0, refine=False)
     assert raw.success
     assert pose_error(raw.T_cw, T_gt)[0] < 5.0
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_every_backend_gives_the_same_pose_whatever_ran_before(backend):
+    """Each backend's RANSAC is seeded: moving OpenCV's generator between calls changes nothing."""
+    p2d, p3d, _, _ = _problem(2, 500, outlier_ratio=0.6, noise_px=1.0)
+    a = estimate_pose(p2d, p3d, CAMERA, threshold_px=6.0, backend=backend, refine=False)
+    cv2.setRNGSeed(12345)
+    cv2.randu(np.zeros(100), 0.0, 1.0)
+    b = estimate_pose(p2d, p3d, CAMERA, threshold_px=6.0, backend=backend, refine=False)
+    np.testing.assert_array_equal(a.T_cw, b.T_cw)
 
 
 def test_distorted_camera():

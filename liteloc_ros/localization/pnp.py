@@ -31,6 +31,10 @@ given our points with our ``K``.
 
 Whatever the backend, the returned inliers are recomputed here from the final pose
 (reprojection error below ``threshold_px`` and positive depth), so results are comparable.
+
+Every backend's RANSAC is seeded (poselib's ``seed`` 0, COLMAP's ``random_seed`` 0; OpenCV's
+RANSAC starts its own generator from a fixed state), so a pose is a function of the
+correspondences alone, whatever ran before it.
 """
 
 from dataclasses import dataclass
