@@ -105,6 +105,7 @@ def test_landmarks_valid_and_detector_fires_near_them(mapped):
     cache = descriptors.DescriptorCache(Path(str(out) + '.work') / 'descriptors' /
                                         'xfeat-64d-160')
     field = m.field.to(dtype=torch.float32)
+    gen = torch.Generator().manual_seed(0)                 # the random pixels of 'chance'
     near, chance = [], []
     for frame in ds.split('train')[::4]:
         cam = cache.grid_camera(frame)
@@ -112,7 +113,8 @@ def test_landmarks_valid_and_detector_fires_near_them(mapped):
         uv_det, _, _ = det.detect(cache.load(frame.name), nms_radius=1, top_k=64)
         uv_in = uv * 8.0                                   # grid pixels -> input pixels
         d = torch.cdist(uv_det, uv_in).min(dim=1).values
-        rand = torch.rand(len(uv_det), 2) * torch.tensor([cam.width * 8.0, cam.height * 8.0])
+        rand = (torch.rand(len(uv_det), 2, generator=gen)
+                * torch.tensor([cam.width * 8.0, cam.height * 8.0]))
         near.append(float((d < 8).float().mean()))
         chance.append(float((torch.cdist(rand, uv_in).min(dim=1).values < 8).float().mean()))
     assert np.mean(near) > np.mean(chance) + 0.05, (near, chance)
