@@ -23,6 +23,10 @@ import numpy as np
 import pytest
 import torch
 
+#: Single-threaded (the shared fixture in ``conftest.py`` reads it): on a loaded 2-core machine
+#: extra threads only spin.
+TEST_THREADS = 1
+
 
 def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
     """Multi-scale smooth noise as an RGB uint8 image."""
@@ -34,15 +38,6 @@ def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
         img += big[s:s + h, s:s + w]
     img = (img - img.min()) / (img.max() - img.min()) * 255
     return np.repeat(img.astype(np.uint8)[..., None], 3, axis=2)
-
-
-@pytest.fixture(scope='module', autouse=True)
-def one_thread():
-    """Run single-threaded: on a loaded 2-core machine extra threads only spin."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope='module')
