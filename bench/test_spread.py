@@ -28,8 +28,10 @@ the quantity the test bounds, per run and as min / median / max beside the test'
   cosine of the rendered features to the training descriptors, the coverage, and the share of
   detections near a landmark minus the share of random pixels near one;
 - ``timing`` (``test/test_detector.py``, ``test/test_landmarks.py``): the scene detector's
-  best of 10 runs at 160x120 (ms) and landmark sampling among 1M Gaussians (s), on whatever
-  load the machine has (run it beside another job for the loaded case).
+  best of 10 runs at 160x120 (ms) and landmark sampling among 1M Gaussians (s), as wall time
+  and as the process's CPU time (what the tests bound: it hardly moves with the machine's
+  load), on whatever load the machine has (``load_1min``; run it beside another job for the
+  loaded case).
 
 A seed listed twice runs twice (``--seeds 0 0``): the two runs show whether one seed and one
 thread count give the same numbers (``repeat_identical``). Scene seeds stay those of the
@@ -46,6 +48,7 @@ from dataclasses import replace
 import hashlib
 import json
 import logging
+import os
 from pathlib import Path
 import sys
 import tempfile
@@ -197,23 +200,28 @@ def timing_run(root: Path, seed: int) -> Dict:
     x = torch.nn.functional.normalize(torch.randn(64, 60, 80), dim=0)
     for _ in range(3):
         net.detect(x)
-    runs = []
+    wall, cpu = [], []
     for _ in range(10):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         net.detect(x)
-        runs.append(time.perf_counter() - t)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     rng = np.random.default_rng(0)
     pts = rng.uniform(-50, 50, size=(1_000_000, 3)).astype(np.float32)
     scores = rng.uniform(size=1_000_000).astype(np.float32)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     select_landmarks(pts, scores, num_anchors=16384, k=6, seed=0)
-    return {'map_digest': '', 'detector_ms': round(min(runs) * 1000, 2),
-            'landmarks_s': round(time.perf_counter() - t, 2)}
+    return {'map_digest': '', 'detector_ms': round(min(wall) * 1000, 2),
+            'detector_cpu_ms': round(min(cpu) * 1000, 2),
+            'landmarks_s': round(time.perf_counter() - t, 2),
+            'landmarks_cpu_s': round(time.process_time() - c, 2),
+            'load_1min': round(os.getloadavg()[0], 2)}
 
 
 def timing_values(row: Dict) -> Dict[str, float]:
     """Return the times ``test/test_detector.py`` and ``test/test_landmarks.py`` bound."""
-    return {k: row[k] for k in ('detector_ms', 'landmarks_s')}
+    return {k: row[k] for k in ('detector_ms', 'detector_cpu_ms', 'landmarks_s',
+                                'landmarks_cpu_s')}
 
 
 SCENARIOS = {'synthetic_map': (synthetic_run, synthetic_values),
