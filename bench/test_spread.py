@@ -72,8 +72,8 @@ import torch
 BOUNDS = {
     'synthetic_map': {'median_t_cm': 1.0, 'median_r_deg': 0.5, 'worst_t_cm': 2.0,
                       'worst_r_deg': 1.0, 'prior_t_cm': 1.0, 'prior_r_deg': 0.5},
-    'tiny_map': {'feature_cosine': 0.8, 'coverage': 0.8, 'detector_margin': 0.05},
-    'timing': {'detector_ms': 250.0, 'landmarks_s': 60.0},
+    'tiny_map': {'feature_cosine': 0.88, 'coverage': 0.8, 'detector_margin': 0.02},
+    'timing': {'detector_cpu_ms': 50.0, 'landmarks_cpu_s': 5.0},
 }
 
 
@@ -242,11 +242,22 @@ def summarize(runs: List[Dict]) -> Dict[str, Dict[str, float]]:
 
 
 def repeats(runs: List[Dict]) -> Dict[str, bool]:
-    """For each (seed, threads) run more than once: whether every run trained the same map."""
-    groups = {}
+    """
+    For each (seed, threads) run more than once: whether every run trained the same map.
+
+    Also, for each seed run at more than one thread count (``seed<s>_any_threads``): whether
+    every thread count trained the same map. Runs without a map (``timing``) are left out.
+    """
+    groups, seeds = {}, {}
     for r in runs:
+        if not r['map_digest']:
+            continue
         groups.setdefault(f"seed{r['seed']}_threads{r['threads']}", []).append(r['map_digest'])
-    return {k: len(set(v)) == 1 for k, v in groups.items() if len(v) > 1}
+        seeds.setdefault(r['seed'], {}).setdefault(r['threads'], set()).add(r['map_digest'])
+    out = {k: len(set(v)) == 1 for k, v in groups.items() if len(v) > 1}
+    out.update({f'seed{s}_any_threads': len(set().union(*v.values())) == 1
+                for s, v in seeds.items() if len(v) > 1})
+    return out
 
 
 def main(argv: Optional[List[str]] = None) -> Dict:
