@@ -78,20 +78,31 @@ def test_scene_detector_shapes_and_state_roundtrip():
 
 
 def test_scene_detector_is_fast_at_query_resolution():
+    """
+    The scene detector at 160x120 (network and NMS) takes tens of ms of CPU, not hundreds.
+
+    The bound is on CPU time (``time.process_time``, one torch thread), not wall time: on the
+    shared 2-core machine the best of 10 wall times ranged 16-358 ms beside other jobs (load
+    6-8; 358 ms failed the former 250 ms wall bound), while the CPU time stayed 11.6-14.8 ms
+    (``docs/benchmarks/2026-12-25_test_spread.json``, ``timing``, 12 runs, threads {1, 2}).
+    Bound 50 ms: over 3x the worst seen, for a slower CPU. A detector doing 10x the work
+    (``detect`` run 10 times per call) measured 153 ms of CPU and fails it.
+    """
     torch.manual_seed(0)
+    torch.set_num_threads(1)                      # conftest restores the pool after the test
     net = SceneDetector(64).eval()
     x = torch.nn.functional.normalize(torch.randn(64, 60, 80), dim=0)
     for _ in range(3):
         net.detect(x)
-    runs = []
+    cpu, wall = [], []
     for _ in range(10):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         net.detect(x)
-        runs.append(time.perf_counter() - t)
-    ms = min(runs) * 1000
-    # a few ms on an idle 2-core machine (network + NMS at 160x120); the bound is generous
-    # because the CI machines are shared (bench/map.py reports the measured time)
-    assert ms < 250, f'detector took {ms:.1f} ms'
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - t)
+    ms = min(cpu) * 1000
+    print(f'detector: {ms:.1f} ms CPU, {min(wall) * 1000:.1f} ms wall (best of 10)')
+    assert ms < 50, f'detector took {ms:.1f} ms of CPU'
 
 
 def test_scene_detector_learns_a_target_pattern():

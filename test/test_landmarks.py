@@ -63,18 +63,29 @@ def test_eligible_mask_is_respected():
 
 
 def test_one_million_gaussians_is_fast_and_memory_safe():
+    """
+    Sampling 16,384 landmarks among 1M Gaussians takes about a second of CPU and little memory.
+
+    The time bound is on CPU time (``time.process_time``; the sampling is single-threaded),
+    not wall time: on the shared 2-core machine the wall time ranged 3.5-29 s beside other
+    jobs (load 6-8), while the CPU time stayed 0.74-0.90 s
+    (``docs/benchmarks/2026-12-25_test_spread.json``, ``timing``, 12 runs, threads {1, 2}).
+    Bound 5 s: over 5x the worst seen, for a slower CPU. A k-NN stage doing 10x the work (the
+    ``cKDTree`` built and queried 10 times) measured 6.9 s of CPU and fails it.
+    """
     rng = np.random.default_rng(0)
     pts = rng.uniform(-50, 50, size=(1_000_000, 3)).astype(np.float32)
     scores = rng.uniform(size=1_000_000).astype(np.float32)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     ids = select_landmarks(pts, scores, num_anchors=16384, k=6, seed=0)
-    dt = time.perf_counter() - t
+    cpu, wall = time.process_time() - c, time.perf_counter() - t
     grow = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss0
+    print(f'landmarks: {cpu:.2f} s CPU, {wall:.2f} s wall')
     assert 16000 <= len(ids) <= 16384 and len(np.unique(ids)) == len(ids)
     # a dense 16384 x 1M float32 distance matrix would need 64 GB
     assert grow < 1500, f'peak RSS grew by {grow:.0f} MiB'
-    assert dt < 60, f'{dt:.1f} s'
+    assert cpu < 5, f'{cpu:.1f} s of CPU'
 
 
 def test_visibility_uses_the_render_for_occlusion():
