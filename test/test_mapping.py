@@ -72,6 +72,17 @@ def test_map_file_loads_with_meta(mapped):
 
 
 def test_rendered_features_match_training_descriptors(mapped):
+    """
+    Renders of the trained field match the training descriptors and cover the views.
+
+    Over mapping seeds 0-4 x threads {1, 2} (``docs/benchmarks/2026-12-25_test_spread.json``,
+    ``tiny_map``; the maps were identical at 1 and 2 threads) the mean cosine was 0.8926-0.8946
+    and the coverage 0.988-0.992; seed 0 with another vector ISA's kernels
+    (``ATEN_CPU_CAPABILITY`` default or avx2, ``LITELOC_CPU_ISA=avx2``) 0.8935-0.8936 and
+    0.989-0.990. The cosine bound 0.88 sits 0.0126 under the worst seen (6x the spread) and
+    above a field trained 1 step (0.865, which the former 0.8 let through: it fails now); the
+    coverage bound 0.8 stays far under the worst seen (0.988).
+    """
     root, out, _ = mapped
     m = load_map(out)
     field = m.field.to(dtype=torch.float32)
@@ -87,13 +98,20 @@ def test_rendered_features_match_training_descriptors(mapped):
         hit = r.alpha > 0.5
         cover.append(float(hit.float().mean()))
         sims.append(float((r.features * gt).sum(-1)[hit].mean()))
-    # measured here: 0.89 after 150 steps, 0.86 for the initial field (descriptor-initialised
-    # features), held-out views 0.87
-    assert np.mean(sims) > 0.8, sims
+    assert np.mean(sims) > 0.88, sims
     assert np.mean(cover) > 0.8, cover
 
 
 def test_landmarks_valid_and_detector_fires_near_them(mapped):
+    """
+    The landmarks are valid Gaussians and the trained detector fires near them above chance.
+
+    Over mapping seeds 0-4 x threads {1, 2} (``docs/benchmarks/2026-12-25_test_spread.json``,
+    ``tiny_map``) the share of detections near a landmark less the share of random pixels
+    was 0.047-0.137 (seed 3 the lowest: it failed the former bound 0.05; seed 0, the test's,
+    0.098; 0.086-0.117 with another ISA's kernels). Bound 0.02: 0.027 under the worst seen;
+    an untrained detector (fresh weights) measured -0.059 and fails it.
+    """
     root, out, _ = mapped
     m = load_map(out)
     ids = m.landmark_ids
@@ -117,7 +135,7 @@ def test_landmarks_valid_and_detector_fires_near_them(mapped):
                 * torch.tensor([cam.width * 8.0, cam.height * 8.0]))
         near.append(float((d < 8).float().mean()))
         chance.append(float((torch.cdist(rand, uv_in).min(dim=1).values < 8).float().mean()))
-    assert np.mean(near) > np.mean(chance) + 0.05, (near, chance)
+    assert np.mean(near) > np.mean(chance) + 0.02, (near, chance)
 
 
 def test_stages_resume_from_their_outputs(mapped, caplog):
