@@ -44,10 +44,20 @@ from skimage import data as skimage_data
 import torch
 
 CAM = Camera.pinhole(640, 480, 525.0, 525.0, 320.0, 240.0)
-#: Accuracy bound of the end-to-end test on the synthetic scene mapped with the mapping
-#: pipeline's 'fast' preset: the median over the test views is at most 1 cm / 0.5 deg, no view
-#: exceeds twice that, and a pose refined from a prior meets the same bound.
+#: Accuracy bounds on the synthetic scene mapped with the mapping pipeline's 'fast' preset
+#: (``synthetic_map``). A pose refined from a prior and the median over a tracked sequence (not
+#: swept) are within 1 cm / 0.5 deg; other tests allow a multiple of it. Over mapping seeds 0-3 x
+#: threads {1, 2} (``docs/benchmarks/2026-12-25_test_spread.json``, ``synthetic_map``; maps
+#: identical at 1 and 2 threads) a pose from a prior was 0.21-0.67 cm, 0.05-0.10 deg off
+#: (seed 0 with AVX2 kernels: 0.60 cm, 0.12 deg).
 MAX_T_CM, MAX_R_DEG = 1.0, 0.5
+#: Bound on the median camera-centre error over the 3 test views, localized from scratch. Over
+#: the same runs it was 0.52-0.73 cm (lift depth 'median', the default) and 0.31-0.49 cm
+#: ('expected'), the rotation at most 0.16 deg; one CI run before the thread counts were
+#: pinned measured 1.04 cm ('expected': 1.04, 0.47, 1.17 cm); seed 0 with AVX2 kernels
+#: (``LITELOC_CPU_ISA=avx2``, another map) 0.63 cm in both modes. 1.5 cm is 44% over the
+#: worst seen anywhere and 2x the worst pinned one.
+MEDIAN_T_CM = 1.5
 
 
 @pytest.fixture(scope='module')
@@ -288,6 +298,17 @@ def synthetic_map(tmp_path_factory):
 
 @pytest.mark.slow
 def test_end_to_end_synthetic(synthetic_map):
+    """
+    The default localizer finds the synthetic scene's test views, each within 2 cm / 1 deg.
+
+    Bounds: the median of the 3 views within :data:`MEDIAN_T_CM` / :data:`MAX_R_DEG`, no view
+    over 2 cm / 1 deg (over mapping seeds 0-3 x threads {1, 2} the worst view was 1.06 cm /
+    0.18 deg, with AVX2 kernels 1.32 cm / 0.20 deg, the CI run before pinning 1.17 cm), and
+    a pose from a prior within :data:`MAX_T_CM` / :data:`MAX_R_DEG` (worst seen 0.67 cm /
+    0.12 deg, AVX2 kernels included). Break check: the dense matches' query pixels shifted
+    8 px (a descriptor cell) measured a median of 0.87 cm / 0.72 deg and fail the rotation
+    bound.
+    """
     path, scene = synthetic_map
     loc = Localizer(path, LocalizerConfig())
     frames = load_dataset(scene).split('test')
@@ -311,9 +332,9 @@ def test_end_to_end_synthetic(synthetic_map):
         assert np.median(np.linalg.norm(uv - res.inliers_uv, axis=1)) < 3.0
     t_cm, r_deg = np.median(errors, axis=0)
     print('synthetic errors (cm, deg):', np.round(errors, 3).tolist())
-    assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG, errors
+    assert t_cm <= MEDIAN_T_CM and r_deg <= MAX_R_DEG, errors
     # no view is far off either
-    assert all(t < 2 * MAX_T_CM and r < 2 * MAX_R_DEG for t, r in errors), errors
+    assert all(t < 2.0 and r < 2 * MAX_R_DEG for t, r in errors), errors
     # a prior close to the truth (dense stage only) gives the same accuracy
     fr = frames[0]
     prior = make_pose(so3_exp([0.02, -0.01, 0.0]) @ fr.T_cw[:3, :3], fr.T_cw[:3, 3] + 0.05)
@@ -336,6 +357,16 @@ def test_lifting_depth_modes():
 @pytest.mark.slow
 @pytest.mark.parametrize('mode', ['expected', 'median'])
 def test_lift_depth_modes_localize_the_synthetic_scene(synthetic_map, mode):
+    """
+    Either lifting depth localizes the synthetic scene's test views to about a centimetre.
+
+    Bound :data:`MEDIAN_T_CM` / :data:`MAX_R_DEG` on the median of the 3 views; its constant
+    gives the spread it was set from (per mode, over mapping seeds 0-3 x threads {1, 2}).
+    Break checks: a lift that finds no depth (zeros) lifts no match and fails; query pixels
+    shifted 8 px fail the rotation bound (0.72 deg 'median', 0.66 'expected'). A depth bias
+    (3%, 10%) or a depth one cell over does not (medians 0.29-0.84 cm): a depth error along
+    the render's viewing rays is a fixed point of the dense iterations.
+    """
     path, scene = synthetic_map
     loc = Localizer(path, with_overrides(LocalizerConfig(), {'dense.lift_depth': mode}))
     errors = []
@@ -344,7 +375,7 @@ def test_lift_depth_modes_localize_the_synthetic_scene(synthetic_map, mode):
         assert res.success and res.source == 'dense', res.reason
         errors.append(pose_error(res.T_cw, fr.T_cw))
     t_cm, r_deg = np.median(errors, axis=0)
-    assert t_cm <= MAX_T_CM and r_deg <= MAX_R_DEG, errors
+    assert t_cm <= MEDIAN_T_CM and r_deg <= MAX_R_DEG, errors
 
 
 @pytest.mark.slow
