@@ -575,7 +575,7 @@ def test_rejected_sparse_pose_hands_over_to_the_next_hypothesis(synthetic_map):
     fr = load_dataset(scene).split('test')[0]
     cfg = with_overrides(LocalizerConfig(), {
         'sparse.hypotheses': 3, 'sparse.candidates': 3, 'sparse.min_inliers': 6,
-        'sparse.min_inlier_ratio': 0.0, 'retrieval.enabled': False})
+        'sparse.min_inlier_ratio': 0.0, 'retrieval.enabled': False, 'views.enabled': False})
     loc = Localizer(path, cfg)
     query = loc.describe(read_image(fr.image_path), fr.camera)
     px = max(query.camera.width, query.camera.height) / 640.0

@@ -116,11 +116,11 @@ class Localizer:
         self.sparse = SparseStage(self.detector, self.landmark_desc, self.landmark_xyz,
                                   self.stride, config)
         self.dense = DenseStage(self.field, self.stride, config, train_scale(m.meta))
-        self.views = MapViews(getattr(m, 'views', {}) or {}, getattr(m, 'retrieval', {}) or {},
-                              self.landmark_xyz)
+        view_tensors = getattr(m, 'views', {}) or {}
+        self.views = MapViews(view_tensors, getattr(m, 'retrieval', {}) or {}, self.landmark_xyz)
         if not self.views.can_retrieve:
             logger.info('the map has no global descriptors of its views: no retrieval starts')
-        self.view_matcher = ViewMatcher(m.points, m.views, self.views)
+        self.view_matcher = ViewMatcher(getattr(m, 'points', {}) or {}, view_tensors, self.views)
         if not self.view_matcher.available:
             logger.info('the map has no view points: no per-view matching starts')
         logger.info('localizer ready: %d Gaussians, %d landmarks, %s backbone, device %s',
