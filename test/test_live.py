@@ -185,13 +185,15 @@ def test_live_eval_nav2_stream_keeps_answering(mapped_scene, tmp_path, monkeypat
     answered measures the machine as much as the node. At the former 8 Hz, beside other jobs
     on the shared 2-core machine (load 10), it answered 7 of 24 (17 dropped) and failed the
     80% bound, as it did in two fresh-clone suite runs side by side; at 2 Hz under load 9 it
-    answered 22 and 24 of 24 (3 runs, all passed). The 80% bound stays.
+    answered 22 and 24 of 24 (3 runs, all passed). The 80% bound stays. The node may take
+    300 s to subscribe (``live_eval``'s default): once, in a fresh clone (numba's cache still
+    empty) under load 10, it took over the former 120 s.
     """
     monkeypatch.setenv('ROS_DOMAIN_ID', str(110 + os.getpid() % 10))
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     scene, map_path = mapped_scene
     summary = live.live_eval(scene, map_path, config='nav2', rate=2.0, odom_rate=50.0,
-                             out=tmp_path / 'live.json', startup_timeout=120.0,
+                             out=tmp_path / 'live.json', startup_timeout=300.0,
                              drain_timeout=20.0)
     print('live nav2 stream:', summary['answered'], 'answered', summary['status_counts'])
     assert summary['node_exit_status'] == 0
