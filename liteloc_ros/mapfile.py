@@ -51,6 +51,7 @@ from safetensors.torch import save_file
 import torch
 from torch import Tensor
 
+from .camera import Camera
 from .gaussians.gaussian_field import GaussianField
 
 logger = logging.getLogger(__name__)
@@ -221,8 +222,7 @@ def decode_points(points: Dict[str, Tensor], views: Dict[str, Tensor]
     for j, i in enumerate(points['frames'].tolist()):
         a, b = int(off[j]), int(off[j + 1])
         w, h = views['size'][i].tolist()
-        W, H = points['size'][j].tolist()
-        K = views['K'][i].numpy() * np.array([[W / w], [H / h], [1.0]])
+        K = Camera(w, h, views['K'][i].numpy()).scaled(*points['size'][j].tolist()).K
         rays = np.linalg.solve(K, np.c_[uv[a:b], np.ones(b - a)].T).T
         T_wc = np.linalg.inv(views['T_cw'][i].numpy())
         xyz[a:b] = (rays * depth[a:b, None]) @ T_wc[:3, :3].T + T_wc[:3, 3]

@@ -31,7 +31,6 @@ from ..camera import Camera
 from ..mapfile import decode_points, POINT_DESC_SCALE
 from ..networks.keypoints import SparseFeatures
 from ..networks.matchers import get_matcher, Matcher, MutualNearestMatcher
-from ..retrieval import vlad
 
 logger = logging.getLogger(__name__)
 
@@ -42,13 +41,11 @@ class PooledMatches(NamedTuple):
 
     :param p2d: query pixels in the working camera ``[M, 2]`` float64
     :param p3d: their world points ``[M, 3]`` float64
-    :param keyframe: index of the keyframe (into the map's view points) of each match ``[M]``
     :param per_view: matches per keyframe, in the order retrieved
     """
 
     p2d: np.ndarray
     p3d: np.ndarray
-    keyframe: np.ndarray
     per_view: List[int]
 
 
@@ -68,8 +65,8 @@ class ViewMatcher:
                  views: MapViews):
         self.frames = points['frames'].numpy() if points else np.zeros(0, np.int64)
         self.available = bool(len(self.frames) and views.can_retrieve)
+        self.views = views
         self._matcher: Tuple[Optional[tuple], Optional[Matcher]] = (None, None)
-        self._mnn = MutualNearestMatcher()
         if not self.available:
             return
         self.offsets = points['offsets'].numpy()
@@ -77,8 +74,6 @@ class ViewMatcher:
         uv, self.xyz = decode_points(points, view_tensors)
         self.uv = torch.from_numpy(uv)
         self.desc = F.normalize(points['desc'].float() / POINT_DESC_SCALE, dim=1)
-        self.centres = views.centres
-        self.vectors = views.vectors[torch.as_tensor(self.frames)]
 
     def matcher(self, config: ViewsConf) -> Matcher:
         """Return the matcher of ``config``, built once per choice of matcher and options."""
@@ -87,10 +82,9 @@ class ViewMatcher:
             self._matcher = (key, get_matcher(config.matcher, **_matcher_options(config)))
         return self._matcher[1]
 
-    def retrieve(self, q_vector: torch.Tensor, k: int) -> np.ndarray:
-        """Return the ``k`` keyframes (view point indices) most like the query's VLAD."""
-        sim = self.vectors @ q_vector.to(self.vectors.device)
-        return torch.topk(sim, min(k, len(sim))).indices.cpu().numpy()
+    def retrieve(self, desc: torch.Tensor, k: int) -> np.ndarray:
+        """Return the ``k`` keyframes (view point indices) most like a descriptor map."""
+        return self.views.nearest(desc, k, among=self.frames)
 
     def turn_score(self, query: QueryFeatures, config: ViewsConf) -> int:
         """
@@ -102,10 +96,8 @@ class ViewMatcher:
         """
         if query.keypoints is None:
             return 0
-        keys = self.retrieve(vlad(query.desc, self.centres), config.top_k)
-        mnn = self._mnn if self._mnn.ratio == config.ratio else \
-            get_matcher('mnn', ratio=config.ratio)
-        self._mnn = mnn
+        keys = self.retrieve(query.desc, config.top_k)
+        mnn = MutualNearestMatcher(ratio=config.ratio)
         kp = query.keypoints.get()
         return int(sum(len(mnn(kp, self.keyframe(int(j)))[0]) for j in keys))
 
@@ -127,18 +119,16 @@ class ViewMatcher:
         """
         matcher = self.matcher(config)
         scale = np.array([cam_w.width / query.size[0], cam_w.height / query.size[1]])
-        p2d, p3d, which, per_view = [], [], [], []
+        p2d, p3d, per_view = [], [], []
         for j in keys:
             pairs, _ = matcher(query, self.keyframe(int(j)))
             pairs = pairs.numpy()
             per_view.append(len(pairs))
             p2d.append(query.uv[pairs[:, 0]].numpy() * scale)
             p3d.append(self.xyz[self.offsets[j] + pairs[:, 1]])
-            which.append(np.full(len(pairs), j, np.int64))
         if not per_view:
-            return PooledMatches(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64), [])
-        return PooledMatches(np.concatenate(p2d), np.concatenate(p3d), np.concatenate(which),
-                             per_view)
+            return PooledMatches(np.zeros((0, 2)), np.zeros((0, 3)), [])
+        return PooledMatches(np.concatenate(p2d), np.concatenate(p3d), per_view)
 
 
 def _matcher_options(config: ViewsConf) -> Dict[str, float]:
@@ -154,9 +144,9 @@ def matched_starts(matcher: ViewMatcher, sparse: SparseStage, query: QueryFeatur
     Yield the ``'matched'`` starts of a query, lazily: PnP hypotheses on its pooled matches.
 
     Nothing runs when per-view matching is off (``views.enabled``), the map has no view points
-    or the query no keypoints. Each next
-    hypothesis is computed from the matches the previous ones did not explain, under the
-    ``views`` gates (the support bounds are the sparse stage's).
+    or the query no keypoints. Each next hypothesis is computed from the matches the previous
+    ones did not explain, under the ``views`` gates (the support bounds are the sparse
+    stage's).
 
     :param sparse: the sparse stage (its configuration, hypothesis gates and covariance)
     :param hypotheses: most hypotheses yielded
@@ -165,7 +155,7 @@ def matched_starts(matcher: ViewMatcher, sparse: SparseStage, query: QueryFeatur
     if not (cfg.enabled and matcher.available) or query.keypoints is None:
         return
     with Timer(times, 'view_matching'):
-        keys = matcher.retrieve(vlad(query.desc, matcher.centres), cfg.top_k)
+        keys = matcher.retrieve(query.desc, cfg.top_k)
         pooled = matcher.match(query.keypoints.get(), query.camera, keys, cfg)
     logger.debug('per-view matches %s to keyframes %s', pooled.per_view, keys.tolist())
     gates = replace(sparse.config.sparse, threshold_px=cfg.threshold_px,

@@ -42,18 +42,22 @@ class MapViews:
         """Whether the map holds global descriptors of its views."""
         return self.vectors is not None and len(self.vectors) > 0
 
-    def nearest(self, desc: torch.Tensor, k: int) -> np.ndarray:
+    def nearest(self, desc: torch.Tensor, k: int,
+                among: Optional[Sequence[int]] = None) -> np.ndarray:
         """
         Return the ``k`` views whose global descriptors are nearest the query's.
 
         :param desc: the query's descriptor map ``[D, h, w]``
         :param k: views wanted
-        :return: up to ``k`` view indices, most similar first (empty without retrieval)
+        :param among: only these views (e.g. the keyframes of the view points)
+        :return: up to ``k`` view indices, most similar first (empty without retrieval); with
+            ``among``, positions in ``among``
         """
         if not self.can_retrieve:
             return np.zeros(0, np.int64)
         q = vlad(desc, self.centres)
-        sim = self.vectors @ q.to(self.vectors.device)
+        vectors = self.vectors if among is None else self.vectors[torch.as_tensor(among)]
+        sim = vectors @ q.to(vectors.device)
         return torch.topk(sim, min(k, len(sim))).indices.cpu().numpy()
 
     def visible_landmarks(self, idx: Sequence[int], max_depth_m: float) -> np.ndarray:
