@@ -102,6 +102,14 @@ def teacher_bank(loc: Localizer, obs, k: int) -> Bank:
     return torch.stack(out_d), loc.landmark_xyz[np.asarray(out_j)]
 
 
+def query_keypoints(loc: Localizer, desc: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Return the scene detector's keypoints of a descriptor map and their descriptors."""
+    cfg = loc.config.sparse
+    uv, _, _ = loc.detector.detect(desc, top_k=cfg.top_k, nms_radius=int(round(
+        cfg.nms_radius_px / loc.detector.stride)))
+    return uv, matching.sample_descriptors(desc, uv, loc.stride)
+
+
 def inlier_rates(loc: Localizer, frames, banks: Dict[str, Bank], limit: int) -> Dict:
     """Per bank: per-query inlier ratio at the true pose and matching seconds."""
     cfg = loc.config.sparse
@@ -109,9 +117,7 @@ def inlier_rates(loc: Localizer, frames, banks: Dict[str, Bank], limit: int) -> 
     for fr in tqdm(frames[:limit] if limit else frames, desc='queries', unit='query'):
         q = loc.describe(read_image(fr.image_path), fr.camera)
         cam, T = q.camera, np.asarray(fr.T_cw)
-        uv, _, _ = loc.detector.detect(q.desc, top_k=cfg.top_k, nms_radius=int(round(
-            cfg.nms_radius_px / loc.detector.stride)))
-        qd = matching.sample_descriptors(q.desc, uv, loc.stride)
+        uv, qd = query_keypoints(loc, q.desc)
         for name, (d, xyz) in banks.items():
             t0 = time.perf_counter()
             m = matching.sparse_match(qd, d, precision='fp32')

@@ -234,6 +234,24 @@ class SiftMap:
         with np.load(self.path, allow_pickle=False) as data:
             return {k: int(data[k].nbytes) for k in data.files}
 
+    def matches(self, image: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Match a query to its ``top_k`` retrieved images and lift through their points.
+
+        :param image: RGB ``[H, W, 3]`` or grey ``[H, W]`` uint8 image.
+        :return: ``(p2d [M, 2] pixels, p3d [M, 3] world points)``, pooled over the images.
+        """
+        cfg = self.config
+        uv, desc = extract_sift(_gray(image), cfg['max_keypoints'])
+        d = root_sift(desc)
+        scores = self.global_desc @ vlad(d, self.centroids)
+        p2d, p3d = [np.zeros((0, 2))], [np.zeros((0, 3))]
+        for i in np.argsort(-scores)[:cfg['top_k']]:
+            m = match_ratio(d, self.image_kp_desc[i], cfg['ratio'], mutual=True)
+            p2d.append(uv[m[:, 0]])
+            p3d.append(self.points3d[self.image_kp_point[i][m[:, 1]]])
+        return np.concatenate(p2d), np.concatenate(p3d)
+
     def localize(self, image: np.ndarray, camera: Camera) -> Tuple[bool, np.ndarray, float]:
         """
         Localize a query image.
@@ -244,20 +262,12 @@ class SiftMap:
         """
         t0 = time.perf_counter()
         cfg = self.config
-        uv, desc = extract_sift(_gray(image), cfg['max_keypoints'])
-        d = root_sift(desc)
-        scores = self.global_desc @ vlad(d, self.centroids)
-        p2d, p3d = [], []
-        for i in np.argsort(-scores)[:cfg['top_k']]:
-            m = match_ratio(d, self.image_kp_desc[i], cfg['ratio'], mutual=True)
-            p2d.append(uv[m[:, 0]])
-            p3d.append(self.points3d[self.image_kp_point[i][m[:, 1]]])
-        p2d, p3d = np.concatenate(p2d), np.concatenate(p3d)
+        p2d, p3d = self.matches(image)
         res = estimate_pose(p2d, p3d, camera, threshold_px=cfg['pnp_threshold_px'],
                             min_inliers=cfg['min_inliers'])
         seconds = time.perf_counter() - t0
-        logger.debug('query: %d keypoints, %d 2D-3D, %d inliers, %.3f s', len(uv), len(p2d),
-                     res.num_inliers, seconds)
+        logger.debug('query: %d 2D-3D, %d inliers, %.3f s', len(p2d), res.num_inliers,
+                     seconds)
         return res.success, res.T_cw, seconds
 
 

@@ -26,13 +26,13 @@ from pathlib import Path
 import sys
 from typing import Callable, Dict, Tuple
 
+import landmarks     # a sibling script, as sift_peer
 from liteloc_ros.datasets import load_dataset, read_image
 from liteloc_ros.localization import matching
 from liteloc_ros.localization.config import LocalizerConfig, pixel_scale
 from liteloc_ros.localization.localizer import Localizer
 from liteloc_ros.localization.pnp import estimate_pose, reprojection_errors
 from liteloc_ros.overrides import with_overrides
-from liteloc_ros.retrieval import vlad
 import numpy as np
 import sift_peer     # a sibling script (bench/ is the script's path)
 from tqdm import tqdm
@@ -42,10 +42,7 @@ Matches = Tuple[np.ndarray, np.ndarray, object]       # p2d [M, 2], p3d [M, 3], 
 
 def landmark_matches(loc: Localizer, q) -> Matches:
     """Return the sparse stage's keypoint-to-landmark matches of a described query."""
-    cfg = loc.config.sparse
-    uv, _, _ = loc.detector.detect(q.desc, top_k=cfg.top_k, nms_radius=int(round(
-        cfg.nms_radius_px / loc.detector.stride)))
-    qd = matching.sample_descriptors(q.desc, uv, loc.stride)
+    uv, qd = landmarks.query_keypoints(loc, q.desc)
     m = matching.sparse_match(qd, loc.landmark_desc, precision='fp32')
     return (uv[m.query_idx].double().numpy(), loc.landmark_xyz[m.landmark_idx.numpy()],
             q.camera)
@@ -55,23 +52,9 @@ def view_matches(loc: Localizer, q, matcher: str) -> Matches:
     """Return the pooled per-view matches of a described query to its keyframes."""
     cfg = with_overrides(loc.config, {'views.matcher': matcher}).views
     vm = loc.view_matcher
-    keys = vm.retrieve(vlad(q.desc, vm.centres), cfg.top_k)
+    keys = vm.retrieve(q.desc, cfg.top_k)
     pooled = vm.match(q.keypoints.get(), q.camera, keys, cfg)
     return pooled.p2d, pooled.p3d, q.camera
-
-
-def sift_matches(smap: 'sift_peer.SiftMap', image: np.ndarray, camera) -> Matches:
-    """Return the SIFT peer's pooled matches to its retrieved images (as ``localize``)."""
-    cfg = smap.config
-    uv, desc = sift_peer.extract_sift(sift_peer._gray(image), cfg['max_keypoints'])
-    d = sift_peer.root_sift(desc)
-    scores = smap.global_desc @ sift_peer.vlad(d, smap.centroids)
-    p2d, p3d = [np.zeros((0, 2))], [np.zeros((0, 3))]
-    for i in np.argsort(-scores)[:cfg['top_k']]:
-        m = sift_peer.match_ratio(d, smap.image_kp_desc[i], cfg['ratio'], mutual=True)
-        p2d.append(uv[m[:, 0]])
-        p3d.append(smap.points3d[smap.image_kp_point[i][m[:, 1]]])
-    return np.concatenate(p2d), np.concatenate(p3d), camera
 
 
 def judge(p2d: np.ndarray, p3d: np.ndarray, camera, T_cw: np.ndarray,
@@ -103,8 +86,8 @@ def measure(loc: Localizer, smap, frames, threshold_px: float) -> Dict[str, list
             p2d, p3d, cam = run()
             rec[name].append(dict(judge(p2d, p3d, cam, fr.T_cw, px), name=fr.name))
         if smap is not None:
-            p2d, p3d, cam = sift_matches(smap, image, fr.camera)
-            rec['sift'].append(dict(judge(p2d, p3d, cam, fr.T_cw,
+            p2d, p3d = smap.matches(image)
+            rec['sift'].append(dict(judge(p2d, p3d, fr.camera, fr.T_cw,
                                           smap.config['pnp_threshold_px']), name=fr.name))
     return {k: v for k, v in rec.items() if v}
 

@@ -20,14 +20,12 @@ A failure names what is missing and the page it belongs on.
 import argparse
 import ast
 from importlib import import_module
-import os
 from pathlib import Path
 import re
-import runpy
 from typing import Dict, List, Set, Tuple
 
 import pytest
-import setuptools
+from test_package import setup_kwargs
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,17 +53,8 @@ ABSOLUTE = {'/tf', '/tf_static', '/diagnostics'}
 
 
 def console_scripts() -> Dict[str, str]:
-    """Name -> ``module:function`` of setup.py's console scripts (setup() is recorded)."""
-    recorded = {}
-    cwd, original = os.getcwd(), setuptools.setup
-    setuptools.setup = recorded.update
-    try:
-        os.chdir(REPO)
-        runpy.run_path(str(REPO / 'setup.py'), run_name='__main__')
-    finally:
-        setuptools.setup = original
-        os.chdir(cwd)
-    scripts = recorded['entry_points']['console_scripts']
+    """Name -> ``module:function`` of setup.py's console scripts."""
+    scripts = setup_kwargs()['entry_points']['console_scripts']
     return dict(s.replace(' ', '').split('=', 1) for s in scripts)
 
 

@@ -17,11 +17,11 @@ import torch
 TEST_THREADS = 1
 
 
-def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
-    """Multi-scale smooth noise as an RGB uint8 image."""
+def _texture(h: int, w: int, seed: int = 0, scales=(4, 16, 64)) -> np.ndarray:
+    """Multi-scale smooth noise as an RGB uint8 image (grey: its channels are equal)."""
     rng = np.random.default_rng(seed)
     img = np.zeros((h, w), np.float32)
-    for s in (4, 16, 64):
+    for s in scales:
         n = rng.random((h // s + 2, w // s + 2)).astype(np.float32)
         big = cv2.resize(n, (w + 2 * s, h + 2 * s), interpolation=cv2.INTER_CUBIC)
         img += big[s:s + h, s:s + w]

@@ -6,6 +6,7 @@
 from dataclasses import replace
 import json
 
+from liteloc_ros import precompile
 from liteloc_ros.datasets import load_dataset
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.gaussians.gaussian_field import GaussianField
@@ -22,16 +23,7 @@ BACKBONE = {'name': 'xfeat', 'dim': 8, 'stride': 8, 'long_side': 160}
 
 def _ring_poses(n: int, radius: float = 2.0) -> np.ndarray:
     """World-to-camera poses of ``n`` cameras on a circle at z = 1, looking at the centre."""
-    poses = []
-    for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
-        c = np.array([radius * np.cos(a), radius * np.sin(a), 1.0])
-        forward = -c * np.array([1, 1, 0]) / radius
-        down = np.array([0.0, 0.0, -1.0])
-        R_wc = np.stack([np.cross(down, forward), down, forward], axis=1)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R_wc.T, -R_wc.T @ c
-        poses.append(T)
-    return np.array(poses)
+    return precompile._ring(n, radius, 1.0)
 
 
 def _map(n: int = 300, views: int = 12, meta=None) -> LiteLocMap:
