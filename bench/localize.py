@@ -69,6 +69,7 @@ from liteloc_ros.mapfile import load_map
 import numpy as np
 import query_changes
 import torch
+from tqdm import tqdm
 
 #: Variant name -> (preset, overrides of it, tracking).
 VARIANTS = {
@@ -332,7 +333,8 @@ def main() -> None:
             r.records = []
             if r.reset is not None:
                 r.reset()
-        for i, (fr, (_, stamp)) in enumerate(zip(frames, stamps)):
+        for i, (fr, (_, stamp)) in enumerate(tqdm(list(zip(frames, stamps)), desc=change,
+                                                  unit='query')):
             image, qfr = query_changes.apply(change, read_image(fr.image_path), fr, i)
             for r in runners:
                 r.run(qfr, image, stamp)

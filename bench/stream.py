@@ -42,7 +42,7 @@ logger = logging.getLogger('stream')
 #: Summary keys shown side by side (``nav2_pose`` is the nav2 configuration's alone).
 HEADLINE = ('frames_sent', 'answered', 'poses', 'poses_per_s', 'latency_median_s',
             'latency_p95_s', 'frames_dropped_by_node', 'tracked_fraction', 'median_t_cm',
-            'median_r_deg', 'first_pose_s', 'node_cpu_cores', 'client_cpu_cores',
+            'median_r_deg', 'first_pose_s', 'longest_gap_s', 'node_cpu_cores', 'client_cpu_cores',
             'node_exit_status')
 
 

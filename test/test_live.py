@@ -7,6 +7,7 @@ from dataclasses import replace
 import json
 import os
 from pathlib import Path
+from types import SimpleNamespace
 
 from liteloc_ros.datasets.synthetic import generate_scene
 from liteloc_ros.geometry import make_pose, rotation_angle_deg, rotmat_to_quat, so3_exp
@@ -197,3 +198,15 @@ def test_live_eval_nav2_stream_keeps_answering(mapped_scene, tmp_path, monkeypat
     assert set(summary['stage_times']) >= {'total'}
     saved = json.loads((tmp_path / 'live.json').read_text())
     assert len(saved['frames']) == N_TEST and saved['nav2_pose'] == nav
+
+
+def test_longest_gap_counts_stream_time_without_a_pose():
+    def rec(t_s, ok):
+        return SimpleNamespace(stamp_ns=int(t_s * 1e9), success=ok)
+    # posed at 0, 0.1, 0.5; refused until the end at 1.4: the tail is the longest gap
+    records = [rec(0.0, True), rec(0.1, True), rec(0.2, False), rec(0.5, True),
+               rec(1.0, False), rec(1.4, False)]
+    assert live.longest_gap_s(records) == pytest.approx(0.9)
+    assert live.longest_gap_s(records[:4]) == pytest.approx(0.4)
+    assert live.longest_gap_s([rec(0.0, False), rec(2.0, False)]) == pytest.approx(2.0)
+    assert live.longest_gap_s([]) is None

@@ -19,7 +19,8 @@ from liteloc_ros.localization import dense as dense_module
 from liteloc_ros.localization import (DenseConf, get_conf, LocalizationResult, Localizer,
                                       LocalizerConfig, PriorConf, Tracker, with_overrides)
 from liteloc_ros.localization.dense import train_scale, Trial
-from liteloc_ros.localization.dense_view import DenseGrid, lifting_depth
+from liteloc_ros.localization.dense_view import cell_texture, DenseGrid, lifting_depth
+from liteloc_ros.localization.keypoint_step import guided_pairs
 from liteloc_ros.localization.pnp import PnPResult
 from liteloc_ros.localization.results import QueryFeatures, TIME_KEYS, validate_pose
 from liteloc_ros.localization.tracking import warm_up as warm_up_tracker
@@ -181,7 +182,8 @@ def _scripted_refine(random_map, monkeypatch, steps=(0.05, 1e-4, 1e-4, 1e-4), **
     By default the first step moves the camera 5 cm (the render's content about 2 px), the
     later ones 0.1 mm (hundredths of a pixel).
 
-    :param steps: the camera's step (metres, along x) of each iteration
+    :param steps: the camera's step (metres, along x) of each iteration, or a function of
+        the rendered pose that gives it
     :param overrides: more localizer options
     :return: the localizer, a query, the list of rendered poses and the list of matched views
     """
@@ -189,7 +191,8 @@ def _scripted_refine(random_map, monkeypatch, steps=(0.05, 1e-4, 1e-4, 1e-4), **
         'dense.iters': 4, 'dense.stop_step_m': 0.0, 'dense.stop_step_deg': 0.0, **overrides}))
     rng = np.random.default_rng(3)
     X = rng.uniform([-1, -1, 2], [1, 1, 4], (200, 3))
-    renders, matched, steps = [], [], iter(steps)
+    renders, matched = [], []
+    steps = steps if callable(steps) else iter(steps)
     render_view = loc.dense.render_view
 
     def counting_render(T_cw, grid):
@@ -197,9 +200,10 @@ def _scripted_refine(random_map, monkeypatch, steps=(0.05, 1e-4, 1e-4, 1e-4), **
         return render_view(T_cw, grid)
 
     def scripted(query_coarse, query_fine, view, grid, radius, offset, centroids, cam_w, px,
-                 times):
+                 times, textured=None):
         matched.append(view)
-        T = view.T_cw @ make_pose(np.eye(3), [-next(steps), 0.0, 0.0])
+        step = steps(view.T_cw) if callable(steps) else next(steps)
+        T = view.T_cw @ make_pose(np.eye(3), [-step, 0.0, 0.0])
         q_uv, _ = cam_w.project(X @ T[:3, :3].T + T[:3, 3])
         res = PnPResult(True, T, np.ones(len(X), bool), len(X))
         return Trial('', res, q_uv, X, np.arange(len(X)), None)
@@ -261,6 +265,31 @@ def test_dense_stage_refuses_iterations_that_never_settle(random_map, monkeypatc
         with_overrides(LocalizerConfig(), {'dense.settle_px': -1.0})
 
 
+def test_dense_stage_damps_an_iteration_that_overshoots_back(random_map, monkeypatch):
+    # A biased field: from a render at x the PnP answers -x, overshooting the truth (x = 0)
+    # back and forth by 60 cm. Undamped it never settles; damped, the second iteration goes
+    # half way, to the truth, whose render the PnP reproduces.
+    def overshoot(T_view):
+        return 2.0 * T_view[0, 3]
+    start = make_pose(np.eye(3), [0.3, 0.0, 0.0])
+    loc, q, renders, _ = _scripted_refine(random_map, monkeypatch, overshoot,
+                                          **{'dense.settle_px': 8.0, 'dense.damping': 0.5})
+    res = loc.refine(q, start)
+    assert res.success, res.reason
+    assert abs(res.T_cw[0, 3]) < 1e-9
+    assert np.allclose([T[0, 3] for T in renders[:3]], [0.3, -0.3, 0.0])
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, overshoot,
+                                    **{'dense.settle_px': 8.0, 'dense.damping': 1.0})
+    res = loc.refine(q, start)
+    assert not res.success and 'did not settle' in res.reason
+    # a walk away (steps that do not shrink, one way) is damped too, and still refused
+    loc, q, _, _ = _scripted_refine(random_map, monkeypatch, (0.3, 0.3, 0.3, 0.3),
+                                    **{'dense.settle_px': 8.0, 'dense.damping': 0.5})
+    assert not loc.refine(q, np.eye(4)).success
+    with pytest.raises(ValueError, match='damping'):
+        with_overrides(LocalizerConfig(), {'dense.damping': 0.0})
+
+
 def test_refine_settle_px_overrides_the_gate_for_one_call(random_map, monkeypatch):
     # A tracker passes its own threshold: 0 accepts the walk the default gate refuses, a
     # threshold above its steps accepts it too, and a negative one is rejected.
@@ -314,8 +343,9 @@ def test_end_to_end_synthetic(synthetic_map):
         assert res.mode == 'single_shot' and res.fallback_reason == ''
         assert 1 <= res.dense_iterations <= 4 and res.scene_depth_m > 0
         # the returned pose's inliers, for a debug view: pixels that their points reproject to
-        assert res.inliers_uv.shape == (res.dense_inliers, 2)
-        assert res.inliers_xyz.shape == (res.dense_inliers, 3)
+        n = res.keypoint_inliers or res.dense_inliers      # the keypoint step's, if kept
+        assert res.inliers_uv.shape == (n, 2)
+        assert res.inliers_xyz.shape == (n, 3)
         X = res.inliers_xyz @ res.T_cw[:3, :3].T + res.T_cw[:3, 3]
         uv, _ = res.working_camera.project(X)
         assert np.median(np.linalg.norm(uv - res.inliers_uv, axis=1)) < 3.0
@@ -516,6 +546,127 @@ def test_per_view_matching_start_localizes_when_the_sparse_stage_finds_none(synt
     res = Localizer(path, with_overrides(cfg, {'views.enabled': False})).localize(image,
                                                                                   fr.camera)
     assert not res.success and res.attempts == [] and res.times['view_matching'] == 0
+
+
+def test_matched_start_is_refined_upright_by_its_own_roll(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    # the image of a camera rolled 30 deg (between roll.min_deg and the 45 deg hypotheses),
+    # no sparse start and no hypotheses: only the per-view start, whose matcher holds
+    roll = 30.0
+    rolled = turn_image(read_image(fr.image_path), fr.camera, roll)
+    T_true = make_pose(rz(roll), np.zeros(3)) @ fr.T_cw
+    cfg = with_overrides(LocalizerConfig(), {'sparse.min_inliers': 100000,
+                                             'roll.hypotheses': ()})
+    loc = Localizer(path, cfg)
+    seen, real = [], loc.dense.run
+
+    def spy(desc, cam, T_start, *a, **kw):
+        seen.append((desc, T_start))
+        return real(desc, cam, T_start, *a, **kw)
+    loc.dense.run = spy
+    query = loc.describe(rolled, fr.camera)
+    res = loc.localize_features(query)
+    assert res.success, res.reason
+    assert [a.source for a in res.attempts] == ['matched'] and res.attempts[0].kept
+    start = res.attempts[0].T_start
+    turn = round(roll_deg(start, loc.views.up))
+    assert abs(turn + roll) < 10.0, turn
+    # the dense stage ran on the query described turned upright, from the start turned so
+    desc, T_dense = seen[0]
+    assert not torch.equal(desc, query.desc)
+    assert np.allclose(T_dense, make_pose(rz(turn), np.zeros(3)) @ start)
+    # and the pose and inliers it kept are turned back: the rolled camera's, its pixels
+    dt, dr = pose_error(res.T_cw, T_true)
+    assert dt < 5 * MAX_T_CM and dr < 5 * MAX_R_DEG, (dt, dr)
+    assert _median_residual_px(res) < 3.0
+    # with the option off, the dense stage sees the rolled query's own descriptors
+    seen.clear()
+    loc.config = with_overrides(cfg, {'roll.from_matched': False})
+    loc.localize_features(query)
+    assert seen and all(d is query.desc for d, _ in seen)
+
+
+def test_cell_texture_is_the_grey_spread_of_each_cell():
+    image = np.full((16, 24, 3), 30, np.uint8)
+    image[:8, 8:16] = [[0], [100]] * 4              # rows alternate 0 and 100: spread 50
+    tex = cell_texture(image, (2, 3))
+    assert tex.shape == (2, 3)
+    assert tex[0, 1] == pytest.approx(50.0) and float(tex.sum()) == pytest.approx(50.0)
+
+
+def test_flat_query_cells_are_not_matched(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    image = read_image(fr.image_path).copy()
+    h, w = image.shape[:2]
+    box = (w // 4, h // 4, w // 2, 3 * h // 4)                  # x0, y0, x1, y1
+    image[box[1]:box[3], box[0]:box[2]] = 30                     # a flat occluder
+    cfg = with_overrides(LocalizerConfig(), {'roll.hypotheses': (), 'dense.min_texture': 0.5})
+    loc = Localizer(path, cfg)
+
+    def inside(res):
+        s = res.working_camera.width / fr.camera.width
+        x0, y0, x1, y1 = (v * s for v in box)
+        uv, cell = res.inliers_uv, loc.stride                 # one cell in from its edges
+        return int(np.sum((uv[:, 0] > x0 + cell) & (uv[:, 0] < x1 - cell) &
+                          (uv[:, 1] > y0 + cell) & (uv[:, 1] < y1 - cell)))
+    res = loc.localize(image, fr.camera)
+    assert res.success and res.source == 'dense', res.reason
+    assert inside(res) == 0
+    assert pose_error(res.T_cw, fr.T_cw)[0] < 2 * MAX_T_CM
+    # without the texture gate the occluder's cells are matched, and some pass as inliers
+    loc.config = with_overrides(cfg, {'dense.min_texture': 0.0})
+    res = loc.localize(image, fr.camera)
+    assert res.success and inside(res) > 0, res.reason
+
+
+def test_guided_pairs_match_within_the_radius_by_mutual_best_descriptor():
+    cam = CAM
+    rng = np.random.default_rng(0)
+    uv = rng.uniform([50, 50], [590, 430], (40, 2))
+    X = cam.unproject(uv, np.full(len(uv), 2.0))                 # camera = world frame
+    desc = torch.nn.functional.normalize(torch.randn(40, 16, generator=torch.Generator()
+                                                     .manual_seed(0)), dim=1)
+    # keypoints 2 px off their points, the same descriptors; the last point's keypoint is
+    # 20 px off, and the first two points' keypoints have each other's descriptors
+    q_uv = torch.from_numpy(uv + 2.0).float()
+    q_uv[-1] += 18.0
+    q_desc = desc.clone()
+    q_desc[[0, 1]] = desc[[1, 0]]
+    pairs = guided_pairs(X, desc, np.eye(4), cam, q_uv, q_desc, 6.0, 0.5)
+    got = {tuple(p) for p in pairs.tolist()}
+    assert got == {(i, i) for i in range(2, 39)}
+    assert len(guided_pairs(X, desc, np.eye(4), cam, q_uv, q_desc, 30.0, 0.5)) == 40 - 2
+
+
+def test_keypoint_step_refines_the_dense_pose_on_the_keyframes_keypoints(synthetic_map):
+    path, scene = synthetic_map
+    fr = load_dataset(scene).split('test')[0]
+    image = read_image(fr.image_path)
+    # the synthetic test views are several keyframe spacings from the keyframes
+    cfg = with_overrides(LocalizerConfig(), {'roll.hypotheses': (),
+                                             'keypoints.max_spacings': 1e3})
+    loc = Localizer(path, cfg)
+    assert loc.keypoint_step.available
+    res = loc.localize(image, fr.camera)
+    assert res.success and res.source == 'dense', res.reason
+    assert res.keypoint_inliers >= cfg.keypoints.min_inliers
+    assert len(res.inliers_uv) == res.keypoint_inliers and res.times['keypoint_step'] > 0
+    assert res.dense_inliers > 0 and pose_error(res.T_cw, fr.T_cw)[0] < MAX_T_CM
+    assert _median_residual_px(res) < 1.5
+    # off, or a pose that may not move: the dense pose stands
+    for over in ({'keypoints.enabled': False}, {'keypoints.max_move_m': 1e-9}):
+        loc.config = with_overrides(cfg, over)
+        off = loc.localize(image, fr.camera)
+        assert off.success and off.keypoint_inliers == 0
+        assert len(off.inliers_uv) == off.dense_inliers
+    assert off.times['keypoint_step'] > 0 and np.allclose(off.T_cw, loc.localize(
+        image, fr.camera).T_cw)
+    # no keyframe within max_spacings: the step does not run
+    loc.config = with_overrides(cfg, {'keypoints.max_spacings': 1e-6})
+    res = loc.localize(image, fr.camera)
+    assert res.success and res.keypoint_inliers == 0 and res.times['keypoint_step'] == 0
 
 
 def test_turns_are_ranked_by_their_per_view_matches(synthetic_map):

@@ -7,10 +7,11 @@ Settings of :class:`liteloc_ros.localization.localizer.Localizer`, nested by pip
 :class:`LocalizerConfig` holds one sub-config per stage: ``sparse`` (keypoints to landmarks,
 coarse pose), ``dense`` (render, ``coarse`` / ``fine`` matching, lifting, ``condense``, PnP
 and acceptance of each refinement iteration), ``prior`` (use of a prior pose), ``pnp``
-(the RANSAC shared by both PnP stages) and ``tracking`` (frame-to-frame tracking,
-:class:`liteloc_ros.localization.tracking.Tracker`). Every sub-config validates itself on
-construction; they are frozen, so change them with :func:`dataclasses.replace` or
-:func:`with_overrides`.
+(the RANSAC shared by both PnP stages), ``tracking`` (frame-to-frame tracking,
+:class:`liteloc_ros.localization.tracking.Tracker`) and those of what the mapping views give
+(``retrieval``, ``views``, ``keypoints``, ``roll``: :mod:`.config_views`). Every sub-config
+validates itself on construction; they are frozen, so change them with
+:func:`dataclasses.replace` or :func:`with_overrides`.
 
 Pixel thresholds are given for a :data:`REFERENCE_LONG_SIDE` long side and scale with the
 working image. Presets (:data:`confs`, :func:`get_conf`): ``'default'``, the defaults below
@@ -24,13 +25,11 @@ are: ``docs/decisions/localization.md``.
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar, Dict, Optional
 
-import numpy as np
-
 from ._checks import (check_choice, check_ints, check_non_negative, check_positive,
                       check_types, check_unit)
 from .condense import BACKENDS as CONDENSE_BACKENDS
+from .config_views import KeypointsConf, RetrievalConf, RollConf, ViewsConf
 from ..cpu import PRECISIONS
-from ..networks.matchers import MATCHERS
 from ..overrides import get_field, with_overrides  # noqa: F401 (this module's API)
 
 PRIOR_MODES = ('auto', 'always', 'never')
@@ -243,6 +242,17 @@ class DenseConf:
         moved the content of the render it matched by less than this (pixels at 640 px, the
         90th percentile of the rendered surface's motion): a pose the field reproduces when
         re-rendered, to within one descriptor cell (8 px at 640; 0: off)
+    :param damping: a kept iteration that moves the view half as much as the one before it
+        or more, and by ``settle_px`` or more, is followed this fraction of the way (the next
+        render is at that pose): the field's bias makes the stage overshoot back and forth
+        about a pose near the truth, which half steps settle and a walk away from it does not
+        (in (0, 1]; 1, the default, and without the settle gate: off; at 0.5 the hole-punched
+        far views gained two poses, both wrong by 22-28 cm)
+    :param min_texture: query cells whose grey levels vary less than this (standard
+        deviation over the cell, 0-255 levels) are not matched: a flat patch (an occluder, a
+        saturated or black area, the corners a turned image leaves) has no descriptor that
+        says where it is, and its matches only lower the inlier ratio (0, the default: off;
+        at 0.5 it won one rolled far view and cost two hole-punched ones their 10 cm)
     """
 
     _PATH: ClassVar[str] = 'dense'
@@ -268,6 +278,8 @@ class DenseConf:
     stop_step_deg: float = 0.05
     stop_no_gain: bool = False
     settle_px: float = 8.0
+    damping: float = 1.0
+    min_texture: float = 0.0
 
     def __post_init__(self) -> None:
         check_types(self, {'coarse': CoarseConf, 'fine': FineConf, 'condense': CondenseConf})
@@ -279,7 +291,9 @@ class DenseConf:
         check_positive(self, ('threshold_px', 'depth_max_rel_spread', 'max_step_m',
                               'max_step_deg'))
         check_unit(self, ('min_alpha', 'min_inlier_ratio', 'min_inlier_ratio_local'))
-        check_non_negative(self, ('stop_step_m', 'stop_step_deg', 'settle_px'))
+        if not 0.0 < self.damping <= 1.0:
+            raise ValueError(f'{self._PATH}.damping must be in (0, 1], got {self.damping!r}')
+        check_non_negative(self, ('stop_step_m', 'stop_step_deg', 'settle_px', 'min_texture'))
 
 
 @dataclass(frozen=True)
@@ -417,131 +431,6 @@ class TrackingConf:
 
 
 @dataclass(frozen=True)
-class RetrievalConf:
-    """
-    Starts from the mapping views, when the sparse stage's hypotheses (or the prior) fail.
-
-    The map's mapping views nearest the query by global descriptor
-    (:mod:`liteloc_ros.retrieval`) give two more kinds of start: a sparse stage on only the
-    landmarks inside their frusta (far fewer wrong matches than against the whole map), then
-    the dense stage from each view's own pose, all-vs-all, which matches globally in the
-    image and so can turn from a view 20-50 deg away. A map without global descriptors
-    skips both. Off by default: on the far-view splits measured they found no right pose a
-    default start missed, and on views that see no mapped surface they let wrong ones
-    (11-34 cm off) through the dense stage's acceptance.
-
-    :param enabled: try them at all
-    :param top_k: mapping views retrieved
-    :param covisible: the sparse stage on the landmarks those views see
-    :param view_starts: the dense stage from each retrieved view's pose
-    :param first_step_m: largest camera-centre move of the first dense iteration from a view
-        start (metres; the later ones keep ``dense.max_step_m``)
-    :param first_step_deg: largest rotation of that first iteration (degrees; the later ones
-        keep ``dense.max_step_deg``)
-    :param max_depth_m: a landmark farther than this from a view's camera is not counted as
-        seen by it
-    """
-
-    _PATH: ClassVar[str] = 'retrieval'
-
-    enabled: bool = False
-    top_k: int = 3
-    covisible: bool = True
-    view_starts: bool = True
-    first_step_m: float = 1.0
-    first_step_deg: float = 60.0
-    max_depth_m: float = 10.0
-
-    def __post_init__(self) -> None:
-        check_ints(self, {'top_k': 1})
-        check_positive(self, ('first_step_m', 'first_step_deg', 'max_depth_m'))
-
-
-@dataclass(frozen=True)
-class ViewsConf:
-    """
-    Starts from per-view matching, when the sparse stage's hypotheses fail.
-
-    The query's XFeat keypoints are matched to each of the ``top_k`` keyframes of the map
-    (:mod:`liteloc_ros.mapping.view_points`) nearest it by global descriptor, one view at a
-    time, with a matcher that holds across 30-60 deg of viewpoint (:mod:`..networks.matchers`);
-    the matches, lifted through each keyframe's own 3D points, go to one PnP-RANSAC, as hloc
-    and the classical localizers do. A map without view points skips them.
-
-    :param enabled: try them at all
-    :param top_k: keyframes retrieved and matched
-    :param matcher: ``'lighterglue'`` or ``'mnn'`` (:data:`..networks.matchers.MATCHERS`)
-    :param min_confidence: least match probability kept (``lighterglue``)
-    :param ratio: distance ratio test (``mnn``; 1.0 disables it)
-    :param max_keypoints: most query keypoints
-    :param threshold_px: RANSAC threshold of the PnP (pixels at 640 px)
-    :param min_inliers: fewest inliers of a pose (and fewest matches to try PnP)
-    :param min_inlier_ratio: fewest inliers of a pose as a fraction of the pooled matches
-    """
-
-    _PATH: ClassVar[str] = 'views'
-
-    enabled: bool = True
-    top_k: int = 3
-    matcher: str = 'lighterglue'
-    min_confidence: float = 0.1
-    ratio: float = 0.9
-    max_keypoints: int = 1024
-    threshold_px: float = 8.0
-    min_inliers: int = 20
-    min_inlier_ratio: float = 0.1
-
-    def __post_init__(self) -> None:
-        check_ints(self, {'top_k': 1, 'max_keypoints': 8, 'min_inliers': 4})
-        check_positive(self, ('threshold_px',))
-        check_unit(self, ('min_confidence', 'ratio', 'min_inlier_ratio'))
-        check_choice(self, 'matcher', tuple(MATCHERS))
-
-
-@dataclass(frozen=True)
-class RollConf:
-    """
-    Turned cameras: the query rectified upright before it is described.
-
-    The descriptors (and the field distilled from them) are not invariant to a rotation about
-    the optical axis. Upright is the mapping views' mean up. With a prior pose (or a tracked
-    one) the query is turned by that pose's roll against it; without one, or when that
-    fails, the query is described turned by each roll hypothesis, and the ``max_tries`` whose
-    sparse stage finds the most inliers are localized in that order until one succeeds. A
-    map without its mapping views has no up: only the hypotheses are tried.
-
-    :param use_prior: turn the query by its prior's roll when it exceeds ``min_deg``
-    :param use_gravity: without a prior, turn the query by the roll of a measured up direction
-        (an IMU's gravity) when one is given; the roll hypotheses are then not tried
-    :param min_deg: a smaller roll is left alone (the descriptors tolerate it)
-    :param hypotheses: image rotations (degrees) tried after an upright query fails; every
-        45 degrees, since a roll 45 degrees from the nearest one already loses views; empty:
-        none
-    :param max_tries: most hypotheses localized (after the ranking; each failed try costs
-        a whole localization)
-    """
-
-    _PATH: ClassVar[str] = 'roll'
-
-    use_prior: bool = True
-    use_gravity: bool = True
-    min_deg: float = 10.0
-    hypotheses: tuple = (90.0, -90.0, 180.0, 45.0, -45.0, 135.0, -135.0)
-    max_tries: int = 2
-
-    def __post_init__(self) -> None:
-        check_non_negative(self, ('min_deg', 'max_tries'))
-        try:
-            angles = tuple(float(a) for a in self.hypotheses)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f'{self._PATH}.hypotheses must be a list of degrees, got '
-                             f'{self.hypotheses!r}') from e
-        if not all(np.isfinite(angles)):
-            raise ValueError(f'{self._PATH}.hypotheses must be finite, got {angles}')
-        object.__setattr__(self, 'hypotheses', angles)
-
-
-@dataclass(frozen=True)
 class LocalizerConfig:
     """
     Options of :class:`liteloc_ros.localization.localizer.Localizer`; validated on construction.
@@ -557,6 +446,7 @@ class LocalizerConfig:
     :param prior: use of a prior pose
     :param retrieval: starts from the mapping views nearest the query
     :param views: starts from per-view matching against the retrieved keyframes
+    :param keypoints: the last step, on real keypoints of the keyframes near the pose
     :param roll: turned cameras
     :param pnp: PnP-RANSAC of both stages
     :param tracking: frame-to-frame tracking (used by
@@ -578,6 +468,7 @@ class LocalizerConfig:
     prior: PriorConf = field(default_factory=PriorConf)
     retrieval: RetrievalConf = field(default_factory=RetrievalConf)
     views: ViewsConf = field(default_factory=ViewsConf)
+    keypoints: KeypointsConf = field(default_factory=KeypointsConf)
     roll: RollConf = field(default_factory=RollConf)
     pnp: PnPConf = field(default_factory=PnPConf)
     tracking: TrackingConf = field(default_factory=TrackingConf)
@@ -587,7 +478,7 @@ class LocalizerConfig:
     def __post_init__(self) -> None:
         check_types(self, {'sparse': SparseConf, 'dense': DenseConf, 'prior': PriorConf,
                            'retrieval': RetrievalConf, 'views': ViewsConf, 'roll': RollConf,
-                           'pnp': PnPConf,
+                           'keypoints': KeypointsConf, 'pnp': PnPConf,
                            'tracking': TrackingConf})
         check_positive(self, ('pose_min_sigma_px',))
         if self.precision not in PRECISIONS:

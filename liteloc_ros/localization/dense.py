@@ -23,14 +23,14 @@ import torch.nn.functional as F
 from . import matching
 from .condense import condense
 from .config import LocalizerConfig
-from .dense_view import cell_centres, DenseGrid, DenseView, lifting_depth
+from .dense_view import cell_centres, DenseGrid, DenseView, lifting_depth, textured_cells
 from .pnp import estimate_pose_ratio, PnPResult
 from .profiling import Timer
 from .results import Estimate
 from ..camera import Camera
 from ..gaussians.gaussian_field import GaussianField
 from ..gaussians.rendering import EPS2D, render
-from ..geometry import rotation_angle_deg
+from ..geometry import interpolate_pose, rotation_angle_deg
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +66,50 @@ class Trial(NamedTuple):
         res, sel = self.pnp, self.selected
         return Estimate(res.T_cw, self.q_uv[sel][res.inliers], self.X[sel][res.inliers],
                         int(res.num_inliers), len(self.q_uv), len(sel))
+
+
+class _Walk:
+    """
+    The kept iterations of one dense run: the best estimate, the pose to render next, moves.
+
+    :param T_start: the start pose (rendered first)
+    :param keep_best: ``dense.keep_best``
+    :param damping: ``dense.damping``
+    :param settle_px: the settle gate's threshold (0: off, and no damping): only moves that
+        leave the stage unsettled are damped
+    """
+
+    def __init__(self, T_start: np.ndarray, keep_best: bool, damping: float,
+                 settle_px: float):
+        self.T, self.keep_best, self.damping = T_start, keep_best, damping
+        self.settle_px = settle_px
+        self.best: Optional[Estimate] = None
+        self.best_ratio = 0.0
+        self.moved: List[float] = []      # 640-px content motion of each kept iteration
+
+    def keep(self, trial: 'Trial', view: DenseView, cell: int, scale: float
+             ) -> Tuple[float, float, float, bool]:
+        """
+        Keep a solved iteration: ``(shift, step_m, step_deg, gained)``.
+
+        :param view: the view it matched (its content's motion is the iteration's move)
+        :param cell: render pixels per descriptor cell (the motion's sampling)
+        :param scale: 640-px pixels per render pixel
+        :return: the move of the view's content (render pixels), the pose step, and whether
+            the inlier ratio is the best so far
+        """
+        res = trial.pnp
+        step_m, step_deg = pose_step(res.T_cw, self.T)
+        shift = view.shift_px(res.T_cw, cell)
+        self.moved.append(shift * scale)
+        ratio = res.num_inliers / len(trial.selected)
+        gained = self.best is None or ratio > self.best_ratio
+        if self.best is None or not self.keep_best or ratio >= self.best_ratio:
+            self.best, self.best_ratio = trial.estimate(), ratio
+        damp = self.damping < 1.0 and self.settle_px > 0 and len(self.moved) > 1 and \
+            self.moved[-1] >= max(0.5 * self.moved[-2], self.settle_px)
+        self.T = interpolate_pose(self.T, res.T_cw, self.damping) if damp else res.T_cw
+        return shift, step_m, step_deg, gained
 
 
 class DenseOutcome(NamedTuple):
@@ -127,7 +171,8 @@ class DenseStage:
             max_offset: Optional[Tuple[float, float]] = None,
             stop_shift_px: float = 0.0, warp_px: float = 0.0,
             first_step: Optional[Tuple[float, float]] = None,
-            settle_px: Optional[float] = None) -> DenseOutcome:
+            settle_px: Optional[float] = None,
+            texture: Optional[torch.Tensor] = None) -> DenseOutcome:
         """
         Dense iterations from ``T_start``: each renders, matches, lifts, condenses, solves.
 
@@ -146,46 +191,43 @@ class DenseStage:
         :param first_step: largest step ``(m, deg)`` until an iteration is kept (None: the
             ``dense.max_step_*`` of every iteration): a start far in angle must turn at once
         :param settle_px: the settle gate (None: ``dense.settle_px``; 0: off; :meth:`_unsettled`)
+        :param texture: the query cells' grey-level spread ``[h, w]`` (``dense.min_texture``;
+            None: every cell is matched)
         :return: the outcome (:class:`DenseOutcome`; its view is the last real render)
         """
         cfg = self.config.dense
         grid = DenseGrid.of(cam_w, self.stride, cfg.render_downsample, cfg.fine.full_res)
         query_coarse = desc.permute(1, 2, 0)                      # [h, w, D]
-        query_fine, T = None, T_start
-        best, best_ratio, centroids = None, 0.0, None
+        query_fine, textured, centroids = None, self.textured(texture), None
+        settle = cfg.settle_px if settle_px is None else settle_px
+        walk = _Walk(T_start, cfg.keep_best, cfg.damping, settle)
         n_iters = cfg.iters if iters is None else iters
         radius = cfg.coarse.first_radius if first_radius is None else first_radius
         it, why, n_run, last_render = 0, '', 0, None
-        moved = []                  # 640-px content motion of each kept iteration's step
         cell = self.stride // cfg.render_downsample                 # render pixels per cell
-        view, offset, radius = self._first_window(first_view, grid, T, cell, radius)
+        view, offset, radius = self._first_window(first_view, grid, walk.T, cell, radius)
         while it < n_iters:
-            if view is None or (view.T_cw is not T and view is not first_view):
-                view, last_render = self._render_for(T, grid, cell, last_render, warp_px, times)
+            if view is None or (view.T_cw is not walk.T and view is not first_view):
+                view, last_render = self._render_for(walk.T, grid, cell, last_render, warp_px,
+                                                     times)
             n_run += 1
             if query_fine is None and grid.window > 1:
                 with Timer(times, 'fine_match'):
                     query_fine = matching.upsample_map(query_coarse, grid.h * grid.window,
                                                        grid.w * grid.window)
             trial = self.match_and_solve(query_coarse, query_fine, view, grid, radius, offset,
-                                         centroids, cam_w, px, times)
-            res, sel, centroids = trial.pnp, trial.selected, trial.centroids
-            why = trial.reason or self._gate(trial, T, T_start, it, best is None, radius,
-                                             max_offset, first_step)
+                                         centroids, cam_w, px, times, textured)
+            centroids = trial.centroids
+            why = trial.reason or self._gate(trial, walk.T, T_start, it, walk.best is None,
+                                             radius, max_offset, first_step)
             if why:
                 logger.debug('dense iteration %d (radius %d) not kept: %s', it, radius, why)
-                if best is None and radius > 0 and retry_all:
+                if walk.best is None and radius > 0 and retry_all:
                     radius, centroids, offset = 0, None, (0, 0)  # the same view, all-vs-all
                     continue
                 break
-            step_m, step_deg = pose_step(res.T_cw, T)
-            shift = view.shift_px(res.T_cw, cell)             # render pixels
-            moved.append(shift * cfg.render_downsample / px)
-            T = res.T_cw
-            ratio = res.num_inliers / len(sel)
-            gained = best is None or ratio > best_ratio
-            if best is None or not cfg.keep_best or ratio >= best_ratio:
-                best, best_ratio = trial.estimate(), ratio
+            shift, step_m, step_deg, gained = walk.keep(trial, view, cell,
+                                                        cfg.render_downsample / px)
             it += 1
             radius, offset = cfg.coarse.radius, (0, 0)
             if (stop_shift_px > 0 and it < n_iters and shift < stop_shift_px) \
@@ -194,26 +236,32 @@ class DenseStage:
                 break
             if view is first_view:
                 view = None                           # render at the new pose next
-        unsettled = self._unsettled(moved, n_iters, settle_px)
+        best, unsettled = walk.best, self._unsettled(walk.moved, n_iters, settle)
         if best is not None and unsettled:
             best, why = None, unsettled
         if best is not None and cfg.final_downsample:
-            best, n_run = self.final_iteration(query_coarse, best, cam_w, px, times), n_run + 1
+            best = self.final_iteration(query_coarse, best, cam_w, px, times, textured)
+            n_run += 1
         return DenseOutcome(best, n_run, why, last_render)
 
-    def _unsettled(self, moved: List[float], n_iters: int, settle_px: Optional[float]) -> str:
+    def textured(self, texture: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+        """Return which query cells may be matched (flat ``[h w]`` bool; None: all of them)."""
+        ok = textured_cells(texture, self.config.dense.min_texture)
+        return None if ok is None else ok.reshape(-1)
+
+    @staticmethod
+    def _unsettled(moved: List[float], n_iters: int, thr: float) -> str:
         """
         Why the kept iterations do not count as settled ('' when they do, or the gate is off).
 
         A pose is settled when an iteration that rendered there moved it by less than
-        ``settle_px`` (640-px pixels; None: ``dense.settle_px``; 0: the gate is off):
+        ``thr`` (640-px pixels, ``dense.settle_px`` or the caller's; 0: the gate is off):
         re-rendered, the field reproduces it. In a part of the field no mapping view
         constrained, the iterations keep walking (5-15 cm and 1-3 deg a step) with a third of
         the matches as inliers, towards poses tens of centimetres off; converging iterations
         step by 1-3 cm at most after the first. One iteration (no second render to confirm
         it) is not judged.
         """
-        thr = self.config.dense.settle_px if settle_px is None else settle_px
         if thr <= 0 or n_iters < 2 or not moved or min(moved) < thr:
             return ''
         return (f'dense stage did not settle: no kept iteration moved the view by less than '
@@ -282,7 +330,8 @@ class DenseStage:
         return why
 
     def final_iteration(self, query_coarse: torch.Tensor, best: Estimate, cam_w: Camera,
-                        px: float, times: Dict[str, float]) -> Estimate:
+                        px: float, times: Dict[str, float],
+                        textured: Optional[torch.Tensor] = None) -> Estimate:
         """
         One more iteration from the converged pose at ``dense.final_downsample``.
 
@@ -299,7 +348,7 @@ class DenseStage:
                 query_fine = matching.upsample_map(query_coarse, grid.h * grid.window,
                                                    grid.w * grid.window)
         trial = self.match_and_solve(query_coarse, query_fine, view, grid, cfg.coarse.radius,
-                                     (0, 0), None, cam_w, px, times)
+                                     (0, 0), None, cam_w, px, times, textured)
         why = trial.reason or self.rejection(trial.pnp, best.T_cw, -1, len(trial.selected))
         if why:
             logger.debug('final dense iteration not kept: %s', why)
@@ -323,9 +372,12 @@ class DenseStage:
     def match_and_solve(self, query_coarse: torch.Tensor, query_fine: Optional[torch.Tensor],
                         view: DenseView, grid: DenseGrid, radius: int,
                         offset: Tuple[float, float], centroids: Optional[np.ndarray],
-                        cam_w: Camera, px: float, times: Dict[str, float]) -> 'Trial':
+                        cam_w: Camera, px: float, times: Dict[str, float],
+                        textured: Optional[torch.Tensor] = None) -> 'Trial':
         """
         One dense iteration against ``view``: coarse and fine matches, lifting, condensing, PnP.
+
+        :param textured: the query cells that may be matched (:meth:`textured`; None: all)
 
         :return: the trial; its ``reason`` is set (and ``pnp`` None) when too few matches
             reached the PnP, else the PnP result still has to pass :meth:`rejection`
@@ -333,6 +385,10 @@ class DenseStage:
         cfg = self.config.dense
         with Timer(times, 'coarse_match'):
             coarse = self.coarse_matches(query_coarse, view, grid, radius, offset)
+            if textured is not None:
+                keep = textured[coarse.query_idx]
+                coarse = matching.CoarseMatches(coarse.query_idx[keep], coarse.rendered_idx[keep],
+                                                coarse.confidence[keep])
         if len(coarse) < 3:
             return Trial(f'{len(coarse)} coarse matches', centroids=centroids)
         with Timer(times, 'fine_match'):

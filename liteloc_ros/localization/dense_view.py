@@ -38,6 +38,33 @@ def cell_centres(idx: torch.Tensor, w: int) -> torch.Tensor:
     return torch.stack([(idx - rows * w).float() + 0.5, rows.float() + 0.5], dim=1)
 
 
+def cell_texture(image: np.ndarray, grid: Tuple[int, int]) -> torch.Tensor:
+    """
+    Return the standard deviation of the grey levels (0-255) in each cell of an image's grid.
+
+    The query side's counterpart of a render's opacity: a flat cell carries no position.
+
+    :param image: RGB ``[H, W, 3]`` uint8 image (the working image, as described)
+    :param grid: ``(h, w)`` cells, each ``H / h x W / w`` pixels
+    :return: ``[h, w]`` float32
+    """
+    grey = torch.from_numpy(np.ascontiguousarray(image)).float().mean(dim=2)[None, None]
+    mean = F.adaptive_avg_pool2d(grey, grid)[0, 0]
+    mean_sq = F.adaptive_avg_pool2d(grey * grey, grid)[0, 0]
+    return (mean_sq - mean * mean).clamp_min(0.0).sqrt()
+
+
+def textured_cells(texture: Optional[torch.Tensor], min_texture: float
+                   ) -> Optional[torch.Tensor]:
+    """
+    Return the cells of a query that may be matched: ``[h, w]`` bool (None: every cell).
+
+    :param texture: the query's :func:`cell_texture` (None: unknown)
+    :param min_texture: ``dense.min_texture`` (0: every cell)
+    """
+    return None if texture is None or min_texture <= 0 else texture >= min_texture
+
+
 @dataclass
 class DenseGrid:
     """

@@ -26,14 +26,20 @@ sub-config of :class:`~liteloc_ros.localization.config.LocalizerConfig` named in
    [``dense.fine``], rendered pixels lifted to 3D with the rendered depth, K-means condensing
    [``dense.condense``], PnP-RANSAC, acceptance of the step; it stops early once a step is
    negligible or no longer gains inliers; with ``dense.final_downsample``, one more iteration
-   from the converged pose renders at that finer resolution.
-4. Covariance of the final pose from its inliers
+   from the converged pose renders at that finer resolution. With ``dense.min_texture`` flat
+   query cells are not matched; a per-view start whose own roll is large is refined on the
+   query described again upright by it (``roll.from_matched``).
+4. Keypoint step [``keypoints``]: the query's keypoints matched to the keyframes nearest the
+   dense pose, each keyframe point only near where that pose projects it, and the pose solved
+   again on them (:mod:`.keypoint_step`).
+5. Covariance of the final pose from its inliers
    (:func:`liteloc_ros.localization.covariance.pose_covariance`).
 
 The steps are also public for frame-to-frame tracking
 (:class:`liteloc_ros.localization.tracking.Tracker`): :meth:`Localizer.describe` (step 1 and
-the descriptors), :meth:`Localizer.localize_features` (steps 2-4 on described features) and
-:meth:`Localizer.refine` (steps 3-4 from a given pose, the first iteration optionally local).
+the descriptors), :meth:`Localizer.localize_features` (steps 2-5 on described features) and
+:meth:`Localizer.refine` (steps 3 and 5 from a given pose, the first iteration optionally
+local).
 
 Threads: the localizer never changes torch's thread count; set ``torch.set_num_threads`` in the
 caller (the ROS node, the evaluation CLI). Condensing with ``dense.condense.backend='faiss'``
@@ -48,7 +54,6 @@ from pathlib import Path
 import time
 from typing import Dict, Iterator, List, Optional, Tuple
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -58,11 +63,13 @@ from .config import LocalizerConfig, pixel_scale
 from .covariance import pose_covariance
 from .dense import DenseStage, pose_step, train_scale
 from .dense_view import DenseView
+from .keypoint_step import KeypointStep
 from .profiling import Timer
+from .query import check_inputs, describe_working, working_view
 from .results import Estimate, LocalizationResult, QueryFeatures, TIME_KEYS, validate_pose
 from .sparse import Hypothesis, SparseStage
 from .starts import AttemptLog, Start
-from .upright import roll_deg, turn_image, turn_pose, turn_result_back, up_roll
+from .upright import roll_deg, turn_estimate_back, turn_pose, turn_result_back, up_roll
 from .view_match import matched_starts, ViewMatcher
 from .views import MapViews
 from ..camera import Camera
@@ -121,6 +128,7 @@ class Localizer:
         if not self.views.can_retrieve:
             logger.info('the map has no global descriptors of its views: no retrieval starts')
         self.view_matcher = ViewMatcher(getattr(m, 'points', {}) or {}, view_tensors, self.views)
+        self.keypoint_step = KeypointStep(self.view_matcher)
         if not self.view_matcher.available:
             logger.info('the map has no view points: no per-view matching starts')
         logger.info('localizer ready: %d Gaussians, %d landmarks, %s backbone, device %s',
@@ -283,18 +291,18 @@ class Localizer:
         :raises ValueError: on an invalid image or camera
         """
         t0 = time.perf_counter()
-        self._check_inputs(image_rgb, camera)
-        with torch.inference_mode(), profiling.stage('descriptors'):
-            image_w, cam_w = self._working_view(image_rgb, camera)
-            if turn_deg:
-                image_w = turn_image(image_w, cam_w, turn_deg)
-            keypoints = None
-            if self.view_matcher.available and self.config.views.enabled:
-                desc, _, keypoints = self.extractor.describe_sparse(
-                    image_w, self.config.views.max_keypoints)
-            else:
-                desc, _ = self.extractor.describe(image_w)      # [D, h, w]
-        return QueryFeatures(cam_w, desc, time.perf_counter() - t0, float(turn_deg), keypoints)
+        check_inputs(image_rgb, camera)
+        with profiling.stage('descriptors'):
+            image_w, cam_w = working_view(image_rgb, camera, self.extractor)
+        return self._describe_working(image_w, cam_w, turn_deg, t0)
+
+    def _describe_working(self, image_w: np.ndarray, cam_w: Camera, turn_deg: float,
+                          t0: float, keypoints: bool = True) -> QueryFeatures:
+        """Describe a working image turned by ``turn_deg`` (:func:`.query.describe_working`)."""
+        views = self.config.views
+        n = views.max_keypoints if keypoints and self.view_matcher.available and \
+            views.enabled else 0
+        return describe_working(self.extractor, image_w, cam_w, turn_deg, t0, n)
 
     def localize_features(self, query: QueryFeatures, prior_T_cw: Optional[np.ndarray] = None,
                           start_time: Optional[float] = None,
@@ -384,7 +392,7 @@ class Localizer:
         px = pixel_scale(query.camera)
         with torch.inference_mode():
             out = self.dense.run(query.desc, query.camera, turn_pose(T_start, query.turn_deg),
-                                 px, times,
+                                 px, times, texture=query.texture,
                                  first_radius=first_radius, iters=iters, retry_all=retry_all,
                                  first_view=first_view, max_offset=max_offset,
                                  stop_shift_px=stop_shift_px, warp_px=warp_px,
@@ -402,32 +410,6 @@ class Localizer:
 
     # ------------------------------------------------------------------ internals
 
-    @staticmethod
-    def _check_inputs(image: np.ndarray, camera: Camera) -> None:
-        if not isinstance(camera, Camera):
-            raise ValueError(f'camera must be a liteloc_ros.camera.Camera, got {type(camera)}')
-        if not isinstance(image, np.ndarray):
-            raise ValueError(f'image must be a numpy array, got {type(image)}')
-        if image.dtype != np.uint8:
-            raise ValueError(f'image must be uint8, got {image.dtype}')
-        if image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(f'image must be RGB [H, W, 3], got shape {image.shape}')
-        if image.shape[:2] != (camera.height, camera.width):
-            raise ValueError(f'image is {image.shape[1]}x{image.shape[0]} but the camera is '
-                             f'{camera.width}x{camera.height}')
-
-    def _working_view(self, image: np.ndarray, camera: Camera) -> Tuple[np.ndarray, Camera]:
-        if camera.has_distortion:
-            image = camera.undistort_image(image)
-            camera = camera.undistorted()
-        W, H = self.extractor.input_size(camera.width, camera.height)
-        if (W, H) != (camera.width, camera.height):
-            interp = cv2.INTER_AREA if W * H < camera.width * camera.height else \
-                cv2.INTER_LINEAR
-            image = cv2.resize(image, (W, H), interpolation=interp)
-            camera = camera.scaled(W, H)
-        return np.ascontiguousarray(image), camera
-
     def _failure(self, reason: str, sparse_inliers: int = 0) -> LocalizationResult:
         logger.debug('localization failed: %s', reason)
         return LocalizationResult(False, reason, None, None, 'none', sparse_inliers=sparse_inliers)
@@ -435,7 +417,7 @@ class Localizer:
     def _localize(self, query: QueryFeatures, prior: Optional[np.ndarray],
                   times: Dict[str, float], retrieve: bool = True) -> LocalizationResult:
         """
-        Run steps 2-4 of the pipeline on one described query (in its turned camera).
+        Run steps 2-5 of the pipeline on one described query (in its turned camera).
 
         Starts, in order, until the dense stage keeps one: the sparse hypotheses (or the
         prior); then, unless the first sparse pose stands alone (supported, ``dense.require``
@@ -467,8 +449,8 @@ class Localizer:
                 best = self._first_kept(query, self._retrieved_starts(query, px, times),
                                         px, times, log)
             if best is not None:
-                result = self._finish(best[0], cam_w, 'prior' if best[1] == 'prior' else
-                                      'dense', sparse_inl)
+                result = self._finish_dense(query, best[0], 'prior' if best[1] == 'prior'
+                                            else 'dense', sparse_inl, times)
             else:
                 result = self._failure(log.summary(reason), sparse_inl)
         result.attempts = log.attempts
@@ -512,19 +494,52 @@ class Localizer:
 
     def _first_kept(self, query: QueryFeatures, starts: Iterator[Start], px: float,
                     times: Dict[str, float], log: AttemptLog) -> Optional[Tuple[Estimate, str]]:
-        """Run the dense stage from each start in turn: the first kept estimate and its kind."""
+        """
+        Run the dense stage from each start in turn: the first kept estimate and its kind.
+
+        A start may be refined on the query turned upright by its own roll
+        (:meth:`_upright_for`); its estimate is turned back to the query's camera.
+        """
+        turned: Dict[int, QueryFeatures] = {}
         for kind, T_start, hyp in starts:
             first_step = None
             if kind == 'view':
                 rc = self.config.retrieval
                 first_step = (rc.first_step_m, rc.first_step_deg)
-            out = self.dense.run(query.desc, query.camera, T_start, px, times,
-                                 first_radius=0 if kind == 'view' else None,
+            q, turn = self._upright_for(query, kind, T_start, times, turned)
+            out = self.dense.run(q.desc, query.camera, turn_pose(T_start, turn), px, times,
+                                 texture=q.texture, first_radius=0 if kind == 'view' else None,
                                  first_step=first_step)
             log.add(kind, T_start, hyp, out)
             if out.best is not None:
-                return out.best, kind
+                if turn:
+                    log.view = None             # rendered for the turned camera
+                return turn_estimate_back(out.best, query.camera, turn), kind
         return None
+
+    def _upright_for(self, query: QueryFeatures, kind: str, T_start: np.ndarray,
+                     times: Dict[str, float], turned: Dict[int, QueryFeatures]
+                     ) -> Tuple[QueryFeatures, float]:
+        """
+        Return the query the dense stage refines a start on, and its turn from ``query``.
+
+        A per-view matching start (``roll.from_matched``) whose roll against the map's up is
+        ``roll.min_deg`` or more: the query described again turned upright by that roll
+        (whole degrees, once per query and turn, kept in ``turned``); otherwise the query.
+        """
+        rc = self.config.roll
+        if kind != 'matched' or not rc.from_matched or query.image is None or \
+                self.views.up is None:
+            return query, 0.0
+        turn = round(roll_deg(T_start, self.views.up))
+        if abs(turn) < rc.min_deg:
+            return query, 0.0
+        if turn not in turned:
+            t0 = time.perf_counter()
+            turned[turn] = self._describe_working(query.image, query.camera,
+                                                  query.turn_deg + turn, t0, keypoints=False)
+            times['descriptors'] += time.perf_counter() - t0
+        return turned[turn], float(turn)
 
     def _retrieved_starts(self, query: QueryFeatures, px: float, times: Dict[str, float]
                           ) -> Iterator[Start]:
@@ -547,13 +562,27 @@ class Localizer:
             for i in idx:
                 yield 'view', self.views.T_cw[i], None
 
+    def _finish_dense(self, query: QueryFeatures, est: Estimate, source: str,
+                      sparse_inliers: int, times: Dict[str, float]) -> LocalizationResult:
+        """Build a dense estimate's result, refined by the keypoint step where it keeps one."""
+        final, why = self.keypoint_step.run(query, est, self.config.keypoints, times)
+        if why:
+            logger.debug('keypoint step not kept: %s', why)
+        result = self._finish(final, query.camera, source, sparse_inliers, dense=est)
+        if final is not est:
+            result.keypoint_inliers = final.num_inliers
+        return result
+
     def _finish(self, est: Estimate, cam_w: Camera, source: str, sparse_inliers: int,
-                cov: Optional[np.ndarray] = None) -> LocalizationResult:
+                cov: Optional[np.ndarray] = None,
+                dense: Optional[Estimate] = None) -> LocalizationResult:
         """
         Build the result of a sparse (``source='sparse'``) or dense stage estimate.
 
         :param cov: the estimate's covariance when it is already known (a sparse hypothesis
             carries its own, scaled by ``sparse.covariance_scale``); else computed here
+        :param dense: the dense estimate whose counts the result reports (default: ``est``;
+            the keypoint step's estimate replaces its pose and inliers)
         """
         if cov is None:
             cov = self._covariance(est, cam_w)
@@ -564,8 +593,9 @@ class Localizer:
         if source == 'sparse':
             return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers, 0, 0, 0,
                                       scene_depth_m=depth, **inliers)
+        counts = est if dense is None else dense
         return LocalizationResult(True, '', est.T_cw, cov, source, sparse_inliers,
-                                  est.num_inliers, est.num_matches, est.num_pnp,
+                                  counts.num_inliers, counts.num_matches, counts.num_pnp,
                                   scene_depth_m=depth, **inliers)
 
     def _covariance(self, est: Estimate, cam_w: Camera) -> np.ndarray:

@@ -26,7 +26,7 @@ SOURCES = ('sparse', 'dense', 'prior', 'none')
 MODES = ('single_shot', 'tracking')
 TIME_KEYS = ('descriptors', 'detection', 'sparse_matching', 'sparse_pnp', 'retrieval',
              'view_matching', 'render', 'coarse_match', 'fine_match', 'clustering', 'dense_pnp',
-             'total')
+             'keypoint_step', 'total')
 
 
 @dataclass
@@ -97,6 +97,8 @@ class LocalizationResult:
         tracking or with ``dense.iters=0``)
     :param turn_deg: the turn about the optical axis the image was described with
         (``config.roll``; the pose and the pixels are those of the image given)
+    :param keypoint_inliers: inliers of the keypoint step that gave the pose, and its inlier
+        pixels and points (``config.keypoints``; 0: the dense stage's pose stands)
     """
 
     success: bool
@@ -119,6 +121,7 @@ class LocalizationResult:
     working_camera: Optional[Camera] = field(default=None, repr=False)
     attempts: List[DenseAttempt] = field(default_factory=list, repr=False)
     turn_deg: float = 0.0
+    keypoint_inliers: int = 0
 
 
 def validate_pose(T: np.ndarray, name: str = 'pose', tol: float = 1e-4) -> np.ndarray:
@@ -181,6 +184,11 @@ class QueryFeatures:
         back
     :param keypoints: the working image's XFeat keypoints, for per-view matching, detected on
         first use (None when the map has no view points or per-view matching is off)
+    :param image: the working image before its turn, to describe it turned another way
+        (None: it cannot be)
+    :param texture: grey-level spread of each descriptor cell of the described (turned)
+        image ``[h, w]`` (:func:`~liteloc_ros.localization.dense_view.cell_texture`; None:
+        every cell is matched)
     """
 
     camera: Camera
@@ -188,3 +196,5 @@ class QueryFeatures:
     seconds: float
     turn_deg: float = 0.0
     keypoints: Optional[LazyKeypoints] = None
+    image: Optional[np.ndarray] = None
+    texture: Optional[torch.Tensor] = None

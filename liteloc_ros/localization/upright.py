@@ -14,12 +14,13 @@ The turn comes from a pose (its roll against the map's up) or from the up direct
 in the camera (gravity from an IMU), which are the same thing: the up vector in camera axes.
 """
 
+from dataclasses import replace
 from typing import Optional
 
 import cv2
 import numpy as np
 
-from .results import LocalizationResult
+from .results import Estimate, LocalizationResult
 from ..camera import Camera
 from ..geometry import make_pose
 
@@ -109,6 +110,14 @@ def turn_pose(T_cw: Optional[np.ndarray], angle_deg: float) -> Optional[np.ndarr
     if T_cw is None or not angle_deg:
         return T_cw
     return make_pose(rz(angle_deg), np.zeros(3)) @ T_cw
+
+
+def turn_estimate_back(est: Estimate, camera: Camera, angle_deg: float) -> Estimate:
+    """Return an estimate found in the turned ``camera`` for the camera it was turned from."""
+    if not angle_deg:
+        return est
+    return replace(est, T_cw=turn_back(est.T_cw, angle_deg),
+                   inliers_2d=turn_pixels(est.inliers_2d, camera, angle_deg))
 
 
 def turn_result_back(result: LocalizationResult, camera: Camera, angle_deg: float) -> None:

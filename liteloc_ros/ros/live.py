@@ -467,6 +467,21 @@ def _stage_times(processed: List[FrameRecord]) -> Dict[str, Dict[str, float]]:
     return out
 
 
+def longest_gap_s(records: Sequence[Any]) -> Optional[float]:
+    """
+    Return the longest stream time without a pose: between two posed images, or from the first.
+
+    :param records: the sent images' records (``stamp_ns``, ``success``), in stream order
+    :return: seconds; None without records
+    """
+    if not records:
+        return None
+    posed = [records[0].stamp_ns] + [r.stamp_ns for r in records if r.success]
+    if not records[-1].success:
+        posed.append(records[-1].stamp_ns)
+    return float(np.max(np.diff(posed), initial=0)) * 1e-9
+
+
 def _summarize(session: _Session, items: List[_Item], client: _LiveClient,
                T_base_cam: Optional[np.ndarray], attach: bool) -> Dict[str, Any]:
     """Score the images (``replay-eval``'s records and summary) and add the live numbers."""
@@ -488,6 +503,7 @@ def _summarize(session: _Session, items: List[_Item], client: _LiveClient,
         tracked_fraction=(sum(r.mode == 'tracking' for r in processed) / len(processed)
                           if processed else None),
         first_pose_s=(min(pose_times) - first) * 1e-9 if pose_times and first else None,
+        longest_gap_s=longest_gap_s(sent),
         stage_times=_stage_times(processed),
         play_s=session.play_s,
         poses_per_s=summary['successes'] / session.play_s if session.play_s > 0 else None,
