@@ -28,6 +28,7 @@ from .profiling import Timer
 from .results import Estimate, QueryFeatures
 from .view_match import ViewMatcher
 from ..camera import Camera
+from ..geometry import camera_center
 
 logger = logging.getLogger(__name__)
 
@@ -48,7 +49,7 @@ class KeypointStep:
         if not self.available:
             return
         T = matcher.views.T_cw[matcher.frames]
-        self.centres = np.einsum('nji,nj->ni', T[:, :3, :3], -T[:, :3, 3])
+        self.centres = np.stack([camera_center(T_cw) for T_cw in T])
         self.axes = T[:, 2, :3]                                   # viewing directions
 
     def nearest(self, T_cw: np.ndarray, k: int, max_spacings: float) -> np.ndarray:
@@ -58,7 +59,7 @@ class KeypointStep:
         Distance in keyframe spacings: centre distance / :data:`SPACING_M` plus viewing
         angle / :data:`SPACING_DEG`; only keyframes within ``max_spacings``.
         """
-        c = -T_cw[:3, :3].T @ T_cw[:3, 3]
+        c = camera_center(T_cw)
         ang = np.degrees(np.arccos(np.clip(self.axes @ T_cw[2, :3], -1.0, 1.0)))
         d = np.linalg.norm(self.centres - c, axis=1) / SPACING_M + ang / SPACING_DEG
         order = np.argsort(d, kind='stable')[:k]
@@ -109,12 +110,12 @@ class KeypointStep:
         kp = query.keypoints.get()
         cam = query.camera
         scale = torch.tensor([cam.width / kp.size[0], cam.height / kp.size[1]])
-        q_uv = kp.uv.float() * scale
+        q_uv, q_desc = kp.uv.float() * scale, kp.desc.float()
         p2d, p3d = [], []
         for j in keys:
             a, b = int(self.matcher.offsets[j]), int(self.matcher.offsets[j + 1])
             X = self.matcher.xyz[a:b]
-            pairs = guided_pairs(X, self.matcher.desc[a:b], T_cw, cam, q_uv, kp.desc.float(),
+            pairs = guided_pairs(X, self.matcher.desc[a:b], T_cw, cam, q_uv, q_desc,
                                  conf.radius_px * px, conf.min_similarity)
             p2d.append(q_uv[pairs[:, 1]].double().numpy())
             p3d.append(X[pairs[:, 0].numpy()])
@@ -134,10 +135,8 @@ def guided_pairs(X: np.ndarray, X_desc: torch.Tensor, T_cw: np.ndarray, camera: 
     :param min_similarity: least cosine of a pair
     :return: ``[K, 2]`` long: (point index, keypoint index)
     """
-    Xc = X @ T_cw[:3, :3].T + T_cw[:3, 3]
-    front = torch.from_numpy(Xc[:, 2] > 1e-3)
-    uv = torch.from_numpy(Xc[:, :2] / np.maximum(Xc[:, 2:], 1e-3) @ camera.K[:2, :2].T
-                          + camera.K[:2, 2]).float()
+    uv, front = camera.project(X @ T_cw[:3, :3].T + T_cw[:3, 3])
+    uv, front = torch.from_numpy(uv).float(), torch.from_numpy(front)
     sim = X_desc @ q_desc.T                                           # [N, M]
     far = (torch.cdist(uv, q_uv) > radius) | ~front[:, None]
     sim = sim.masked_fill(far, -2.0)

@@ -302,7 +302,8 @@ class Localizer:
         views = self.config.views
         n = views.max_keypoints if keypoints and self.view_matcher.available and \
             views.enabled else 0
-        return describe_working(self.extractor, image_w, cam_w, turn_deg, t0, n)
+        return describe_working(self.extractor, image_w, cam_w, turn_deg, t0, n,
+                                texture=self.config.dense.min_texture > 0)
 
     def localize_features(self, query: QueryFeatures, prior_T_cw: Optional[np.ndarray] = None,
                           start_time: Optional[float] = None,

@@ -58,13 +58,15 @@ def working_view(image: np.ndarray, camera: Camera,
 
 
 def describe_working(extractor: DescriptorExtractor, image_w: np.ndarray, cam_w: Camera,
-                     turn_deg: float, t0: float, max_keypoints: int = 0) -> QueryFeatures:
+                     turn_deg: float, t0: float, max_keypoints: int = 0,
+                     texture: bool = False) -> QueryFeatures:
     """
     Describe a working image turned by ``turn_deg`` about the optical axis.
 
     :param t0: ``time.perf_counter()`` the query started at (for ``seconds``)
     :param max_keypoints: most XFeat keypoints, detected when first used (0: none)
-    :return: the features, with the unturned working image and each cell's texture
+    :param texture: also measure each cell's texture (for ``dense.min_texture``)
+    :return: the features, with the unturned working image
     """
     with torch.inference_mode(), profiling.stage('descriptors'):
         turned = turn_image(image_w, cam_w, turn_deg) if turn_deg else image_w
@@ -73,6 +75,6 @@ def describe_working(extractor: DescriptorExtractor, image_w: np.ndarray, cam_w:
             desc, _, lazy = extractor.describe_sparse(turned, max_keypoints)
         else:
             desc, _ = extractor.describe(turned)                      # [D, h, w]
-        texture = cell_texture(turned, tuple(desc.shape[1:]))
+        spread = cell_texture(turned, tuple(desc.shape[1:])) if texture else None
     return QueryFeatures(cam_w, desc, time.perf_counter() - t0, float(turn_deg), lazy,
-                         image_w, texture)
+                         image_w, spread)

@@ -187,8 +187,8 @@ class QueryFeatures:
     :param image: the working image before its turn, to describe it turned another way
         (None: it cannot be)
     :param texture: grey-level spread of each descriptor cell of the described (turned)
-        image ``[h, w]`` (:func:`~liteloc_ros.localization.dense_view.cell_texture`; None:
-        every cell is matched)
+        image ``[h, w]`` (:func:`~liteloc_ros.localization.dense_view.cell_texture`; measured
+        only with ``dense.min_texture`` on; None: every cell is matched)
     """
 
     camera: Camera
